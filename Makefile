@@ -19,10 +19,12 @@ test: install
 bench: install
 	$(BIN)/python benchmarks/grids.py
 
-# Regenerates ofmpnet/protos/*_pb2.py from the .proto files (needs grpcio-tools).
+# Regenerates ofmpnet/protos/*_pb2.py in a venv of its own. grpcio-tools 1.74 emits protobuf 6.31
+# gencode, which runs on every protobuf runtime from 6.31.1 on (the floor in pyproject.toml).
 protos:
-	$(BIN)/pip install -q grpcio-tools
-	$(BIN)/python -m grpc_tools.protoc -I. --python_out=. --pyi_out=. ofmpnet/protos/*.proto
+	test -x .protoc-venv/bin/python || $(PYTHON) -m venv .protoc-venv
+	.protoc-venv/bin/pip install -q "grpcio-tools==1.74.*"
+	.protoc-venv/bin/python -m grpc_tools.protoc -I. --python_out=. --pyi_out=. ofmpnet/protos/*.proto
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) .protoc-venv build *.egg-info
