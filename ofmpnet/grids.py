@@ -145,26 +145,38 @@ class _Frame:
         return x, y
 
     def to_cells(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """SDC-frame meters -> (column, row) as float32 whole numbers, and whether the cell is on the grid."""
+        """SDC-frame meters -> (column, row) offsets from the SDC's cell, as float32 whole numbers, and the
+        int32 index of each point's cell in a plane with a one-cell apron, where off-grid points land.
+
+        The reference's cell is round(x * ppm) + sdc_x_in_grid; keeping the offset apart changes no
+        value below 2**24 cells (5000 km), and clamping into the apron replaces four comparisons.
+        """
         config = self.config
-        col = torch.round(x * self.ppm) + config.sdc_x_in_grid
-        row = torch.round(-y * self.ppm) + config.sdc_y_in_grid
-        on_grid = (col >= 0) & (row >= 0) & (col < config.grid_width_cells) & (row < config.grid_height_cells)
-        return col, row, on_grid
+        col = torch.round(x * self.ppm)
+        row = torch.round(y * -self.ppm)
+        apron_width = config.grid_width_cells + 2
+        col_in_apron = col.clamp(-config.sdc_x_in_grid - 1, config.grid_width_cells - config.sdc_x_in_grid)
+        row_in_apron = row.clamp(-config.sdc_y_in_grid - 1, config.grid_height_cells - config.sdc_y_in_grid)
+        origin = (config.sdc_y_in_grid + 1) * apron_width + config.sdc_x_in_grid + 1
+        # Whole numbers below 2**24, so exact in float32.
+        cell = (row_in_apron * apron_width + col_in_apron + origin).to(torch.int32)
+        return col, row, cell
+
+
+_TYPE_CODES = tuple(AGENT_TYPES.values())  # type slot i renders agents of type code _TYPE_CODES[i]
 
 
 @dataclasses.dataclass
 class _AgentPoints:
-    """Box sample points of the valid, renderable agent states at the sampled steps, one row a state."""
+    """Box sample points of the valid agent states that some requested grid needs, one row a state."""
 
     scene: torch.Tensor  # [N] int64
     agent: torch.Tensor
     step: torch.Tensor
-    type_slot: torch.Tensor  # [N] int64, 0 vehicles, 1 pedestrians, 2 cyclists
-    col: torch.Tensor  # [N, points] float32 whole numbers
+    type_slot: torch.Tensor  # [N] int64, index into _TYPE_CODES
+    col: torch.Tensor  # [N, points] float32 whole numbers, offsets from the SDC's cell
     row: torch.Tensor
-    on_grid: torch.Tensor  # [N, points] bool
-    cell: torch.Tensor  # [N, points] int64, row * W + col, meaningful where on_grid
+    cell: torch.Tensor  # [N, points] int32 index in an apron plane (see _Frame.to_cells)
     row_of_state: torch.Tensor  # [B, A, T] int64, the row of each sampled state or -1
 
 
@@ -176,17 +188,22 @@ def _unit_lattice(points_along: int) -> np.ndarray:
     return np.array([i * step - 0.5 for i in range(points_along)], dtype=np.float32)
 
 
-def _sample_agent_points(frame: _Frame, steps: torch.Tensor) -> _AgentPoints:
-    """Samples every valid vehicle, pedestrian and cyclist box at the steps where `steps` [T] is True."""
+def _type_slots(agent_type: torch.Tensor) -> torch.Tensor:
+    """Type slot of each agent, -1 for types that are never rendered (unset, other, padding)."""
+    slots = torch.full_like(agent_type, -1)
+    for slot, code in enumerate(_TYPE_CODES):
+        slots[agent_type == code] = slot
+    return slots
+
+
+def _sample_agent_points(frame: _Frame, wanted: torch.Tensor) -> _AgentPoints:
+    """Samples the boxes of valid agents at the (step, type slot) pairs where `wanted` [T, types] is True."""
     batch, config = frame.batch, frame.config
     device = batch.x.device
-    type_slot_of = torch.full((max(AGENT_TYPES.values()) + 1,), -1, dtype=torch.int64, device=device)
-    type_slot_of[torch.tensor(list(AGENT_TYPES.values()), device=device)] = torch.arange(len(AGENT_TYPES), device=device)
-    agent_type = batch.agent_type.clamp(0, len(type_slot_of) - 1)
-    renderable = (type_slot_of[agent_type] >= 0) & (batch.agent_type == agent_type)
-    sampled = batch.valid & steps[None, None, :] & renderable[:, :, None]
-    scene, agent, step = sampled.nonzero(as_tuple=True)
-    row_of_state = torch.full(sampled.shape, -1, dtype=torch.int64, device=device)
+    type_slot = _type_slots(batch.agent_type)
+    wanted_for_agent = wanted[:, type_slot.clamp(min=0)].permute(1, 2, 0) & (type_slot >= 0)[:, :, None]
+    scene, agent, step = (batch.valid & wanted_for_agent).nonzero(as_tuple=True)
+    row_of_state = torch.full(batch.valid.shape, -1, dtype=torch.int64, device=device)
     row_of_state[scene, agent, step] = torch.arange(len(scene), device=device)
 
     x, y = frame.to_frame(batch.x[scene, agent, step], batch.y[scene, agent, step], scene)
@@ -204,85 +221,92 @@ def _sample_agent_points(frame: _Frame, steps: torch.Tensor) -> _AgentPoints:
     point_x = point_x + x[:, None, None]
     point_y = ((sin_yaw * length)[:, None] * along)[:, :, None] + ((cos_yaw * width)[:, None] * across)[:, None, :]
     point_y = point_y + y[:, None, None]
-    col, row, on_grid = frame.to_cells(point_x.flatten(1), point_y.flatten(1))
-    cell = torch.where(on_grid, row * config.grid_width_cells + col, 0).to(torch.int64)
+    col, row, cell = frame.to_cells(point_x.flatten(1), point_y.flatten(1))
     return _AgentPoints(
         scene=scene,
         agent=agent,
         step=step,
-        type_slot=type_slot_of[batch.agent_type[scene, agent]],
+        type_slot=type_slot[scene, agent],
         col=col,
         row=row,
-        on_grid=on_grid,
         cell=cell,
         row_of_state=row_of_state,
     )
 
 
 class _Renderer:
-    """Scatters sampled agent points into [B, types, steps, H, W] planes."""
+    """Scatters sampled agent points into [B, len(types), len(steps), H, W] planes.
+
+    Planes are rendered with a one-cell apron that collects the off-grid points, then cropped.
+    """
 
     def __init__(self, frame: _Frame, points: _AgentPoints) -> None:
         self.frame = frame
         self.points = points
         batch = frame.batch
         self.device = batch.x.device
-        self.shape_hw = (frame.config.grid_height_cells, frame.config.grid_width_cells)
-        self.num_cells = self.shape_hw[0] * self.shape_hw[1]
+        self.apron_hw = (frame.config.grid_height_cells + 2, frame.config.grid_width_cells + 2)
         self.batch_size = batch.batch_size
         history = batch.valid[:, :, : frame.config.num_past_steps + 1].any(dim=2)
         self.observed = history[points.scene, points.agent]
 
-    def _slot_of_step(self, steps: Sequence[int]) -> torch.Tensor:
-        slot = torch.full((self.frame.batch.num_steps,), -1, dtype=torch.int64, device=self.device)
-        slot[torch.tensor(list(steps), dtype=torch.int64, device=self.device)] = torch.arange(len(steps), device=self.device)
-        return slot
+    def _lookup(self, values: Sequence[int], size: int) -> torch.Tensor:
+        """Table mapping each of range(size) to its position in `values`, or -1."""
+        table = torch.full((size,), -1, dtype=torch.int64, device=self.device)
+        table[torch.tensor(list(values), dtype=torch.int64, device=self.device)] = torch.arange(
+            len(values), device=self.device
+        )
+        return table
 
-    def _plane_offset(self, rows: torch.Tensor, slot: torch.Tensor, num_slots: int) -> torch.Tensor:
+    def _select(
+        self, steps: Sequence[int], types: Sequence[int], extra: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows of the states at `steps` of `types` (and `extra`), and each point's index in the planes."""
         points = self.points
-        plane = (points.scene[rows] * len(AGENT_TYPES) + points.type_slot[rows]) * num_slots + slot
-        return plane * self.num_cells
-
-    def _plane_shape(self, num_slots: int) -> tuple[int, ...]:
-        return (self.batch_size, len(AGENT_TYPES), num_slots) + self.shape_hw
-
-    def occupancy(self, steps: Sequence[int], agents: str) -> torch.Tensor:
-        """bool [B, types, len(steps), H, W]: cells covered by the `agents` ('all', 'observed', 'occluded')."""
-        points = self.points
-        slot = self._slot_of_step(steps)[points.step]
-        selected = slot >= 0
-        if agents == "observed":
-            selected &= self.observed
-        elif agents == "occluded":
-            selected &= ~self.observed
+        step_pos = self._lookup(steps, self.frame.batch.num_steps)[points.step]
+        type_pos = self._lookup(types, len(_TYPE_CODES))[points.type_slot]
+        selected = (step_pos >= 0) & (type_pos >= 0)
+        if extra is not None:
+            selected &= extra
         rows = selected.nonzero().squeeze(1)
-        index = self._plane_offset(rows, slot[rows], len(steps))[:, None] + points.cell[rows]
-        planes = torch.zeros(int(np.prod(self._plane_shape(len(steps)))), dtype=torch.bool, device=self.device)
-        planes[index[points.on_grid[rows]]] = True
-        return planes.view(self._plane_shape(len(steps)))
+        plane = (points.scene[rows] * len(types) + type_pos[rows]) * len(steps) + step_pos[rows]
+        index = (plane * (self.apron_hw[0] * self.apron_hw[1]))[:, None] + points.cell[rows]
+        return rows, index.view(-1)
 
-    def flow(self, later_steps: Sequence[int]) -> torch.Tensor:
-        """float32 [B, types, len(later_steps), H, W, 2]: backward flow into each later step, all agents."""
+    def _planes(self, steps: Sequence[int], types: Sequence[int], dtype: torch.dtype, *channels: int) -> torch.Tensor:
+        shape = (self.batch_size, len(types), len(steps)) + self.apron_hw
+        return torch.zeros((int(np.prod(shape)),) + channels, dtype=dtype, device=self.device), shape
+
+    @staticmethod
+    def _crop(planes: torch.Tensor) -> torch.Tensor:
+        return planes[:, :, :, 1:-1, 1:-1]
+
+    def occupancy(self, steps: Sequence[int], types: Sequence[int], agents: str = "all") -> torch.Tensor:
+        """bool [B, types, steps, H, W]: cells covered by the `agents` ('all', 'observed', 'occluded')."""
+        extra = {"all": None, "observed": self.observed, "occluded": ~self.observed}[agents]
+        _, index = self._select(steps, types, extra)
+        planes, shape = self._planes(steps, types, torch.bool)
+        planes[index] = True
+        return self._crop(planes.view(shape))
+
+    def flow(self, later_steps: Sequence[int], types: Sequence[int]) -> torch.Tensor:
+        """float32 [B, types, steps, H, W, 2]: backward flow into each later step, all agents."""
         points = self.points
         waypoint_size = self.frame.config.waypoint_size
-        slot = self._slot_of_step(later_steps)[points.step]
         earlier_step = (points.step - waypoint_size).clamp(min=0)
         earlier = points.row_of_state[points.scene, points.agent, earlier_step]
-        rows = ((slot >= 0) & (points.step >= waypoint_size) & (earlier >= 0)).nonzero().squeeze(1)
+        rows, index = self._select(later_steps, types, (points.step >= waypoint_size) & (earlier >= 0))
         earlier = earlier[rows]
-        on_grid = points.on_grid[rows]
         displacement = torch.stack(
             (points.col[earlier] - points.col[rows], points.row[earlier] - points.row[rows]), dim=-1
-        )[on_grid]
-        index = (self._plane_offset(rows, slot[rows], len(later_steps))[:, None] + points.cell[rows])[on_grid]
-        size = int(np.prod(self._plane_shape(len(later_steps))))
+        ).view(-1, 2)
+        sums, shape = self._planes(later_steps, types, torch.float32, 2)
         # Displacements are whole numbers, so these float32 sums are exact in any order.
-        sums = torch.zeros((size, 2), dtype=torch.float32, device=self.device).index_add_(0, index, displacement)
-        counts = torch.zeros(size, dtype=torch.float32, device=self.device).index_add_(
-            0, index, torch.ones_like(index, dtype=torch.float32)
-        )
-        flow = torch.where(counts[:, None] > 0, sums / counts.clamp(min=1)[:, None], 0.0)
-        return flow.view(self._plane_shape(len(later_steps)) + (2,))
+        sums.index_add_(0, index, displacement)
+        counts = torch.bincount(index, minlength=len(sums))
+        occupied = counts.nonzero().squeeze(1)
+        sums[occupied] /= counts[occupied, None].to(torch.float32)
+        return self._crop(sums.view(shape + (2,)))
 
 
 def _render_roadgraph(frame: _Frame) -> torch.Tensor:
@@ -290,13 +314,12 @@ def _render_roadgraph(frame: _Frame) -> torch.Tensor:
     batch, config = frame.batch, frame.config
     scene = torch.arange(batch.batch_size, device=batch.x.device)[:, None].expand_as(batch.roadgraph_x)
     x, y = frame.to_frame(batch.roadgraph_x, batch.roadgraph_y, scene)
-    col, row, on_grid = frame.to_cells(x, y)
-    keep = on_grid & batch.roadgraph_valid
-    height, width = config.grid_height_cells, config.grid_width_cells
-    index = (scene * height + row.long()) * width + col.long()
-    grid = torch.zeros(batch.batch_size * height * width, dtype=torch.float32, device=batch.x.device)
-    grid[index[keep]] = 1.0
-    return grid.view(batch.batch_size, height, width, 1)
+    _, _, cell = frame.to_cells(x, y)
+    apron = (config.grid_height_cells + 2, config.grid_width_cells + 2)
+    index = (scene * (apron[0] * apron[1]) + cell).masked_fill_(~batch.roadgraph_valid, 0)  # 0: in the apron
+    grid = torch.zeros(batch.batch_size * apron[0] * apron[1], dtype=torch.float32, device=batch.x.device)
+    grid[index.view(-1)] = 1.0
+    return grid.view((batch.batch_size,) + apron)[:, 1:-1, 1:-1, None]
 
 
 def _agent_trails(history: torch.Tensor) -> torch.Tensor:
@@ -356,25 +379,21 @@ def build_grids(
         raise ValueError(f"scenes have {batch.num_steps} steps, the config needs {expected_steps}")
     plan = _Plan(config, requested)
     frame = _Frame(batch, config)
-    step_mask = torch.zeros(batch.num_steps, dtype=torch.bool, device=batch.x.device)
-    if plan.sampled_steps:
-        step_mask[torch.tensor(sorted(plan.sampled_steps), device=batch.x.device)] = True
-    renderer = _Renderer(frame, _sample_agent_points(frame, step_mask))
+    renderer = _Renderer(frame, _sample_agent_points(frame, plan.wanted.to(batch.x.device)))
     tensors = plan.assemble(renderer, frame)
     return Grids({key: tensors[key] for key in requested}, [scene.scenario_id for scene in scene_list])
 
 
 class _Plan:
-    """Which steps each requested key needs, and how to assemble the keys from shared renders."""
+    """Which (steps, types) each requested key needs, and how to assemble the keys from shared renders."""
 
     def __init__(self, config: TaskConfig, keys: list[str]) -> None:
         self.config = config
         self.keys = keys
-        past, current = config.num_past_steps, config.num_past_steps
+        current = config.num_past_steps
         total = config.num_past_steps + 1 + config.num_future_steps
         size = config.waypoint_size
-        fields = {key.split("/")[-1] for key in keys if not key.startswith("vis/")}
-        self.history_steps = list(range(past + 1))
+        self.history_steps = list(range(current + 1))
         self.future_steps = list(range(current + 1, total))
         ends = [current + (k + 1) * size for k in range(config.num_waypoints)]
         if config.cumulative_waypoints:
@@ -385,31 +404,40 @@ class _Plan:
             self.origin_steps = [end - size for end in ends]
         self.all_flow_steps = list(range(size, total))
 
-        self.need_history = bool(fields & {"current_occupancy", "past_occupancy", "all_occupancy"}) or (
-            "vis/agent_trails" in keys
+        def types(*fields: str) -> list[int]:
+            wanted = {f"{group}/{name}/{field}" for group in ("timestep", "waypoint") for field in fields for name in AGENT_TYPES}
+            return [slot for slot, name in enumerate(AGENT_TYPES) if any(key in wanted and f"/{name}/" in key for key in keys)]
+
+        self.history_types = (
+            list(range(len(_TYPE_CODES))) if "vis/agent_trails" in keys
+            else types("current_occupancy", "past_occupancy", "all_occupancy")
         )
-        self.need_all_occupancy = "all_occupancy" in fields
-        self.need_future_observed = "future_observed_occupancy" in fields or self.need_all_occupancy
-        self.need_future_occluded = "future_occluded_occupancy" in fields or self.need_all_occupancy
+        self.future_observed_types = types("future_observed_occupancy", "all_occupancy")
+        self.future_occluded_types = types("future_occluded_occupancy", "all_occupancy")
+        self.observed_types = types("observed_occupancy")
+        self.occluded_types = types("occluded_occupancy")
+        self.origin_types = types("flow_origin_occupancy")
+        self.flow_types = types("all_flow", "flow")
         later: set[int] = set()
-        if "all_flow" in fields:
+        if types("all_flow"):
             later.update(self.all_flow_steps)
-        if "flow" in fields:
+        if types("flow"):
             later.update(self.waypoint_steps)
         self.flow_steps = sorted(later)
-        sampled: set[int] = set(later) | {step - size for step in later}
-        if self.need_history:
-            sampled.update(self.history_steps)
-        if self.need_future_observed or self.need_future_occluded:
-            sampled.update(self.future_steps)
-        if fields & {"observed_occupancy", "occluded_occupancy"}:
-            sampled.update(self.waypoint_steps)
-        if "flow_origin_occupancy" in fields:
-            sampled.update(self.origin_steps)
-        self.sampled_steps = sampled
 
-    def _segments(self, planes: torch.Tensor, steps: list[int], reduce: str) -> torch.Tensor:
-        """[B, types, len(steps), H, W(, 2)] over `steps` -> [B, types, K, H, W(, 2)] per waypoint."""
+        self.wanted = torch.zeros((total, len(_TYPE_CODES)), dtype=torch.bool)
+        for steps, slots in (
+            (self.history_steps, self.history_types),
+            (self.future_steps, self.future_observed_types + self.future_occluded_types),
+            (self.waypoint_steps, self.observed_types + self.occluded_types),
+            (self.origin_steps, self.origin_types),
+            (self.flow_steps + [step - size for step in self.flow_steps], self.flow_types),
+        ):
+            if steps and slots:
+                self.wanted[torch.tensor(steps)[:, None], torch.tensor(slots)[None, :]] = True
+
+    def _segments(self, planes: torch.Tensor, reduce: str) -> torch.Tensor:
+        """[B, types, waypoint steps, H, W(, 2)] -> [B, types, K, H, W(, 2)]."""
         if not self.config.cumulative_waypoints:
             return planes
         k, size = self.config.num_waypoints, self.config.waypoint_size
@@ -424,60 +452,69 @@ class _Plan:
         return torch.where(nonzero > 0, total / nonzero.clamp(min=1), 0.0)
 
     def assemble(self, renderer: _Renderer, frame: _Frame) -> dict[str, torch.Tensor]:
-        keys, config = self.keys, self.config
-        fields = {key.split("/")[-1] for key in keys if not key.startswith("vis/")}
+        """Renders the planned planes and slices, reduces and lays them out as the requested keys."""
         out: dict[str, torch.Tensor] = {}
-        history = renderer.occupancy(self.history_steps, "all") if self.need_history else None
-        future_observed = renderer.occupancy(self.future_steps, "observed") if self.need_future_observed else None
-        future_occluded = renderer.occupancy(self.future_steps, "occluded") if self.need_future_occluded else None
 
-        def waypoint_occupancy(agents: str, full: torch.Tensor | None) -> torch.Tensor:
-            if full is not None:
-                index = [self.future_steps.index(step) for step in self.waypoint_steps]
-                planes = full[:, :, index]
-            else:
-                planes = renderer.occupancy(self.waypoint_steps, agents)
-            return self._segments(planes, self.waypoint_steps, "any")
+        def emit(key: str, planes: torch.Tensor, layout: str) -> None:
+            if key not in self.keys:
+                return
+            if layout == "timestep":  # [B, steps, H, W] -> [B, H, W, steps]
+                out[key] = planes.permute(0, 2, 3, 1).to(torch.float32)
+            elif layout == "timestep_flow":  # [B, steps, H, W, 2] -> [B, H, W, steps, 2]
+                out[key] = planes.permute(0, 2, 3, 1, 4)
+            elif layout == "waypoint":  # [B, K, H, W] -> [B, K, H, W, 1]
+                out[key] = planes[..., None].to(torch.float32)
+            else:  # waypoint flow, already [B, K, H, W, 2]
+                out[key] = planes
 
-        per_type: dict[str, torch.Tensor] = {}
-        if "observed_occupancy" in fields:
-            per_type["observed_occupancy"] = waypoint_occupancy("observed", future_observed)
-        if "occluded_occupancy" in fields:
-            per_type["occluded_occupancy"] = waypoint_occupancy("occluded", future_occluded)
-        if "flow_origin_occupancy" in fields:
-            origin = renderer.occupancy(self.origin_steps, "all")
-            per_type["flow_origin_occupancy"] = self._segments(origin, self.origin_steps, "any")
-        flow = renderer.flow(self.flow_steps) if self.flow_steps else None
-        if "flow" in fields:
-            index = [self.flow_steps.index(step) for step in self.waypoint_steps]
-            per_type["flow"] = self._segments(flow[:, :, index], self.waypoint_steps, "mean")
+        def render(steps: list[int], slots: list[int], agents: str) -> torch.Tensor | None:
+            return renderer.occupancy(steps, slots, agents) if slots else None
 
-        for type_slot, name in enumerate(AGENT_TYPES):
-            timestep = {}
-            if history is not None:
-                timestep["current_occupancy"] = history[:, type_slot, -1:]
-                timestep["past_occupancy"] = history[:, type_slot, :-1]
-            if future_observed is not None:
-                timestep["future_observed_occupancy"] = future_observed[:, type_slot]
-            if future_occluded is not None:
-                timestep["future_occluded_occupancy"] = future_occluded[:, type_slot]
-            if self.need_all_occupancy:
-                future_all = future_observed[:, type_slot] | future_occluded[:, type_slot]
-                timestep["all_occupancy"] = torch.cat((history[:, type_slot], future_all), dim=1)
-            for field, planes in timestep.items():
-                key = f"timestep/{name}/{field}"
-                if key in keys:
-                    out[key] = planes.permute(0, 2, 3, 1).to(torch.float32)  # [B, H, W, steps]
-            if f"timestep/{name}/all_flow" in keys:
+        history = render(self.history_steps, self.history_types, "all")
+        future_observed = render(self.future_steps, self.future_observed_types, "observed")
+        future_occluded = render(self.future_steps, self.future_occluded_types, "occluded")
+        observed = render(self.waypoint_steps, self.observed_types, "observed")
+        occluded = render(self.waypoint_steps, self.occluded_types, "occluded")
+        origin = render(self.origin_steps, self.origin_types, "all")
+        flow = renderer.flow(self.flow_steps, self.flow_types) if self.flow_types and self.flow_steps else None
+        names = list(AGENT_TYPES)
+
+        def planes_of(grid: torch.Tensor | None, slots: list[int], slot: int) -> torch.Tensor | None:
+            return grid[:, slots.index(slot)] if grid is not None and slot in slots else None
+
+        for slot, name in enumerate(names):
+            prefix = f"timestep/{name}/"
+            hist = planes_of(history, self.history_types, slot)
+            fut_obs = planes_of(future_observed, self.future_observed_types, slot)
+            fut_occ = planes_of(future_occluded, self.future_occluded_types, slot)
+            if hist is not None:
+                emit(prefix + "current_occupancy", hist[:, -1:], "timestep")
+                emit(prefix + "past_occupancy", hist[:, :-1], "timestep")
+            if fut_obs is not None:
+                emit(prefix + "future_observed_occupancy", fut_obs, "timestep")
+            if fut_occ is not None:
+                emit(prefix + "future_occluded_occupancy", fut_occ, "timestep")
+            if prefix + "all_occupancy" in self.keys:
+                emit(prefix + "all_occupancy", torch.cat((hist, fut_obs | fut_occ), dim=1), "timestep")
+            type_flow = planes_of(flow, self.flow_types, slot)
+            if prefix + "all_flow" in self.keys:
                 index = [self.flow_steps.index(step) for step in self.all_flow_steps]
-                out[f"timestep/{name}/all_flow"] = flow[:, type_slot, index].permute(0, 2, 3, 1, 4)
-            for field, planes in per_type.items():
-                key = f"waypoint/{name}/{field}"
-                if key in keys:
-                    value = planes[:, type_slot]
-                    out[key] = value if field == "flow" else value[..., None].to(torch.float32)
-        if "vis/roadgraph" in keys:
+                emit(prefix + "all_flow", type_flow[:, index], "timestep_flow")
+
+            prefix = f"waypoint/{name}/"
+            for field, grid, slots in (
+                ("observed_occupancy", observed, self.observed_types),
+                ("occluded_occupancy", occluded, self.occluded_types),
+                ("flow_origin_occupancy", origin, self.origin_types),
+            ):
+                planes = planes_of(grid, slots, slot)
+                if planes is not None:
+                    emit(prefix + field, self._segments(planes[:, None], "any")[:, 0], "waypoint")
+            if prefix + "flow" in self.keys:
+                index = [self.flow_steps.index(step) for step in self.waypoint_steps]
+                emit(prefix + "flow", self._segments(type_flow[:, None, index], "mean")[:, 0], "waypoint_flow")
+        if "vis/roadgraph" in self.keys:
             out["vis/roadgraph"] = _render_roadgraph(frame)
-        if "vis/agent_trails" in keys:
+        if "vis/agent_trails" in self.keys:
             out["vis/agent_trails"] = _agent_trails(history)
         return out
