@@ -1,0 +1,111 @@
+"""Random scenes of the WOMD schema, for tests and parity checks on data no test has seen.
+
+Not a traffic simulator (that is `ofmpnet.sim`): agents move at random constant-ish velocities, but the
+validity patterns are the hard cases for the grids: agents that appear after the current step
+(occluded), vanish, drop out for a few steps, padding slots, all three agent types and unrenderable ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_CYCLIST, TYPE_OTHER, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+
+# (length, width, height) in meters, and a typical speed in m/s, per type.
+_TYPE_SHAPES = {
+    TYPE_VEHICLE: ((4.6, 2.0, 1.6), 8.0),
+    TYPE_PEDESTRIAN: ((0.7, 0.7, 1.7), 1.3),
+    TYPE_CYCLIST: ((1.8, 0.7, 1.7), 4.0),
+    TYPE_OTHER: ((1.0, 1.0, 1.0), 0.5),
+}
+
+
+def random_scene(
+    seed: int | np.random.Generator,
+    num_slots: int = 128,
+    num_agents: int | None = None,
+    num_roadgraph_points: int = 20000,
+    num_lights: int = 16,
+    extent_m: float = 70.0,
+) -> Scene:
+    """A validated random Scene; `num_agents` of the `num_slots` slots hold agents, the rest padding."""
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    count = int(num_agents if num_agents is not None else rng.integers(8, num_slots + 1))
+    if not 1 <= count <= num_slots:
+        raise ValueError(f"num_agents must be in [1, {num_slots}], got {count}")
+    steps = np.arange(NUM_STEPS) - CURRENT_STEP
+    origin = rng.uniform(-5000, 5000, size=2)
+    sdc = int(rng.integers(count))
+
+    types = rng.choice([TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER], size=count, p=[0.7, 0.15, 0.1, 0.05])
+    types[sdc] = TYPE_VEHICLE
+    shape = np.array([_TYPE_SHAPES[t][0] for t in types]) * rng.uniform(0.8, 1.25, size=(count, 1))
+    speed = np.array([_TYPE_SHAPES[t][1] for t in types]) * rng.uniform(0.0, 1.6, size=count)
+    heading = rng.uniform(-np.pi, np.pi, size=count)
+    turn = rng.normal(0, 0.02, size=count)
+    yaw = heading[:, None] + turn[:, None] * steps[None, :]
+    start = origin + rng.uniform(-extent_m, extent_m, size=(count, 2))
+    start[sdc] = origin
+    velocity = speed[:, None, None] * np.stack((np.cos(yaw), np.sin(yaw)), axis=-1)
+    position = start[:, None, :] + np.cumsum(velocity * 0.1, axis=1) - velocity[:, :1] * 0.1 * (CURRENT_STEP + 1)
+    position += rng.normal(0, 0.03, size=position.shape)
+
+    valid = np.ones((count, NUM_STEPS), dtype=bool)
+    pattern = rng.choice(["always", "appears", "vanishes", "gaps", "occluded"], size=count, p=[0.45, 0.15, 0.15, 0.15, 0.1])
+    for agent in range(count):
+        if agent == sdc:
+            continue
+        if pattern[agent] == "appears":
+            valid[agent, : rng.integers(1, NUM_STEPS - 1)] = False
+        elif pattern[agent] == "vanishes":
+            valid[agent, rng.integers(1, NUM_STEPS) :] = False
+        elif pattern[agent] == "gaps":
+            valid[agent] = rng.random(NUM_STEPS) > 0.3
+        elif pattern[agent] == "occluded":
+            valid[agent, : CURRENT_STEP + 1 + rng.integers(0, 60)] = False
+
+    def slots(values: np.ndarray, fill: float, dtype: type = np.float32) -> np.ndarray:
+        out = np.full((num_slots,) + values.shape[1:], fill, dtype=dtype)
+        out[:count] = values
+        return out
+
+    def per_step(values: np.ndarray) -> np.ndarray:
+        return slots(np.where(valid, values, -1.0), -1.0)
+
+    agent_valid = slots(valid, False, bool)
+    timestamps = np.where(agent_valid, (steps[None, :] + CURRENT_STEP) * 100_000, -1).astype(np.int64)
+    points = rng.uniform(-extent_m * 1.3, extent_m * 1.3, size=(num_roadgraph_points, 3)) + [*origin, 0.0]
+    direction = rng.normal(size=(num_roadgraph_points, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    roadgraph_valid = np.arange(num_roadgraph_points) < rng.integers(0, num_roadgraph_points + 1)
+    light_valid = rng.random((NUM_STEPS, num_lights)) > 0.5
+    return Scene(
+        scenario_id=f"random{rng.integers(1 << 48):012x}",
+        x=per_step(position[..., 0]),
+        y=per_step(position[..., 1]),
+        z=per_step(np.broadcast_to(rng.normal(0, 1, size=(count, 1)), (count, NUM_STEPS))),
+        bbox_yaw=per_step(np.arctan2(np.sin(yaw), np.cos(yaw))),
+        length=per_step(np.broadcast_to(shape[:, :1], (count, NUM_STEPS))),
+        width=per_step(np.broadcast_to(shape[:, 1:2], (count, NUM_STEPS))),
+        height=per_step(np.broadcast_to(shape[:, 2:], (count, NUM_STEPS))),
+        velocity_x=per_step(velocity[..., 0]),
+        velocity_y=per_step(velocity[..., 1]),
+        vel_yaw=per_step(yaw),
+        timestamp_micros=timestamps,
+        valid=agent_valid,
+        agent_type=slots(types, -1, np.int64),
+        agent_id=slots(rng.permutation(10_000)[:count], -1, np.int64),
+        is_sdc=slots(np.arange(count) == sdc, False, bool),
+        tracks_to_predict=slots(rng.random(count) < 0.1, False, bool),
+        roadgraph_xyz=np.where(roadgraph_valid[:, None], points, -1).astype(np.float32),
+        roadgraph_dir=np.where(roadgraph_valid[:, None], direction, 0).astype(np.float32),
+        roadgraph_type=np.where(roadgraph_valid, rng.integers(1, 20, num_roadgraph_points), -1).astype(np.int64),
+        roadgraph_id=np.where(roadgraph_valid, rng.integers(0, 500, num_roadgraph_points), -1).astype(np.int64),
+        roadgraph_valid=roadgraph_valid,
+        traffic_light_state=np.where(light_valid, rng.integers(0, 9, light_valid.shape), -1).astype(np.int64),
+        traffic_light_valid=light_valid,
+        traffic_light_x=np.where(light_valid, rng.uniform(-50, 50, light_valid.shape) + origin[0], -1).astype(np.float32),
+        traffic_light_y=np.where(light_valid, rng.uniform(-50, 50, light_valid.shape) + origin[1], -1).astype(np.float32),
+        traffic_light_z=np.where(light_valid, 5.0, -1).astype(np.float32),
+        traffic_light_id=np.where(light_valid, rng.integers(0, 500, light_valid.shape), -1).astype(np.int64),
+    ).validate()
