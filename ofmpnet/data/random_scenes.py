@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ofmpnet.protos import map_pb2, scenario_pb2
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_CYCLIST, TYPE_OTHER, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
 
 # (length, width, height) in meters, and a typical speed in m/s, per type.
@@ -109,3 +110,49 @@ def random_scene(
         traffic_light_z=np.where(light_valid, 5.0, -1).astype(np.float32),
         traffic_light_id=np.where(light_valid, rng.integers(0, 500, light_valid.shape), -1).astype(np.int64),
     ).validate()
+
+
+def random_scenario(seed: int, num_tracks: int = 160, num_lanes: int = 40) -> scenario_pb2.Scenario:
+    """A random `Scenario` proto with `num_tracks` tracks (more than the 128 slots of the motion format),
+    lane polylines and traffic-light states, to exercise the Scenario converter's agent selection."""
+    rng = np.random.default_rng(seed)
+    scene = random_scene(rng, num_slots=num_tracks, num_agents=num_tracks, num_roadgraph_points=8)
+    scenario = scenario_pb2.Scenario(
+        scenario_id=scene.scenario_id,
+        timestamps_seconds=[0.1 * step for step in range(NUM_STEPS)],
+        current_time_index=CURRENT_STEP,
+        sdc_track_index=scene.sdc_index,
+    )
+    for agent in range(num_tracks):
+        track = scenario.tracks.add(id=int(scene.agent_id[agent]), object_type=int(max(scene.agent_type[agent], 0)))
+        for step in range(NUM_STEPS):
+            state = track.states.add(valid=bool(scene.valid[agent, step]))
+            if state.valid:
+                state.center_x, state.center_y = float(scene.x[agent, step]), float(scene.y[agent, step])
+                state.center_z = float(scene.z[agent, step])
+                state.length, state.width = float(scene.length[agent, step]), float(scene.width[agent, step])
+                state.height, state.heading = float(scene.height[agent, step]), float(scene.bbox_yaw[agent, step])
+                state.velocity_x = float(scene.velocity_x[agent, step])
+                state.velocity_y = float(scene.velocity_y[agent, step])
+    for agent in rng.choice(num_tracks, size=min(12, num_tracks), replace=False):
+        scenario.tracks_to_predict.add(track_index=int(agent), difficulty=int(rng.integers(0, 3)))
+    sdc = scene.sdc_index
+    centre = np.array([scene.x[sdc, CURRENT_STEP], scene.y[sdc, CURRENT_STEP]], dtype=np.float64)
+    lane_ids = rng.permutation(100_000)[:num_lanes]
+    for lane_id in lane_ids:
+        start = centre + rng.uniform(-80, 80, size=2)
+        heading = rng.uniform(-np.pi, np.pi)
+        length = rng.uniform(5, 120)
+        along = np.arange(0.0, length, 1.0)[:, None] * [np.cos(heading), np.sin(heading)]
+        feature = scenario.map_features.add(id=int(lane_id))
+        feature.lane.type = int(rng.integers(0, 4))
+        for x, y in start + along:
+            feature.lane.polyline.add(x=float(x), y=float(y), z=0.0)
+    for step in range(NUM_STEPS):
+        dynamic = scenario.dynamic_map_states.add()
+        for lane_id in lane_ids[: int(rng.integers(0, 20))]:
+            dynamic.lane_states.add(
+                lane=int(lane_id), state=int(rng.integers(0, 9)),
+                stop_point=map_pb2.MapPoint(x=float(centre[0]), y=float(centre[1]), z=0.0),
+            )
+    return scenario
