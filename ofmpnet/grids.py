@@ -310,15 +310,15 @@ class _Renderer:
 
 
 def _render_roadgraph(frame: _Frame) -> torch.Tensor:
-    """float32 [B, H, W, 1]: cells holding a valid roadgraph sample."""
+    """bool [B, H, W, 1]: cells holding a valid roadgraph sample."""
     batch, config = frame.batch, frame.config
     scene = torch.arange(batch.batch_size, device=batch.x.device)[:, None].expand_as(batch.roadgraph_x)
     x, y = frame.to_frame(batch.roadgraph_x, batch.roadgraph_y, scene)
     _, _, cell = frame.to_cells(x, y)
     apron = (config.grid_height_cells + 2, config.grid_width_cells + 2)
     index = (scene * (apron[0] * apron[1]) + cell).masked_fill_(~batch.roadgraph_valid, 0)  # 0: in the apron
-    grid = torch.zeros(batch.batch_size * apron[0] * apron[1], dtype=torch.float32, device=batch.x.device)
-    grid[index.view(-1)] = 1.0
+    grid = torch.zeros(batch.batch_size * apron[0] * apron[1], dtype=torch.bool, device=batch.x.device)
+    grid[index.view(-1)] = True
     return grid.view((batch.batch_size,) + apron)[:, 1:-1, 1:-1, None]
 
 
@@ -337,7 +337,12 @@ def _agent_trails(history: torch.Tensor) -> torch.Tensor:
 
 
 class Grids:
-    """Grids of a batch of scenes, keyed and laid out like Waymo's: `grids[key]` is [B, ...golden shape]."""
+    """Grids of a batch of scenes, keyed and laid out like Waymo's: `grids[key]` is [B, ...golden shape].
+
+    Occupancy grids (and the roadgraph) are bool tensors, a quarter of float32's memory and traffic; flows
+    and agent trails are float32. `to_numpy` returns float32 throughout, as the reference does. Tensors
+    may be views into shared renders: copy one before writing into it.
+    """
 
     def __init__(self, tensors: dict[str, torch.Tensor], scenario_ids: list[str]) -> None:
         self.tensors = tensors
@@ -459,11 +464,11 @@ class _Plan:
             if key not in self.keys:
                 return
             if layout == "timestep":  # [B, steps, H, W] -> [B, H, W, steps]
-                out[key] = planes.permute(0, 2, 3, 1).to(torch.float32)
+                out[key] = planes.permute(0, 2, 3, 1)
             elif layout == "timestep_flow":  # [B, steps, H, W, 2] -> [B, H, W, steps, 2]
                 out[key] = planes.permute(0, 2, 3, 1, 4)
             elif layout == "waypoint":  # [B, K, H, W] -> [B, K, H, W, 1]
-                out[key] = planes[..., None].to(torch.float32)
+                out[key] = planes[..., None]
             else:  # waypoint flow, already [B, K, H, W, 2]
                 out[key] = planes
 
