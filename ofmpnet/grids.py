@@ -145,22 +145,30 @@ class _Frame:
         return x, y
 
     def to_cells(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """SDC-frame meters -> (column, row) offsets from the SDC's cell, as float32 whole numbers, and the
-        int32 index of each point's cell in a plane with a one-cell apron, where off-grid points land.
+        """SDC-frame meters -> (column, row) offsets from the SDC's cell, as float32 whole numbers, and
+        each point's int32 cell relative to the SDC's cell in a plane with a one-cell apron, where
+        off-grid points land (add `apron_origin` for the index in the plane).
 
         The reference's cell is round(x * ppm) + sdc_x_in_grid; keeping the offset apart changes no
         value below 2**24 cells (5000 km), and clamping into the apron replaces four comparisons.
         """
         config = self.config
-        col = torch.round(x * self.ppm)
-        row = torch.round(y * -self.ppm)
-        apron_width = config.grid_width_cells + 2
-        col_in_apron = col.clamp(-config.sdc_x_in_grid - 1, config.grid_width_cells - config.sdc_x_in_grid)
+        col = torch.mul(x, self.ppm).round_()
+        row = torch.mul(y, -self.ppm).round_()
+        cell = col.clamp(-config.sdc_x_in_grid - 1, config.grid_width_cells - config.sdc_x_in_grid)
         row_in_apron = row.clamp(-config.sdc_y_in_grid - 1, config.grid_height_cells - config.sdc_y_in_grid)
-        origin = (config.sdc_y_in_grid + 1) * apron_width + config.sdc_x_in_grid + 1
-        # Whole numbers below 2**24, so exact in float32.
-        cell = (row_in_apron * apron_width + col_in_apron + origin).to(torch.int32)
+        # Whole numbers below 2**24, so exact in float32, fused or not.
+        cell = cell.add_(row_in_apron, alpha=self.apron_width).to(torch.int32)
         return col, row, cell
+
+    @property
+    def apron_width(self) -> int:
+        return self.config.grid_width_cells + 2
+
+    @property
+    def apron_origin(self) -> int:
+        """Index of the SDC's cell in an apron plane."""
+        return (self.config.sdc_y_in_grid + 1) * self.apron_width + self.config.sdc_x_in_grid + 1
 
 
 _TYPE_CODES = tuple(AGENT_TYPES.values())  # type slot i renders agents of type code _TYPE_CODES[i]
@@ -176,7 +184,7 @@ class _AgentPoints:
     type_slot: torch.Tensor  # [N] int64, index into _TYPE_CODES
     col: torch.Tensor  # [N, points] float32 whole numbers, offsets from the SDC's cell
     row: torch.Tensor
-    cell: torch.Tensor  # [N, points] int32 index in an apron plane (see _Frame.to_cells)
+    cell: torch.Tensor  # [N, points] int32, relative to the SDC's cell in an apron plane (_Frame.to_cells)
     row_of_state: torch.Tensor  # [B, A, T] int64, the row of each sampled state or -1
 
 
@@ -218,9 +226,9 @@ def _sample_agent_points(frame: _Frame, wanted: torch.Tensor) -> _AgentPoints:
     # tx = cos*length*u - sin*width*v + x and ty = sin*length*u + cos*width*v + y, in the reference's
     # order of operations; u runs over the length, v over the width.
     point_x = ((cos_yaw * length)[:, None] * along)[:, :, None] - ((sin_yaw * width)[:, None] * across)[:, None, :]
-    point_x = point_x + x[:, None, None]
+    point_x += x[:, None, None]
     point_y = ((sin_yaw * length)[:, None] * along)[:, :, None] + ((cos_yaw * width)[:, None] * across)[:, None, :]
-    point_y = point_y + y[:, None, None]
+    point_y += y[:, None, None]
     col, row, cell = frame.to_cells(point_x.flatten(1), point_y.flatten(1))
     return _AgentPoints(
         scene=scene,
@@ -270,12 +278,15 @@ class _Renderer:
             selected &= extra
         rows = selected.nonzero().squeeze(1)
         plane = (points.scene[rows] * len(types) + type_pos[rows]) * len(steps) + step_pos[rows]
-        index = (plane * (self.apron_hw[0] * self.apron_hw[1]))[:, None] + points.cell[rows]
+        index = (plane * (self.apron_hw[0] * self.apron_hw[1]) + self.frame.apron_origin)[:, None] + points.cell[rows]
         return rows, index.view(-1)
 
-    def _planes(self, steps: Sequence[int], types: Sequence[int], dtype: torch.dtype, *channels: int) -> torch.Tensor:
+    def _planes(self, steps: Sequence[int], types: Sequence[int], channels: int = 0) -> tuple[torch.Tensor, tuple[int, ...]]:
+        """Zeroed flat apron planes (bool, or float32 with `channels` leading channels) and their shape."""
         shape = (self.batch_size, len(types), len(steps)) + self.apron_hw
-        return torch.zeros((int(np.prod(shape)),) + channels, dtype=dtype, device=self.device), shape
+        if channels:
+            return torch.zeros((channels, int(np.prod(shape))), dtype=torch.float32, device=self.device), shape
+        return torch.zeros(int(np.prod(shape)), dtype=torch.bool, device=self.device), shape
 
     @staticmethod
     def _crop(planes: torch.Tensor) -> torch.Tensor:
@@ -285,8 +296,8 @@ class _Renderer:
         """bool [B, types, steps, H, W]: cells covered by the `agents` ('all', 'observed', 'occluded')."""
         extra = {"all": None, "observed": self.observed, "occluded": ~self.observed}[agents]
         _, index = self._select(steps, types, extra)
-        planes, shape = self._planes(steps, types, torch.bool)
-        planes[index] = True
+        planes, shape = self._planes(steps, types)
+        planes.index_fill_(0, index, True)
         return self._crop(planes.view(shape))
 
     def flow(self, later_steps: Sequence[int], types: Sequence[int]) -> torch.Tensor:
@@ -297,16 +308,14 @@ class _Renderer:
         earlier = points.row_of_state[points.scene, points.agent, earlier_step]
         rows, index = self._select(later_steps, types, (points.step >= waypoint_size) & (earlier >= 0))
         earlier = earlier[rows]
-        displacement = torch.stack(
-            (points.col[earlier] - points.col[rows], points.row[earlier] - points.row[rows]), dim=-1
-        ).view(-1, 2)
-        sums, shape = self._planes(later_steps, types, torch.float32, 2)
-        # Displacements are whole numbers, so these float32 sums are exact in any order.
-        sums.index_add_(0, index, displacement)
-        counts = torch.bincount(index, minlength=len(sums))
-        occupied = counts.nonzero().squeeze(1)
-        sums[occupied] /= counts[occupied, None].to(torch.float32)
-        return self._crop(sums.view(shape + (2,)))
+        # Channels dx, dy, and the number of points. Displacements are whole numbers, so the float32 sums
+        # are exact in any order. 1-D scatters: index_add_ over rows of a 2-D tensor is several times slower.
+        sums, shape = self._planes(later_steps, types, channels=3)
+        sums[0].index_add_(0, index, (points.col.index_select(0, earlier) - points.col.index_select(0, rows)).view(-1))
+        sums[1].index_add_(0, index, (points.row.index_select(0, earlier) - points.row.index_select(0, rows)).view(-1))
+        sums[2].index_add_(0, index, torch.ones(len(index), device=self.device))
+        flow = sums[:2].div_(sums[2].clamp_(min=1))  # cells without points stay 0 / 1 = 0
+        return self._crop(flow.view((2,) + shape).movedim(0, -1))
 
 
 def _render_roadgraph(frame: _Frame) -> torch.Tensor:
@@ -316,9 +325,9 @@ def _render_roadgraph(frame: _Frame) -> torch.Tensor:
     x, y = frame.to_frame(batch.roadgraph_x, batch.roadgraph_y, scene)
     _, _, cell = frame.to_cells(x, y)
     apron = (config.grid_height_cells + 2, config.grid_width_cells + 2)
-    index = (scene * (apron[0] * apron[1]) + cell).masked_fill_(~batch.roadgraph_valid, 0)  # 0: in the apron
+    index = (scene * (apron[0] * apron[1]) + frame.apron_origin + cell).masked_fill_(~batch.roadgraph_valid, 0)
     grid = torch.zeros(batch.batch_size * apron[0] * apron[1], dtype=torch.bool, device=batch.x.device)
-    grid[index.view(-1)] = True
+    grid.index_fill_(0, index.view(-1), True)  # invalid samples go to cell 0, in the apron
     return grid.view((batch.batch_size,) + apron)[:, 1:-1, 1:-1, None]
 
 
