@@ -243,9 +243,9 @@ def _sample_agent_points(frame: _Frame, wanted: torch.Tensor) -> _AgentPoints:
 
 
 class _Renderer:
-    """Scatters sampled agent points into [B, len(types), len(steps), H, W] planes.
+    """Scatters the sampled agent points into planes with a one-cell apron that collects off-grid points.
 
-    Planes are rendered with a one-cell apron that collects the off-grid points, then cropped.
+    Planes are [B, types, ..., steps, H + 2, W + 2]; `crop` cuts the apron off.
     """
 
     def __init__(self, frame: _Frame, points: _AgentPoints) -> None:
@@ -256,66 +256,66 @@ class _Renderer:
         self.apron_hw = (frame.config.grid_height_cells + 2, frame.config.grid_width_cells + 2)
         self.batch_size = batch.batch_size
         history = batch.valid[:, :, : frame.config.num_past_steps + 1].any(dim=2)
-        self.observed = history[points.scene, points.agent]
+        self.occluded = ~history[points.scene, points.agent]
 
-    def _lookup(self, values: Sequence[int], size: int) -> torch.Tensor:
-        """Table mapping each of range(size) to its position in `values`, or -1."""
+    def _position_table(self, values: Sequence[int], size: int) -> torch.Tensor:
+        """Table of each of range(size)'s position in `values`, or -1."""
         table = torch.full((size,), -1, dtype=torch.int64, device=self.device)
-        table[torch.tensor(list(values), dtype=torch.int64, device=self.device)] = torch.arange(
-            len(values), device=self.device
-        )
+        table[torch.tensor(list(values), dtype=torch.int64, device=self.device)] = torch.arange(len(values), device=self.device)
         return table
 
     def _select(
-        self, steps: Sequence[int], types: Sequence[int], extra: torch.Tensor | None = None
+        self, steps: Sequence[int], types: Sequence[int], rows_wanted: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rows of the states at `steps` of `types` (and `extra`), and each point's index in the planes."""
+        """Rows of the states at `steps` of `types` (and `rows_wanted`), and their plane numbers, counted
+        over (scene, type, step)."""
         points = self.points
-        step_pos = self._lookup(steps, self.frame.batch.num_steps)[points.step]
-        type_pos = self._lookup(types, len(_TYPE_CODES))[points.type_slot]
+        step_pos = self._position_table(steps, self.frame.batch.num_steps)[points.step]
+        type_pos = self._position_table(types, len(_TYPE_CODES))[points.type_slot]
         selected = (step_pos >= 0) & (type_pos >= 0)
-        if extra is not None:
-            selected &= extra
+        if rows_wanted is not None:
+            selected &= rows_wanted
         rows = selected.nonzero().squeeze(1)
         plane = (points.scene[rows] * len(types) + type_pos[rows]) * len(steps) + step_pos[rows]
-        index = (plane * (self.apron_hw[0] * self.apron_hw[1]) + self.frame.apron_origin)[:, None] + points.cell[rows]
-        return rows, index.view(-1)
+        return rows, plane
 
-    def _planes(self, steps: Sequence[int], types: Sequence[int], channels: int = 0) -> tuple[torch.Tensor, tuple[int, ...]]:
-        """Zeroed flat apron planes (bool, or float32 with `channels` leading channels) and their shape."""
-        shape = (self.batch_size, len(types), len(steps)) + self.apron_hw
-        if channels:
-            return torch.zeros((channels, int(np.prod(shape))), dtype=torch.float32, device=self.device), shape
-        return torch.zeros(int(np.prod(shape)), dtype=torch.bool, device=self.device), shape
+    def _cell_index(self, rows: torch.Tensor, plane: torch.Tensor) -> torch.Tensor:
+        """Flat index of each point of `rows` in planes numbered `plane`."""
+        first_cell = plane * (self.apron_hw[0] * self.apron_hw[1]) + self.frame.apron_origin
+        return (first_cell[:, None] + self.points.cell[rows]).view(-1)
 
     @staticmethod
-    def _crop(planes: torch.Tensor) -> torch.Tensor:
-        return planes[:, :, :, 1:-1, 1:-1]
+    def crop(planes: torch.Tensor) -> torch.Tensor:
+        return planes[..., 1:-1, 1:-1]
 
-    def occupancy(self, steps: Sequence[int], types: Sequence[int], agents: str = "all") -> torch.Tensor:
-        """bool [B, types, steps, H, W]: cells covered by the `agents` ('all', 'observed', 'occluded')."""
-        extra = {"all": None, "observed": self.observed, "occluded": ~self.observed}[agents]
-        _, index = self._select(steps, types, extra)
-        planes, shape = self._planes(steps, types)
-        planes.index_fill_(0, index, True)
-        return self._crop(planes.view(shape))
+    def occupancy(self, steps: Sequence[int], types: Sequence[int]) -> torch.Tensor:
+        """bool [B, types, 2, steps, H + 2, W + 2]: cells covered by the currently observed agents (index
+        0 of dim 2) and by the currently occluded ones (index 1)."""
+        rows, plane = self._select(steps, types)
+        # Insert the observed/occluded axis above the steps.
+        plane = plane + (plane // len(steps) + self.occluded[rows]) * len(steps)
+        shape = (self.batch_size, len(types), 2, len(steps)) + self.apron_hw
+        planes = torch.zeros(int(np.prod(shape)), dtype=torch.bool, device=self.device)
+        planes.index_fill_(0, self._cell_index(rows, plane), True)
+        return planes.view(shape)
 
     def flow(self, later_steps: Sequence[int], types: Sequence[int]) -> torch.Tensor:
         """float32 [B, types, steps, H, W, 2]: backward flow into each later step, all agents."""
         points = self.points
         waypoint_size = self.frame.config.waypoint_size
-        earlier_step = (points.step - waypoint_size).clamp(min=0)
-        earlier = points.row_of_state[points.scene, points.agent, earlier_step]
-        rows, index = self._select(later_steps, types, (points.step >= waypoint_size) & (earlier >= 0))
+        earlier = points.row_of_state[points.scene, points.agent, (points.step - waypoint_size).clamp(min=0)]
+        rows, plane = self._select(later_steps, types, (points.step >= waypoint_size) & (earlier >= 0))
         earlier = earlier[rows]
+        index = self._cell_index(rows, plane)
+        shape = (self.batch_size, len(types), len(later_steps)) + self.apron_hw
         # Channels dx, dy, and the number of points. Displacements are whole numbers, so the float32 sums
         # are exact in any order. 1-D scatters: index_add_ over rows of a 2-D tensor is several times slower.
-        sums, shape = self._planes(later_steps, types, channels=3)
+        sums = torch.zeros((3, int(np.prod(shape))), dtype=torch.float32, device=self.device)
         sums[0].index_add_(0, index, (points.col.index_select(0, earlier) - points.col.index_select(0, rows)).view(-1))
         sums[1].index_add_(0, index, (points.row.index_select(0, earlier) - points.row.index_select(0, rows)).view(-1))
         sums[2].index_add_(0, index, torch.ones(len(index), device=self.device))
         flow = sums[:2].div_(sums[2].clamp_(min=1))  # cells without points stay 0 / 1 = 0
-        return self._crop(flow.view((2,) + shape).movedim(0, -1))
+        return self.crop(flow.view((2,) + shape)).movedim(0, -1)
 
 
 def _render_roadgraph(frame: _Frame) -> torch.Tensor:
@@ -399,7 +399,8 @@ def build_grids(
 
 
 class _Plan:
-    """Which (steps, types) each requested key needs, and how to assemble the keys from shared renders."""
+    """Which steps and types the requested keys need, and how to cut the keys out of two shared renders:
+    one of occupancy (observed and occluded agents apart), one of flow."""
 
     def __init__(self, config: TaskConfig, keys: list[str]) -> None:
         self.config = config
@@ -407,128 +408,106 @@ class _Plan:
         current = config.num_past_steps
         total = config.num_past_steps + 1 + config.num_future_steps
         size = config.waypoint_size
-        self.history_steps = list(range(current + 1))
-        self.future_steps = list(range(current + 1, total))
         ends = [current + (k + 1) * size for k in range(config.num_waypoints)]
-        if config.cumulative_waypoints:
-            self.waypoint_steps = self.future_steps
-            self.origin_steps = list(range(current + 1 - size, total - size))
-        else:
-            self.waypoint_steps = ends
-            self.origin_steps = [end - size for end in ends]
-        self.all_flow_steps = list(range(size, total))
-
-        def types(*fields: str) -> list[int]:
-            wanted = {f"{group}/{name}/{field}" for group in ("timestep", "waypoint") for field in fields for name in AGENT_TYPES}
-            return [slot for slot, name in enumerate(AGENT_TYPES) if any(key in wanted and f"/{name}/" in key for key in keys)]
-
-        self.history_types = (
-            list(range(len(_TYPE_CODES))) if "vis/agent_trails" in keys
-            else types("current_occupancy", "past_occupancy", "all_occupancy")
-        )
-        self.future_observed_types = types("future_observed_occupancy", "all_occupancy")
-        self.future_occluded_types = types("future_occluded_occupancy", "all_occupancy")
-        self.observed_types = types("observed_occupancy")
-        self.occluded_types = types("occluded_occupancy")
-        self.origin_types = types("flow_origin_occupancy")
-        self.flow_types = types("all_flow", "flow")
-        later: set[int] = set()
-        if types("all_flow"):
-            later.update(self.all_flow_steps)
-        if types("flow"):
-            later.update(self.waypoint_steps)
-        self.flow_steps = sorted(later)
-
+        cumulative = config.cumulative_waypoints
+        # The steps each field reads, with the agents it counts.
+        self.sources: dict[str, tuple[str, list[int]]] = {
+            "current_occupancy": ("all", [current]),
+            "past_occupancy": ("all", list(range(current))),
+            "future_observed_occupancy": ("observed", list(range(current + 1, total))),
+            "future_occluded_occupancy": ("occluded", list(range(current + 1, total))),
+            "all_occupancy": ("all", list(range(total))),
+            "all_flow": ("flow", list(range(size, total))),
+            "observed_occupancy": ("observed", list(range(current + 1, total)) if cumulative else ends),
+            "occluded_occupancy": ("occluded", list(range(current + 1, total)) if cumulative else ends),
+            "flow": ("flow", list(range(current + 1, total)) if cumulative else ends),
+            "flow_origin_occupancy": ("all", list(range(current + 1 - size, total - size)) if cumulative else [e - size for e in ends]),
+        }
+        wanted_fields = [(key.split("/")[1], key.split("/")[2]) for key in keys if not key.startswith("vis/")]
+        if "vis/agent_trails" in keys:
+            wanted_fields += [(name, field) for name in AGENT_TYPES for field in ("past_occupancy", "current_occupancy")]
         self.wanted = torch.zeros((total, len(_TYPE_CODES)), dtype=torch.bool)
-        for steps, slots in (
-            (self.history_steps, self.history_types),
-            (self.future_steps, self.future_observed_types + self.future_occluded_types),
-            (self.waypoint_steps, self.observed_types + self.occluded_types),
-            (self.origin_steps, self.origin_types),
-            (self.flow_steps + [step - size for step in self.flow_steps], self.flow_types),
-        ):
-            if steps and slots:
-                self.wanted[torch.tensor(steps)[:, None], torch.tensor(slots)[None, :]] = True
+        occupancy_steps: set[int] = set()
+        flow_steps: set[int] = set()
+        occupancy_types: set[int] = set()
+        flow_types: set[int] = set()
+        for name, field in wanted_fields:
+            agents, steps = self.sources[field]
+            slot = list(AGENT_TYPES).index(name)
+            self.wanted[steps, slot] = True
+            if agents == "flow":
+                self.wanted[[step - size for step in steps], slot] = True
+                flow_steps.update(steps)
+                flow_types.add(slot)
+            else:
+                occupancy_steps.update(steps)
+                occupancy_types.add(slot)
+        self.occupancy_steps, self.occupancy_types = sorted(occupancy_steps), sorted(occupancy_types)
+        self.flow_steps, self.flow_types = sorted(flow_steps), sorted(flow_types)
+
+    @staticmethod
+    def _positions(steps: list[int], rendered: list[int]) -> slice | torch.Tensor:
+        """Where `steps` sit among the `rendered` steps: a slice when contiguous, so a view is taken."""
+        positions = [rendered.index(step) for step in steps]
+        if positions == list(range(positions[0], positions[0] + len(positions))):
+            return slice(positions[0], positions[0] + len(positions))
+        return torch.tensor(positions)
 
     def _segments(self, planes: torch.Tensor, reduce: str) -> torch.Tensor:
-        """[B, types, waypoint steps, H, W(, 2)] -> [B, types, K, H, W(, 2)]."""
+        """[B, waypoint steps, H, W(, 2)] -> [B, K, H, W(, 2)]: per waypoint, over its interval."""
         if not self.config.cumulative_waypoints:
             return planes
         k, size = self.config.num_waypoints, self.config.waypoint_size
-        segments = planes.view(planes.shape[:2] + (k, size) + planes.shape[3:])
+        segments = planes.reshape(planes.shape[:1] + (k, size) + planes.shape[2:])
         if reduce == "any":
-            return segments.any(dim=3)
+            return segments.any(dim=2)
         # Per flow channel, the mean of the non-zero values, summed in step order as TF does.
-        total = segments[:, :, :, 0]
+        total = segments[:, :, 0]
         for i in range(1, size):
-            total = total + segments[:, :, :, i]
-        nonzero = (segments != 0).sum(dim=3).to(torch.float32)
+            total = total + segments[:, :, i]
+        nonzero = (segments != 0).sum(dim=2).to(torch.float32)
         return torch.where(nonzero > 0, total / nonzero.clamp(min=1), 0.0)
 
     def assemble(self, renderer: _Renderer, frame: _Frame) -> dict[str, torch.Tensor]:
-        """Renders the planned planes and slices, reduces and lays them out as the requested keys."""
+        """Renders once, then slices, reduces and lays out the requested keys."""
+        occupancy = renderer.occupancy(self.occupancy_steps, self.occupancy_types) if self.occupancy_steps else None
+        flow = renderer.flow(self.flow_steps, self.flow_types) if self.flow_steps else None
+        cache: dict[tuple[str, tuple[int, ...]], torch.Tensor] = {}
+
+        def source(field: str) -> torch.Tensor:
+            """[B, types, steps, H, W(, 2)] that `field` reads."""
+            agents, steps = self.sources[field]
+            if (agents, tuple(steps)) not in cache:
+                if agents == "flow":
+                    planes = flow[:, :, self._positions(steps, self.flow_steps)]
+                else:
+                    planes = occupancy[:, :, :, self._positions(steps, self.occupancy_steps)]
+                    if agents == "all":  # OR before cropping, while the planes are contiguous
+                        planes = planes[:, :, 0] | planes[:, :, 1]
+                    else:
+                        planes = planes[:, :, 0 if agents == "observed" else 1]
+                    planes = renderer.crop(planes)
+                cache[agents, tuple(steps)] = planes
+            return cache[agents, tuple(steps)]
+
         out: dict[str, torch.Tensor] = {}
-
-        def emit(key: str, planes: torch.Tensor, layout: str) -> None:
-            if key not in self.keys:
-                return
-            if layout == "timestep":  # [B, steps, H, W] -> [B, H, W, steps]
-                out[key] = planes.permute(0, 2, 3, 1)
-            elif layout == "timestep_flow":  # [B, steps, H, W, 2] -> [B, H, W, steps, 2]
-                out[key] = planes.permute(0, 2, 3, 1, 4)
-            elif layout == "waypoint":  # [B, K, H, W] -> [B, K, H, W, 1]
-                out[key] = planes[..., None]
-            else:  # waypoint flow, already [B, K, H, W, 2]
-                out[key] = planes
-
-        def render(steps: list[int], slots: list[int], agents: str) -> torch.Tensor | None:
-            return renderer.occupancy(steps, slots, agents) if slots else None
-
-        history = render(self.history_steps, self.history_types, "all")
-        future_observed = render(self.future_steps, self.future_observed_types, "observed")
-        future_occluded = render(self.future_steps, self.future_occluded_types, "occluded")
-        observed = render(self.waypoint_steps, self.observed_types, "observed")
-        occluded = render(self.waypoint_steps, self.occluded_types, "occluded")
-        origin = render(self.origin_steps, self.origin_types, "all")
-        flow = renderer.flow(self.flow_steps, self.flow_types) if self.flow_types and self.flow_steps else None
-        names = list(AGENT_TYPES)
-
-        def planes_of(grid: torch.Tensor | None, slots: list[int], slot: int) -> torch.Tensor | None:
-            return grid[:, slots.index(slot)] if grid is not None and slot in slots else None
-
-        for slot, name in enumerate(names):
-            prefix = f"timestep/{name}/"
-            hist = planes_of(history, self.history_types, slot)
-            fut_obs = planes_of(future_observed, self.future_observed_types, slot)
-            fut_occ = planes_of(future_occluded, self.future_occluded_types, slot)
-            if hist is not None:
-                emit(prefix + "current_occupancy", hist[:, -1:], "timestep")
-                emit(prefix + "past_occupancy", hist[:, :-1], "timestep")
-            if fut_obs is not None:
-                emit(prefix + "future_observed_occupancy", fut_obs, "timestep")
-            if fut_occ is not None:
-                emit(prefix + "future_occluded_occupancy", fut_occ, "timestep")
-            if prefix + "all_occupancy" in self.keys:
-                emit(prefix + "all_occupancy", torch.cat((hist, fut_obs | fut_occ), dim=1), "timestep")
-            type_flow = planes_of(flow, self.flow_types, slot)
-            if prefix + "all_flow" in self.keys:
-                index = [self.flow_steps.index(step) for step in self.all_flow_steps]
-                emit(prefix + "all_flow", type_flow[:, index], "timestep_flow")
-
-            prefix = f"waypoint/{name}/"
-            for field, grid, slots in (
-                ("observed_occupancy", observed, self.observed_types),
-                ("occluded_occupancy", occluded, self.occluded_types),
-                ("flow_origin_occupancy", origin, self.origin_types),
-            ):
-                planes = planes_of(grid, slots, slot)
-                if planes is not None:
-                    emit(prefix + field, self._segments(planes[:, None], "any")[:, 0], "waypoint")
-            if prefix + "flow" in self.keys:
-                index = [self.flow_steps.index(step) for step in self.waypoint_steps]
-                emit(prefix + "flow", self._segments(type_flow[:, None, index], "mean")[:, 0], "waypoint_flow")
+        for key in self.keys:
+            if key.startswith("vis/"):
+                continue
+            group, name, field = key.split("/")
+            slot = list(AGENT_TYPES).index(name)
+            types = self.flow_types if self.sources[field][0] == "flow" else self.occupancy_types
+            planes = source(field)[:, types.index(slot)]
+            if group == "timestep":
+                # [B, steps, H, W(, 2)] -> [B, H, W, steps(, 2)]
+                out[key] = planes.movedim(1, 3)
+            elif field == "flow":
+                out[key] = self._segments(planes, "mean")
+            else:
+                out[key] = self._segments(planes, "any")[..., None]
         if "vis/roadgraph" in self.keys:
             out["vis/roadgraph"] = _render_roadgraph(frame)
         if "vis/agent_trails" in self.keys:
+            history = torch.cat((source("past_occupancy"), source("current_occupancy")), dim=2)
             out["vis/agent_trails"] = _agent_trails(history)
         return out
