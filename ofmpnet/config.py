@@ -51,8 +51,6 @@ class TaskConfig:
             raise ConfigError(
                 f"num_future_steps={self.num_future_steps} must be a multiple of num_waypoints={self.num_waypoints}"
             )
-        if self.waypoint_size > self.num_past_steps + 1:
-            raise ConfigError("waypoint_size exceeds the history, so the first flow origin is undefined")
         if not self.pixels_per_meter > 0:
             raise ConfigError(f"pixels_per_meter must be > 0, got {self.pixels_per_meter}")
 

@@ -391,6 +391,11 @@ def build_grids(
     expected_steps = config.num_past_steps + 1 + config.num_future_steps
     if batch.num_steps != expected_steps:
         raise ValueError(f"scenes have {batch.num_steps} steps, the config needs {expected_steps}")
+    if config.waypoint_size > config.num_past_steps + 1:
+        raise ValueError(
+            f"waypoint size {config.waypoint_size} exceeds the {config.num_past_steps + 1} history steps, "
+            "so the first waypoint has no flow origin (Waymo's reference refuses this config too)"
+        )
     plan = _Plan(config, requested)
     frame = _Frame(batch, config)
     renderer = _Renderer(frame, _sample_agent_points(frame, plan.wanted.to(batch.x.device)))

@@ -129,8 +129,10 @@ def test_bad_inputs_raise_clear_errors():
         build_grids(dataclasses.replace(scene, is_sdc=np.zeros_like(scene.is_sdc)))
     with pytest.raises(ValueError, match="at least one scene"):
         build_grids([])
-    with pytest.raises(ValueError, match="steps"):
+    with pytest.raises(ValueError, match="91 steps, the config needs 51"):
         build_grids(scene, TaskConfig(num_future_steps=40, num_waypoints=4))
+    with pytest.raises(ValueError, match="no flow origin"):
+        build_grids(scene, TaskConfig(num_waypoints=4))
 
 
 # Inputs where TensorFlow's float32 sine and cosine (TF 2.13, CPU) differ from the correctly rounded

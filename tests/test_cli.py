@@ -1,0 +1,66 @@
+"""The `ofmpnet` command line, run as a user would."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from ofmpnet.cli import main
+from ofmpnet.config import TaskConfig
+from ofmpnet.data import write_scenes
+from ofmpnet.data.random_scenes import random_scene
+from ofmpnet.grids import TRAINING_KEYS, build_grids
+
+
+def test_grids_command_writes_one_npz_per_scenario(tmp_path, capsys):
+    scenes = [random_scene(seed) for seed in (21, 22)]
+    write_scenes(tmp_path / "scenes.tfrecord", scenes)
+    (tmp_path / "task.yaml").write_text("task:\n  grid_height_cells: 128\n  grid_width_cells: 128\n  sdc_y_in_grid: 96\n  sdc_x_in_grid: 64\n")
+    code = main([
+        "grids", str(tmp_path / "*.tfrecord"), "--config", str(tmp_path / "task.yaml"),
+        "--out", str(tmp_path / "out"), "--keys", "training", "--quiet",
+    ])
+    assert code == 0
+    assert json.loads(capsys.readouterr().out) == {"written": 2, "skipped": 0, "out": str(tmp_path / "out")}
+    config = TaskConfig.from_yaml(tmp_path / "task.yaml")
+    for scene in scenes:
+        with np.load(tmp_path / "out" / f"{scene.scenario_id}.npz") as written:
+            assert sorted(written.files) == sorted(TRAINING_KEYS)
+            expected = build_grids(scene, config, TRAINING_KEYS).to_numpy(0)
+            for key in TRAINING_KEYS:
+                np.testing.assert_array_equal(written[key], expected[key], err_msg=key)
+    assert not list((tmp_path / "out").glob(".*")), "no temporary files may be left behind"
+
+
+def test_grids_command_reports_bad_input(tmp_path, capsys, womd_dir):
+    (tmp_path / "broken.tfrecord").write_bytes(b"\x05\x00\x00\x00\x00\x00\x00\x00garbage")
+    code = main([
+        "grids", str(tmp_path / "broken.tfrecord"), "--config", str(womd_dir / "challenge_config.textproto"),
+        "--out", str(tmp_path / "out"), "--quiet",
+    ])
+    assert code == 2
+    error = capsys.readouterr().err
+    assert "broken.tfrecord" in error and "record 0" in error
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_metrics_command_prints_the_golden_perfect_scores(tmp_path, capsys, womd_dir):
+    golden = np.load(womd_dir / "golden" / "one_example_challenge_grids.npz")
+    truth = {key: golden[key] for key in golden.files if key.startswith("waypoint/vehicles/")}
+    np.savez(tmp_path / "truth.npz", **truth)
+    np.savez(
+        tmp_path / "pred.npz",
+        observed_occupancy=truth["waypoint/vehicles/observed_occupancy"],
+        occluded_occupancy=truth["waypoint/vehicles/occluded_occupancy"],
+        flow=truth["waypoint/vehicles/flow"],
+    )
+    code = main([
+        "metrics", "--truth", str(tmp_path / "truth.npz"), "--pred", str(tmp_path / "pred.npz"),
+        "--config", str(womd_dir / "challenge_config.textproto"),
+    ])
+    assert code == 0
+    metrics = json.loads(capsys.readouterr().out)
+    expected = json.loads((womd_dir / "golden" / "one_example_challenge_metrics.json").read_text())["perfect"]
+    for name, value in expected.items():
+        assert abs(metrics[name] - value) <= 1e-5, name
