@@ -1,0 +1,15 @@
+"""The model zoo: one registry, one input/output contract (`ofmpnet.features`).
+
+    from ofmpnet import models
+    model = models.create("ofmpnet_swin_t")                 # paper size, 256x256 challenge grid
+    model = models.create("ofmpnet_swin_t", preset="small") # 128x128, narrow, trains on a 2-core CPU
+    out = model(model.example_inputs(2))                     # [B, K, 4, H, W]
+
+Every model is an `nn.Module` taking `ModelInputs` and returning [B, K, 4, H, W]: logits of observed and
+occluded occupancy and backward flow (dx, dy) in grid cells (`features.OUTPUT_CHANNELS`). It has a
+`feature_config` (the input sizes it was built for) and `example_inputs(batch_size)`.
+"""
+
+from ofmpnet.models.registry import create, list_models, register_model
+
+__all__ = ["create", "list_models", "register_model"]
