@@ -11,6 +11,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from ofmpnet.data.errors import OfmpnetDataError
+
 NUM_PAST_STEPS = 10
 NUM_FUTURE_STEPS = 80
 NUM_STEPS = NUM_PAST_STEPS + 1 + NUM_FUTURE_STEPS
@@ -20,8 +22,9 @@ CURRENT_STEP = NUM_PAST_STEPS
 TYPE_UNSET, TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER = 0, 1, 2, 3, 4
 
 
-class SceneError(ValueError):
-    """A scene's content is inconsistent (wrong shapes, no SDC or several, non-finite values)."""
+class SceneError(OfmpnetDataError, ValueError):
+    """A scene's content is missing or inconsistent: an undecodable record, a missing or wrongly sized
+    feature, no SDC or several, non-finite values."""
 
 
 @dataclasses.dataclass
@@ -68,6 +71,7 @@ class Scene:
     # Per-agent extras of the motion format that round-trip through the writer.
     objects_of_interest: np.ndarray | None = None  # int64 [A]
     difficulty_level: np.ndarray | None = None  # int64 [A]
+    traffic_light_timestamp_micros: np.ndarray | None = None  # int64 [NUM_STEPS], -1 where no light state
 
     AGENT_STEP_FIELDS: ClassVar[tuple[str, ...]] = (
         "x", "y", "z", "bbox_yaw", "length", "width", "height",
@@ -106,6 +110,13 @@ class Scene:
         num_lights = self.traffic_light_state.shape[-1] if self.traffic_light_state.ndim == 2 else -1
         for name in self.TRAFFIC_LIGHT_FIELDS:
             _expect_shape(self, name, (NUM_STEPS, num_lights))
+        for name, shape in (
+            ("objects_of_interest", (num_agents,)),
+            ("difficulty_level", (num_agents,)),
+            ("traffic_light_timestamp_micros", (NUM_STEPS,)),
+        ):
+            if getattr(self, name) is not None:
+                _expect_shape(self, name, shape)
         sdc = self.sdc_index
         if not self.valid[sdc, CURRENT_STEP]:
             raise SceneError(f"scene {self.scenario_id!r}: the SDC (slot {sdc}) is not valid at the current step")
