@@ -1,16 +1,31 @@
 """Model inputs: the one contract between the data (Scenes and grids) and every model in the zoo.
 
 `ModelInputs` is what a model's `forward` takes; `FeatureConfig` fixes its sizes. The builder that makes
-ModelInputs from Scenes lives here too (`build_inputs`).
+ModelInputs from Scenes lives here too (`build_inputs`), in the SDC frame of the grids:
+
+- history occupancy and flow are Waymo's own renders (`ofmpnet.grids`) on the input grid, a widened copy
+  of the task grid around the same SDC cell (`input_task`), so their output-grid window equals the
+  reference's grids cell for cell;
+- the road map draws roadgraph polylines on the output grid densely (samples half a cell apart, so
+  0.5 m roadgraph spacing leaves no gaps), stop signs, and each current traffic light at its stop point
+  transformed into the SDC frame;
+- agents: validity from the valid flags (the SDC at the origin is an agent); observed agents are those
+  inside the output grid at some history step, nearest first; approaching ones come from outside and
+  get closer over the history.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 from ofmpnet.config import TaskConfig
+from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.grids import SceneBatch, SdcFrame, build_grids
 
 # Channels of `ModelInputs.road_map`, in order.
 ROAD_MAP_CHANNELS = (
@@ -105,3 +120,233 @@ class ModelInputs:
             agent_types=types,
             agent_valid=valid.expand(batch_size, n, t).clone(),
         )
+
+
+# --- The builder: Scenes -> ModelInputs ------------------------------------------------------------
+
+# Roadgraph sample types (WOMD `roadgraph_samples/type`) drawn in each polyline channel of the road map.
+ROAD_TYPES = {
+    "lane_center": (1, 2, 3),  # freeway, surface street, bike lane
+    "road_line": (6, 7, 8, 9, 10, 11, 12, 13),
+    "road_edge": (15, 16),  # boundary, median
+    "crosswalk": (18,),
+    "stop_sign": (17,),
+}
+_POLYGON_TYPES = (18,)  # closed outlines: the last sample joins the first
+_NUM_ROAD_TYPES = 32  # type codes below this are looked up (WOMD's go to 20); others are not drawn
+# TrafficSignalLaneState.State -> light channel: 0 unknown, 1-3 arrow stop/caution/go, 4-6 stop/caution/go,
+# 7-8 flashing stop/caution.
+_LIGHT_CHANNEL_OF_STATE = ("light_unknown", "light_stop", "light_caution", "light_go", "light_stop",
+                           "light_caution", "light_go", "light_stop", "light_caution")
+# Point features (stop signs, lights) are drawn as squares of this half-width, in meters.
+POINT_RADIUS_M = 1.0
+# Scales that bring AGENT_FEATURES to about unit range: meters, meters, m/s, m/s, radians.
+AGENT_SCALES = (50.0, 50.0, 10.0, 10.0, math.pi)
+
+
+def input_task(config: FeatureConfig) -> TaskConfig:
+    """The task config of the history input grid: the output grid widened by equal margins around the
+    same SDC frame and resolution, so its occupancy is Waymo-exact too."""
+    task = config.task
+    top, left = _margins(config)
+    return dataclasses.replace(
+        task, grid_height_cells=config.input_height_cells, grid_width_cells=config.input_width_cells,
+        sdc_y_in_grid=task.sdc_y_in_grid + top, sdc_x_in_grid=task.sdc_x_in_grid + left,
+    )
+
+
+def _margins(config: FeatureConfig) -> tuple[int, int]:
+    """(top, left) cells of the output grid inside the input grid, which centres it."""
+    extra_h = config.input_height_cells - config.task.grid_height_cells
+    extra_w = config.input_width_cells - config.task.grid_width_cells
+    if extra_h < 0 or extra_w < 0 or extra_h % 2 or extra_w % 2:
+        raise ValueError("the input grid must be the output grid plus an even, non-negative margin")
+    return extra_h // 2, extra_w // 2
+
+
+def build_inputs(
+    scenes: Scene | Sequence[Scene], config: FeatureConfig | None = None, device: torch.device | str | None = None
+) -> ModelInputs:
+    """ModelInputs of a batch of scenes, rendered on `device` (CPU by default)."""
+    config = config or FeatureConfig()
+    scene_list = [scenes] if isinstance(scenes, Scene) else list(scenes)
+    batch = SceneBatch.from_scenes(scene_list, device)
+    frame = SdcFrame(batch, config.task)
+    agents, agent_types, agent_valid = _agents(batch, scene_list, frame, config)
+    history_occupancy, history_flow = _history_grids(scene_list, config, device)
+    return ModelInputs(
+        history_occupancy=history_occupancy,
+        history_flow=history_flow,
+        road_map=_road_map(scene_list, frame, config.task),
+        agents=agents,
+        agent_types=agent_types,
+        agent_valid=agent_valid,
+    )
+
+
+def _history_grids(scenes: list[Scene], config: FeatureConfig, device: torch.device | str | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """On the input grid: [B, 2, T, Hin, Win] occupancy of vehicles, and of pedestrians or cyclists, at the T
+    history steps; and [B, 2, Hin, Win] backward flow (dx, dy) of vehicles into the current step from one
+    waypoint interval (1 s) earlier, exactly as Waymo's `all_flow` has it at that step."""
+    names = {"vehicles": ("vehicles",), "pedestrians_and_cyclists": ("pedestrians", "cyclists")}
+    keys = [f"timestep/{name}/{field}" for group in names.values() for name in group
+            for field in ("past_occupancy", "current_occupancy")]
+    grids = build_grids(scenes, input_task(config), keys=keys + ["timestep/vehicles/current_flow"], device=device)
+
+    def steps(name: str) -> torch.Tensor:  # [B, T, Hin, Win] bool
+        history = torch.cat([grids[f"timestep/{name}/past_occupancy"], grids[f"timestep/{name}/current_occupancy"]], dim=-1)
+        return history.permute(0, 3, 1, 2)
+
+    channels = []
+    for group in HISTORY_OCCUPANCY_CHANNELS:
+        occupied = steps(names[group][0])
+        for name in names[group][1:]:
+            occupied = occupied | steps(name)
+        channels.append(occupied)
+    flow = grids["timestep/vehicles/current_flow"][:, :, :, 0].permute(0, 3, 1, 2).contiguous()  # [B, 2, Hin, Win]
+    return torch.stack(channels, dim=1).float(), flow
+
+
+def _pad_stack(arrays: list[np.ndarray], fill: float | int | bool, device: torch.device) -> torch.Tensor:
+    """[B, max length, ...] of per-scene arrays padded with `fill`."""
+    length = max(len(array) for array in arrays)
+    out = np.full((len(arrays), length) + arrays[0].shape[1:], fill, dtype=arrays[0].dtype)
+    for i, array in enumerate(arrays):
+        out[i, : len(array)] = array
+    return torch.from_numpy(out).to(device)
+
+
+def _to_cells(frame: SdcFrame, x: torch.Tensor, y: torch.Tensor, task: TaskConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """SDC-frame meters -> integer (row, col) of the task grid, Waymo's rounding; may be off the grid."""
+    col = torch.round(x * frame.ppm).long() + task.sdc_x_in_grid
+    row = torch.round(-y * frame.ppm).long() + task.sdc_y_in_grid
+    return row, col
+
+
+def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.Tensor:
+    """[B, len(ROAD_MAP_CHANNELS), H, W] on the output grid: roadgraph polylines sampled every half cell,
+    stop signs and the current traffic-light states at their stop points as squares."""
+    device = frame.batch.x.device
+    b, h, w = len(scenes), task.grid_height_cells, task.grid_width_cells
+    px, py = frame.to_frame(frame.batch.roadgraph_x, frame.batch.roadgraph_y, _scene_index(frame.batch.roadgraph_x))
+    valid = frame.batch.roadgraph_valid
+    kind = _pad_stack([scene.roadgraph_type for scene in scenes], -1, device)
+    ident = _pad_stack([scene.roadgraph_id for scene in scenes], -1, device)
+    channel_of_type = torch.full((_NUM_ROAD_TYPES,), -1, dtype=torch.long, device=device)
+    for name, types in ROAD_TYPES.items():
+        channel_of_type[list(types)] = ROAD_MAP_CHANNELS.index(name)
+    known = valid & (kind >= 0) & (kind < _NUM_ROAD_TYPES)
+    channel = torch.where(known, channel_of_type[kind.clamp(0, _NUM_ROAD_TYPES - 1)], -1)  # -1: not drawn
+
+    # Segments: consecutive samples of one polyline, and each polygon's closing edge.
+    index = torch.arange(kind.shape[1], device=device).expand_as(kind)
+    starts = torch.ones_like(valid)
+    starts[:, 1:] = ident[:, 1:] != ident[:, :-1]
+    first = torch.where(starts, index, 0).cummax(dim=1).values  # first sample of each sample's polyline
+    ends = torch.ones_like(valid)
+    ends[:, :-1] = starts[:, 1:]
+    follower = torch.where(ends, first, (index + 1).clamp(max=kind.shape[1] - 1))
+    polygon = torch.isin(kind, torch.tensor(_POLYGON_TYPES, device=device))
+    joined = (channel >= 0) & (~ends | polygon)
+    joined &= channel.gather(1, follower) == channel  # the follower is a valid sample of the same kind
+    scene, start = joined.nonzero(as_tuple=True)
+    end = follower[scene, start]
+    x0, y0, x1, y1 = px[scene, start], py[scene, start], px[scene, end], py[scene, end]
+    # Each segment as steps + 1 evenly spaced points, ends included, at most half a cell apart.
+    steps = (torch.hypot(x1 - x0, y1 - y0) * frame.ppm * 2).ceil().long().clamp(1, 1024)
+    segment = torch.repeat_interleave(torch.arange(len(steps), device=device), steps + 1)
+    first_point = torch.cumsum(steps + 1, 0) - (steps + 1)
+    t = (torch.arange(len(segment), device=device) - first_point[segment]) / steps[segment]
+    x = x0[segment] + t * (x1 - x0)[segment]
+    y = y0[segment] + t * (y1 - y0)[segment]
+    raster = torch.zeros((b, len(ROAD_MAP_CHANNELS), h, w), dtype=torch.bool, device=device)
+    _scatter(raster, frame, task, scene[segment], channel[scene, start][segment], x, y)
+    drawn_scene, drawn = (channel >= 0).nonzero(as_tuple=True)  # every sample too: stop signs are single ones
+    _scatter(raster, frame, task, drawn_scene, channel[drawn_scene, drawn], px[drawn_scene, drawn], py[drawn_scene, drawn])
+
+    # Current traffic-light states at their stop points.
+    light_valid = _pad_stack([scene.traffic_light_valid[CURRENT_STEP] for scene in scenes], False, device)
+    light_state = _pad_stack([scene.traffic_light_state[CURRENT_STEP] for scene in scenes], 0, device)
+    lx = _pad_stack([scene.traffic_light_x[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
+    ly = _pad_stack([scene.traffic_light_y[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
+    light_channel = torch.tensor([ROAD_MAP_CHANNELS.index(name) for name in _LIGHT_CHANNEL_OF_STATE], device=device)
+    state = torch.where((light_state >= 0) & (light_state < len(light_channel)), light_state, 0)
+    light_scene, light = light_valid.nonzero(as_tuple=True)
+    lx, ly = frame.to_frame(lx[light_scene, light], ly[light_scene, light], light_scene)
+    _scatter(raster, frame, task, light_scene, light_channel[state[light_scene, light]], lx, ly)
+
+    points = slice(ROAD_MAP_CHANNELS.index("stop_sign"), None)  # the stop sign and light channels
+    radius = max(int(round(POINT_RADIUS_M * task.pixels_per_meter)), 0)
+    road = raster.float()
+    road[:, points] = torch.nn.functional.max_pool2d(road[:, points], 2 * radius + 1, stride=1, padding=radius)
+    return road
+
+
+def _scene_index(like: torch.Tensor) -> torch.Tensor:
+    """[B, N] index of each row's scene."""
+    return torch.arange(like.shape[0], device=like.device)[:, None].expand_as(like)
+
+
+def _scatter(
+    raster: torch.Tensor, frame: SdcFrame, task: TaskConfig, scene: torch.Tensor, channel: torch.Tensor,
+    x: torch.Tensor, y: torch.Tensor,
+) -> None:
+    """Marks the cells of SDC-frame points (x, y) of `scene` in `channel` of raster [B, C, H, W]."""
+    row, col = _to_cells(frame, x, y, task)
+    inside = (row >= 0) & (row < task.grid_height_cells) & (col >= 0) & (col < task.grid_width_cells)
+    raster[scene[inside], channel[inside], row[inside], col[inside]] = True
+
+
+def _agents(
+    batch: SceneBatch, scenes: list[Scene], frame: SdcFrame, config: FeatureConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Trajectories [B, N, T, 5], type one-hots [B, N, 3] and validity [B, N, T] of the selected agents.
+
+    Observed: agents inside the output grid at some valid history step, nearest to the SDC (at their
+    last valid history step) first. Approaching: the others with a valid history whose distance shrinks
+    from their first to their last valid history step, nearest first. Slots beyond the candidates are
+    padding (all invalid, all zero).
+    """
+    task, t = config.task, config.num_history_steps
+    device = batch.x.device
+    valid = batch.valid[:, :, :t]
+    x, y = frame.to_frame(batch.x[:, :, :t], batch.y[:, :, :t], _scene_index(batch.x[:, :, 0])[..., None].expand_as(valid))
+    vx = _pad_stack([scene.velocity_x[:, :t].astype(np.float32) for scene in scenes], 0.0, device)
+    vy = _pad_stack([scene.velocity_y[:, :t].astype(np.float32) for scene in scenes], 0.0, device)
+    yaw = batch.bbox_yaw[:, :, :t]
+    if task.normalize_sdc_yaw:
+        cos, sin = frame.cos[:, None, None], frame.sin[:, None, None]
+        vx, vy = cos * vx - sin * vy, sin * vx + cos * vy
+        yaw = yaw + frame.angle[:, None, None]
+    yaw = torch.remainder(yaw + math.pi, 2 * math.pi) - math.pi
+    features = torch.stack([x, y, vx, vy, yaw], dim=-1) / torch.tensor(AGENT_SCALES, device=device)
+    features = features.masked_fill(~valid[..., None], 0.0)
+
+    row, col = _to_cells(frame, x, y, task)
+    in_view = (valid & (row >= 0) & (row < task.grid_height_cells) & (col >= 0) & (col < task.grid_width_cells)).any(-1)
+    steps = torch.arange(t, device=device)
+    last = torch.where(valid, steps, -1).amax(-1).clamp(min=0)
+    first = torch.where(valid, steps, t).amin(-1).clamp(max=t - 1)
+    distance = torch.hypot(x, y)
+    last_distance = distance.gather(-1, last[..., None])[..., 0]
+    first_distance = distance.gather(-1, first[..., None])[..., 0]
+    seen = valid.any(-1)
+    approaching = seen & ~in_view & (first_distance > last_distance)
+
+    def nearest(candidate: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        key = torch.where(candidate, last_distance, math.inf)
+        order = key.argsort(dim=1, stable=True)[:, :count]
+        chosen = candidate.gather(1, order)
+        if order.shape[1] < count:  # fewer agent slots than wanted
+            pad = count - order.shape[1]
+            order = torch.nn.functional.pad(order, (0, pad))
+            chosen = torch.nn.functional.pad(chosen, (0, pad), value=False)
+        return order, chosen
+
+    orders, chosen = zip(nearest(in_view, config.num_observed_agents), nearest(approaching, config.num_approaching_agents))
+    order, chosen = torch.cat(orders, dim=1), torch.cat(chosen, dim=1)  # [B, N]
+    agents = features.gather(1, order[..., None, None].expand(-1, -1, t, len(AGENT_FEATURES))) * chosen[..., None, None]
+    agent_valid = valid.gather(1, order[..., None].expand(-1, -1, t)) & chosen[..., None]
+    codes = torch.tensor([TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST], device=device)
+    types = (batch.agent_type.gather(1, order)[..., None] == codes).float() * chosen[..., None]
+    return agents, types, agent_valid

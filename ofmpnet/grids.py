@@ -50,6 +50,10 @@ ALL_KEYS: tuple[str, ...] = (
     + tuple(f"waypoint/{name}/{field}" for name in AGENT_TYPES for field in WAYPOINT_FIELDS)
     + VIS_KEYS
 )
+# Beyond Waymo's keys: the backward flow into the current step, which model inputs use (the reference has
+# it only inside `all_flow`, whose 81 steps cost far more to render).
+EXTRA_KEYS: tuple[str, ...] = tuple(f"timestep/{name}/current_flow" for name in AGENT_TYPES)
+KNOWN_KEYS = ALL_KEYS + EXTRA_KEYS
 # What a training sample needs: the 11 input steps of every type, the map, and the vehicle targets.
 TRAINING_KEYS: tuple[str, ...] = (
     tuple(f"timestep/{name}/{field}" for name in AGENT_TYPES for field in ("past_occupancy", "current_occupancy"))
@@ -120,7 +124,7 @@ def _float32(values: Sequence[float] | np.ndarray, device: torch.device | str | 
     return torch.from_numpy(np.asarray(values, dtype=np.float32)).to(device)
 
 
-class _Frame:
+class SdcFrame:
     """The SDC-centred, SDC-heading-up frame of each scene, and its mapping to grid cells."""
 
     def __init__(self, batch: SceneBatch, config: TaskConfig) -> None:
@@ -184,7 +188,7 @@ class _AgentPoints:
     type_slot: torch.Tensor  # [N] int64, index into _TYPE_CODES
     col: torch.Tensor  # [N, points] float32 whole numbers, offsets from the SDC's cell
     row: torch.Tensor
-    cell: torch.Tensor  # [N, points] int32, relative to the SDC's cell in an apron plane (_Frame.to_cells)
+    cell: torch.Tensor  # [N, points] int32, relative to the SDC's cell in an apron plane (SdcFrame.to_cells)
     row_of_state: torch.Tensor  # [B, A, T] int64, the row of each sampled state or -1
 
 
@@ -204,7 +208,7 @@ def _type_slots(agent_type: torch.Tensor) -> torch.Tensor:
     return slots
 
 
-def _sample_agent_points(frame: _Frame, wanted: torch.Tensor) -> _AgentPoints:
+def _sample_agent_points(frame: SdcFrame, wanted: torch.Tensor) -> _AgentPoints:
     """Samples the boxes of valid agents at the (step, type slot) pairs where `wanted` [T, types] is True."""
     batch, config = frame.batch, frame.config
     device = batch.x.device
@@ -248,7 +252,7 @@ class _Renderer:
     Planes are [B, types, ..., steps, H + 2, W + 2]; `crop` cuts the apron off.
     """
 
-    def __init__(self, frame: _Frame, points: _AgentPoints) -> None:
+    def __init__(self, frame: SdcFrame, points: _AgentPoints) -> None:
         self.frame = frame
         self.points = points
         batch = frame.batch
@@ -318,7 +322,7 @@ class _Renderer:
         return self.crop(flow.view((2,) + shape)).movedim(0, -1)
 
 
-def _render_roadgraph(frame: _Frame) -> torch.Tensor:
+def _render_roadgraph(frame: SdcFrame) -> torch.Tensor:
     """bool [B, H, W, 1]: cells holding a valid roadgraph sample."""
     batch, config = frame.batch, frame.config
     scene = torch.arange(batch.batch_size, device=batch.x.device)[:, None].expand_as(batch.roadgraph_x)
@@ -380,13 +384,13 @@ def build_grids(
     keys: Iterable[str] | None = None,
     device: torch.device | str | None = None,
 ) -> Grids:
-    """Renders the requested ground-truth grids (default: all of `ALL_KEYS`) for one scene or a batch."""
+    """Renders the requested grids (default: Waymo's, `ALL_KEYS`; any of `KNOWN_KEYS`) for one scene or a batch."""
     config = config or TaskConfig()
     scene_list = [scenes] if isinstance(scenes, Scene) else list(scenes)
     requested = list(ALL_KEYS if keys is None else dict.fromkeys(keys))
-    unknown = [key for key in requested if key not in ALL_KEYS]
+    unknown = [key for key in requested if key not in KNOWN_KEYS]
     if unknown:
-        raise KeyError(f"unknown grid key(s) {unknown}; known keys are ofmpnet.grids.ALL_KEYS")
+        raise KeyError(f"unknown grid key(s) {unknown}; known keys are ofmpnet.grids.KNOWN_KEYS")
     batch = SceneBatch.from_scenes(scene_list, device)
     expected_steps = config.num_past_steps + 1 + config.num_future_steps
     if batch.num_steps != expected_steps:
@@ -397,7 +401,7 @@ def build_grids(
             "so the first waypoint has no flow origin (Waymo's reference refuses this config too)"
         )
     plan = _Plan(config, requested)
-    frame = _Frame(batch, config)
+    frame = SdcFrame(batch, config)
     renderer = _Renderer(frame, _sample_agent_points(frame, plan.wanted.to(batch.x.device)))
     tensors = plan.assemble(renderer, frame)
     return Grids({key: tensors[key] for key in requested}, [scene.scenario_id for scene in scene_list])
@@ -423,6 +427,7 @@ class _Plan:
             "future_occluded_occupancy": ("occluded", list(range(current + 1, total))),
             "all_occupancy": ("all", list(range(total))),
             "all_flow": ("flow", list(range(size, total))),
+            "current_flow": ("flow", [current]),
             "observed_occupancy": ("observed", list(range(current + 1, total)) if cumulative else ends),
             "occluded_occupancy": ("occluded", list(range(current + 1, total)) if cumulative else ends),
             "flow": ("flow", list(range(current + 1, total)) if cumulative else ends),
@@ -473,7 +478,7 @@ class _Plan:
         nonzero = (segments != 0).sum(dim=2).to(torch.float32)
         return torch.where(nonzero > 0, total / nonzero.clamp(min=1), 0.0)
 
-    def assemble(self, renderer: _Renderer, frame: _Frame) -> dict[str, torch.Tensor]:
+    def assemble(self, renderer: _Renderer, frame: SdcFrame) -> dict[str, torch.Tensor]:
         """Renders once, then slices, reduces and lays out the requested keys."""
         occupancy = renderer.occupancy(self.occupancy_steps, self.occupancy_types) if self.occupancy_steps else None
         flow = renderer.flow(self.flow_steps, self.flow_types) if self.flow_steps else None

@@ -1,16 +1,25 @@
-"""Model registry in the manner of timm: `@register_model(name)` on a builder, `create(name, ...)`."""
+"""Model registry in the manner of timm: `@register_model(name)` on a builder, `create(name, ...)`; and
+the numbers of a model card (`count_parameters`, `count_macs`)."""
 
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Callable
 
+import torch
 from torch import nn
+from torch.utils import flop_counter
 
 _BUILDERS: dict[str, Callable[..., nn.Module]] = {}
 PRESETS = ("paper", "small")
 # Modules whose import registers models; each file is one model family.
-_FAMILIES: tuple[str, ...] = ()
+_FAMILIES: tuple[str, ...] = (
+    "ofmpnet.models.baseline",
+    "ofmpnet.models.swin",
+    "ofmpnet.models.recurrent",
+    "ofmpnet.models.unets",
+)
 
 
 def register_model(name: str) -> Callable[[Callable[..., nn.Module]], Callable[..., nn.Module]]:
@@ -45,3 +54,25 @@ def create(name: str, preset: str = "paper", **overrides) -> nn.Module:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     return _BUILDERS[name](preset=preset, **overrides)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def _sdpa_cpu_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """FLOPs of attention (Q K^T and A V) for any leading dims: CPU's flash kernel has no formula."""
+    rows = math.prod(query_shape[:-1])
+    return 2 * rows * key_shape[-2] * (query_shape[-1] + value_shape[-1])
+
+
+def count_macs(model: nn.Module, inputs: object) -> int:
+    """Multiply-adds of one forward of `model(inputs)` (no gradients): FlopCounterMode's FLOPs / 2, with
+    CPU attention counted too."""
+    cpu_attention = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+    if cpu_attention not in flop_counter.flop_registry:
+        flop_counter.register_flop_formula(cpu_attention)(_sdpa_cpu_flops)
+    with torch.no_grad(), flop_counter.FlopCounterMode(display=False) as counter:
+        model(inputs)
+    return counter.get_total_flops() // 2

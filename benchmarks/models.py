@@ -1,0 +1,117 @@
+"""Model speed: forward and training-step seconds per sample, on CPU and, when present, on the GPU.
+
+    .venv/bin/python benchmarks/models.py [--models M ...] [--preset paper|small] [--batch-size B]
+                                          [--threads 2] [--repeat 3] [--no-gpu] [--no-compile]
+
+CPU: float32, eager, `--threads` intra-op threads (2 by default, the machine the issue measures on).
+GPU: bf16 autocast, eager and `torch.compile`d. A forward runs in eval mode without gradients; a
+training step is forward, `OccupancyFlowLoss`, backward and an AdamW step. Each figure is the best of
+`--repeat` timed runs after warm-up runs, divided by the batch size. Prints JSON, one object per model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import time
+from collections.abc import Callable
+
+import torch
+
+from ofmpnet import models
+from ofmpnet.features import ModelInputs
+from ofmpnet.losses import OccupancyFlowLoss, Targets
+
+
+def random_targets(model: torch.nn.Module, batch_size: int, device: torch.device) -> Targets:
+    """Sparse random targets of the model's output size."""
+    generator = torch.Generator().manual_seed(0)
+    k, (h, w) = model.num_waypoints, model.output_size
+
+    def occupancy() -> torch.Tensor:
+        return (torch.rand((batch_size, k, h, w), generator=generator) < 0.02).float().to(device)
+
+    observed = occupancy()
+    flow = torch.randn((batch_size, k, 2, h, w), generator=generator).to(device) * observed[:, :, None]
+    return Targets(observed=observed, occluded=occupancy(), flow_origin=occupancy(), flow=flow)
+
+
+def best_seconds(run: Callable[[], object], device: torch.device, repeat: int, warmup: int) -> float:
+    """Best wall time of `repeat` calls after `warmup` calls, synchronising the GPU."""
+    def timed() -> float:
+        start = time.perf_counter()
+        run()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return time.perf_counter() - start
+
+    for _ in range(warmup):
+        timed()
+    return min(timed() for _ in range(repeat))
+
+
+def measure(
+    name: str, preset: str, batch_size: int, device: torch.device, repeat: int, bf16: bool, compile_model: bool,
+) -> dict[str, float]:
+    """Forward and training-step seconds per sample of one model in one setting."""
+    torch.manual_seed(0)
+    model = models.create(name, preset).to(device)
+    inputs: ModelInputs = model.example_inputs(batch_size, generator=torch.Generator().manual_seed(1)).to(device)
+    targets = random_targets(model, batch_size, device)
+    loss_fn = OccupancyFlowLoss()
+    optimiser = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    step_model = torch.compile(model) if compile_model else model
+    autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+    warmup = 3 if compile_model else 1
+
+    def forward() -> None:
+        with torch.no_grad(), autocast():
+            step_model(inputs)
+
+    def train_step() -> None:
+        with autocast():
+            loss = loss_fn(step_model(inputs), targets)["total"]
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+
+    model.eval()
+    forward_s = best_seconds(forward, device, repeat, warmup)
+    model.train()
+    train_s = best_seconds(train_step, device, repeat, warmup)
+    return {"forward_s_per_sample": forward_s / batch_size, "train_step_s_per_sample": train_s / batch_size}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="*", help="models to time (default: all registered)")
+    parser.add_argument("--preset", choices=["paper", "small"], default="paper")
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=2, help="CPU intra-op threads (default: 2)")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--no-cpu", action="store_true", help="skip the CPU timings")
+    parser.add_argument("--no-gpu", action="store_true", help="skip the GPU timings even if a GPU is present")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile timings on the GPU")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    gpu = torch.cuda.is_available() and not args.no_gpu
+    results = []
+    for name in args.models or models.list_models():
+        result: dict[str, object] = {"model": name, "preset": args.preset, "batch_size": args.batch_size}
+        if not args.no_cpu:
+            result[f"cpu_fp32_{args.threads}_threads"] = measure(
+                name, args.preset, args.batch_size, torch.device("cpu"), args.repeat, bf16=False, compile_model=False
+            )
+        if gpu:
+            cuda = torch.device("cuda")
+            result["gpu"] = torch.cuda.get_device_name(cuda)
+            result["gpu_bf16_eager"] = measure(name, args.preset, args.batch_size, cuda, args.repeat, True, False)
+            if not args.no_compile:
+                result["gpu_bf16_compiled"] = measure(name, args.preset, args.batch_size, cuda, args.repeat, True, True)
+        results.append(result)
+        print(json.dumps(result), flush=True)
+
+
+if __name__ == "__main__":
+    main()

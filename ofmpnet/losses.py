@@ -1,0 +1,161 @@
+"""Training loss of OFMPNet (occupancy + flow + flow trace), with the original's defects fixed.
+
+For model output [B, K, 4, H, W] (`features.OUTPUT_CHANNELS`) and `Targets` (Waymo's waypoint grids of
+vehicles), the loss is
+
+    lambda_O * (occ(observed) + occ(occluded)) + lambda_F * flow + lambda_W * trace
+
+- occ: per-cell sigmoid focal loss (alpha, gamma) plus binary cross-entropy, averaged over cells and
+  waypoints;
+- flow: per waypoint k, the L1 error (|dx| + |dy|) averaged over the cells with non-zero true flow
+  (the original divided by half their number, doubling the loss), times a time weight w_k; averaged
+  over waypoints. `time_weighting="linear"` is the paper's WL: w_k = k (1-based), normalised to mean 1;
+  "none" gives w_k = 1;
+- trace: the true flow-origin occupancy warped by the predicted flow, times the predicted occupancy of
+  all vehicles (clip(sigmoid(observed) + sigmoid(occluded), 0, 1), as the metrics do), against the true
+  occupancy of all vehicles, binary cross-entropy averaged over cells and waypoints. The prediction is
+  used on both sides of the product (the original used the true occupancy, so only the flow learned).
+
+Everything is computed in float32 (autocast off) and stays finite for empty scenes: no flow cells,
+no occupancy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+import torch.nn.functional as F
+
+from ofmpnet.grids import Grids
+
+WAYPOINT_KEYS = {
+    "observed": "waypoint/vehicles/observed_occupancy",
+    "occluded": "waypoint/vehicles/occluded_occupancy",
+    "flow_origin": "waypoint/vehicles/flow_origin_occupancy",
+    "flow": "waypoint/vehicles/flow",
+}
+_EPS = 1e-6  # probability clamp of the trace cross-entropy
+
+
+@dataclasses.dataclass
+class Targets:
+    """Training targets of a batch, float32, on the output grid, waypoint-major like the model output.
+
+    - observed, occluded [B, K, H, W]: occupancy of currently observed / occluded vehicles (0 or 1);
+    - flow_origin [B, K, H, W]: occupancy of all vehicles one waypoint earlier (what the flow warps);
+    - flow [B, K, 2, H, W]: backward flow (dx, dy) in grid cells, zero where no vehicle is.
+    """
+
+    observed: torch.Tensor
+    occluded: torch.Tensor
+    flow_origin: torch.Tensor
+    flow: torch.Tensor
+
+    @classmethod
+    def from_grids(cls, grids: Grids, device: torch.device | str | None = None) -> Targets:
+        """From `build_grids(..., keys=WAYPOINT_KEYS.values())`: [B, K, H, W, C] grids -> Targets."""
+        def get(name: str) -> torch.Tensor:
+            return grids[WAYPOINT_KEYS[name]].to(device=device, dtype=torch.float32)
+
+        return cls(
+            observed=get("observed")[..., 0],
+            occluded=get("occluded")[..., 0],
+            flow_origin=get("flow_origin")[..., 0],
+            flow=get("flow").movedim(-1, 2).contiguous(),
+        )
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Targets:
+        return Targets(**{
+            field.name: getattr(self, field.name).to(device, non_blocking=non_blocking)
+            for field in dataclasses.fields(self)
+        })
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Weights of the loss terms (the paper's lambdas) and the focal loss's parameters."""
+
+    observed_weight: float = 1000.0
+    occluded_weight: float = 1000.0
+    flow_weight: float = 1.0
+    trace_weight: float = 1000.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    time_weighting: str = "linear"  # "linear" (the paper's WL) or "none"
+
+    def __post_init__(self) -> None:
+        if self.time_weighting not in ("linear", "none"):
+            raise ValueError(f"time_weighting must be 'linear' or 'none', got {self.time_weighting!r}")
+
+    def time_weights(self, num_waypoints: int, device: torch.device | None = None) -> torch.Tensor:
+        """[K] weights of the flow loss per waypoint, mean 1."""
+        if self.time_weighting == "none":
+            return torch.ones(num_waypoints, device=device)
+        weights = torch.arange(1, num_waypoints + 1, dtype=torch.float32, device=device)
+        return weights / weights.mean()
+
+
+def focal_bce(logits: torch.Tensor, target: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """Per-cell sigmoid focal loss (Lin et al.) plus binary cross-entropy, from logits."""
+    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    p = torch.sigmoid(logits)
+    p_true = p * target + (1 - p) * (1 - target)
+    alpha_true = alpha * target + (1 - alpha) * (1 - target)
+    return (alpha_true * (1 - p_true) ** gamma + 1) * bce
+
+
+def masked_flow_l1(pred: torch.Tensor, true: torch.Tensor, time_weights: torch.Tensor) -> torch.Tensor:
+    """pred, true [B, K, 2, H, W] -> mean over waypoints of w_k x (mean L1 over waypoint k's cells with
+    non-zero true flow); a waypoint without such cells adds 0."""
+    exists = (true != 0).any(dim=2)  # [B, K, H, W]
+    error = ((pred - true).abs().sum(dim=2) * exists).sum(dim=(0, 2, 3))  # [K]
+    count = exists.sum(dim=(0, 2, 3)).clamp(min=1)
+    return (time_weights * error / count).mean()
+
+
+def warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """Backward warp: out[y, x] = image at (x + dx, y + dy), bilinear, zero outside; differentiable in
+    both. image [N, C, H, W], flow [N, 2, H, W] in cells (dx along width, dy along height)."""
+    _, _, h, w = image.shape
+    rows, cols = torch.meshgrid(
+        torch.arange(h, device=flow.device, dtype=flow.dtype), torch.arange(w, device=flow.device, dtype=flow.dtype),
+        indexing="ij",
+    )
+    x = (cols + flow[:, 0]) * (2.0 / max(w - 1, 1)) - 1.0
+    y = (rows + flow[:, 1]) * (2.0 / max(h - 1, 1)) - 1.0
+    return F.grid_sample(image, torch.stack([x, y], dim=-1), mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def trace_bce(output: torch.Tensor, targets: Targets) -> torch.Tensor:
+    """Flow-trace loss: BCE of clip(sigmoid(obs) + sigmoid(occ)) x warp(origin, pred flow) against the
+    true occupancy of all vehicles, mean over cells and waypoints."""
+    occupancy = torch.clamp(torch.sigmoid(output[:, :, 0]) + torch.sigmoid(output[:, :, 1]), 0, 1)  # [B, K, H, W]
+    warped = warp(targets.flow_origin.flatten(0, 1)[:, None], output[:, :, 2:].flatten(0, 1))[:, 0]
+    p = (occupancy.flatten(0, 1) * warped).clamp(_EPS, 1 - _EPS)
+    truth = torch.clamp(targets.observed + targets.occluded, 0, 1).flatten(0, 1)
+    return -(truth * torch.log(p) + (1 - truth) * torch.log1p(-p)).mean()
+
+
+class OccupancyFlowLoss(torch.nn.Module):
+    """`loss(output [B, K, 4, H, W], targets) -> dict` of the weighted terms "observed", "occluded",
+    "flow", "trace" and their sum "total" (each a scalar tensor)."""
+
+    def __init__(self, config: LossConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or LossConfig()
+
+    def forward(self, output: torch.Tensor, targets: Targets) -> dict[str, torch.Tensor]:
+        c = self.config
+        with torch.autocast(output.device.type, enabled=False):
+            output = output.float()
+            terms = {
+                "observed": c.observed_weight * focal_bce(output[:, :, 0], targets.observed, c.focal_alpha, c.focal_gamma).mean(),
+                "occluded": c.occluded_weight * focal_bce(output[:, :, 1], targets.occluded, c.focal_alpha, c.focal_gamma).mean(),
+                "flow": c.flow_weight * masked_flow_l1(
+                    output[:, :, 2:], targets.flow, c.time_weights(output.shape[1], output.device)
+                ),
+                "trace": c.trace_weight * trace_bce(output, targets),
+            }
+        terms["total"] = sum(terms.values())
+        return terms

@@ -1,0 +1,134 @@
+"""Multi-head attention with key masks that stay finite when every key is masked (empty scenes), and the
+pre-norm transformer blocks built on it."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def safe_key_mask(key_valid: torch.Tensor) -> torch.Tensor:
+    """[..., L] bool key mask with fully masked rows opened to every key, so softmax never sees only -inf;
+    callers zero those rows' outputs instead (see `MultiHeadAttention`)."""
+    return key_valid | ~key_valid.any(dim=-1, keepdim=True)
+
+
+class MultiHeadAttention(nn.Module):
+    """Attention of queries [B, Lq, dim] over keys/values [B, Lk, kv_dim], with an optional key mask
+    [B, Lk] bool. Queries whose keys are all masked get a zero output (their branch adds nothing)."""
+
+    def __init__(self, dim: int, num_heads: int, kv_dim: int | None = None) -> None:
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"dim {dim} is not divisible by {num_heads} heads")
+        self.num_heads = num_heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(kv_dim or dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, query: torch.Tensor, key_value: torch.Tensor, key_valid: torch.Tensor | None = None) -> torch.Tensor:
+        b, lq, d = query.shape
+        q = self.q(query).view(b, lq, self.num_heads, -1).transpose(1, 2)
+        k, v = self.kv(key_value).view(b, key_value.shape[1], 2, self.num_heads, -1).permute(2, 0, 3, 1, 4)
+        mask = None if key_valid is None else safe_key_mask(key_valid)[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        out = self.proj(out.transpose(1, 2).reshape(b, lq, d))
+        if key_valid is not None:
+            out = out * key_valid.any(dim=-1).to(out.dtype)[:, None, None]
+        return out
+
+
+class Mlp(nn.Sequential):
+    """Linear-GELU-Linear feed-forward of a transformer block."""
+
+    def __init__(self, dim: int, hidden_dim: int) -> None:
+        super().__init__(nn.Linear(dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, dim))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-norm block: x + Attn(LN(x), LN(context)), then x + MLP(LN(x)). Self-attention when `context` is
+    None; cross-attention (queries x, keys/values context [B, Lk, kv_dim]) otherwise."""
+
+    def __init__(
+        self, dim: int, num_heads: int, mlp_ratio: float = 4.0, kv_dim: int | None = None, norm_eps: float = 1e-5
+    ) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim, eps=norm_eps)
+        self.norm_kv = nn.LayerNorm(kv_dim, eps=norm_eps) if kv_dim else None
+        self.attn = MultiHeadAttention(dim, num_heads, kv_dim)
+        self.norm_mlp = nn.LayerNorm(dim, eps=norm_eps)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor | None = None, key_valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        q = self.norm_q(x)
+        kv = q if context is None else (self.norm_kv or self.norm_q)(context)
+        x = x + self.attn(q, kv, key_valid)
+        return x + self.mlp(self.norm_mlp(x))
+
+
+class GroupedLinear(nn.Module):
+    """G independent linear maps applied at once: [B, G, L, in] -> [B, G, L, out] (one batched matmul,
+    no loop over groups). Initialised like nn.Linear."""
+
+    def __init__(self, groups: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        bound = in_features ** -0.5
+        self.weight = nn.Parameter(torch.empty(groups, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(groups, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.matmul(x, self.weight) + self.bias
+
+
+class GroupedLayerNorm(nn.Module):
+    """LayerNorm over the last dim of [B, G, L, dim] with a separate affine per group."""
+
+    def __init__(self, groups: int, dim: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(groups, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(groups, 1, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.layer_norm(x, x.shape[-1:], eps=self.eps) * self.weight + self.bias
+
+
+class WaypointCrossAttention(nn.Module):
+    """K cross-attention blocks, one per waypoint, run as one batched computation: waypoint k's visual
+    tokens [B, K, L, dim] query the agent tokens [B, N, context_dim] (shared by every waypoint):
+
+        x_k + FFN_k(LN_k(Attn_k(LN_k(x_k), LN(agents))))
+
+    with attention of inner width `attn_dim` and an FFN attn_dim -> hidden -> dim, the shape of OFMPNet's
+    blocks (whose LayerNorm eps of 1e3 flattened every output to its bias; here eps is 1e-5). A scene with
+    no valid agent gets no update."""
+
+    def __init__(
+        self, num_waypoints: int, dim: int, context_dim: int, attn_dim: int, num_heads: int, hidden_dim: int,
+        norm_eps: float = 1e-5,
+    ) -> None:
+        super().__init__()
+        if attn_dim % num_heads:
+            raise ValueError(f"attn_dim {attn_dim} is not divisible by {num_heads} heads")
+        k = num_waypoints
+        self.num_heads = num_heads
+        self.norm_q = GroupedLayerNorm(k, dim, norm_eps)
+        self.norm_context = nn.LayerNorm(context_dim, eps=norm_eps)
+        self.q = GroupedLinear(k, dim, attn_dim)
+        self.kv = GroupedLinear(k, context_dim, 2 * attn_dim)
+        self.norm_out = GroupedLayerNorm(k, attn_dim, norm_eps)
+        self.ffn = nn.Sequential(GroupedLinear(k, attn_dim, hidden_dim), nn.GELU(), GroupedLinear(k, hidden_dim, dim))
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+        b, k, length, _ = x.shape
+        heads = self.num_heads
+        q = self.q(self.norm_q(x)).unflatten(-1, (heads, -1)).transpose(2, 3)  # [B, K, heads, L, d]
+        kv = self.kv(self.norm_context(context)[:, None].expand(-1, k, -1, -1))  # [B, K, N, 2 attn_dim]
+        key, value = kv.unflatten(-1, (2, heads, -1)).permute(3, 0, 1, 4, 2, 5)  # [B, K, heads, N, d]
+        mask = safe_key_mask(key_valid)[:, None, None, None, :]
+        attended = F.scaled_dot_product_attention(q, key, value, attn_mask=mask).transpose(2, 3).flatten(-2)
+        update = self.ffn(self.norm_out(attended))
+        return x + update * key_valid.any(dim=-1).to(x.dtype)[:, None, None, None]

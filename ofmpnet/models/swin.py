@@ -1,0 +1,268 @@
+"""OFMPNet with a Swin-T encoder: `ofmpnet_swin_t` (3D-conv pyramid decoder) and `ofmpnet_swin_t_lstm`
+(ConvLSTM roll-out over the waypoints).
+
+Pipeline, for K waypoints:
+
+1. `SwinEncoder`: the history occupancy (both channels, all T steps stacked) on the wide input grid,
+   plus the road map (on the output grid, padded into place), patch-embedded and run through Swin
+   stages; the history flow has its own stage-one branch, added after stage one. Each stage's features
+   are cropped to the output grid's window: skips at strides 4 (flow, stage one), 8 and the 16-stride
+   tokens.
+2. Flow-guided deformable attention over the tokens; its K offset groups, one per waypoint, give each
+   waypoint's queries a motion embedding.
+3. The `TrajectoryEncoder`'s agent tokens are attended by each waypoint's visual tokens
+   (`WaypointCrossAttention`, K blocks batched).
+4. `PyramidDecoder`: per-waypoint 2D convs up to stride 2 with skips, waypoint-mixing 3D convs (or a
+   ConvLSTM over the waypoints), separate occupancy and flow branches, sub-pixel output to stride 1.
+
+Fixes over the original: keys and values of the deformable attention come from the deformed samples;
+cross-attention LayerNorms use eps 1e-5 (not 1e3); agent validity comes from the valid flags; the
+pedestrian/cyclist history is encoded too; no Python loops over agents or waypoints (except the
+recurrence of the LSTM variant).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ofmpnet.features import HISTORY_OCCUPANCY_CHANNELS, ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
+from ofmpnet.models.base import OccupancyFlowModel, build, output_window
+from ofmpnet.models.layers.attention import WaypointCrossAttention
+from ofmpnet.models.layers.convlstm import ConvLSTMCell
+from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
+from ofmpnet.models.layers.swin import PatchEmbed, SwinStage
+from ofmpnet.models.layers.trajectory import TrajectoryEncoder
+from ofmpnet.models.registry import register_model
+
+
+class SwinEncoder(nn.Module):
+    """ModelInputs -> [flow skip (stride p), stage skips (strides p, 2p, ...), tokens (stride p 2^(S-1))],
+    channels first, each cropped to the output grid's window of the input grid."""
+
+    def __init__(
+        self, config: FeatureConfig, embed_dim: int, depths: Sequence[int], num_heads: Sequence[int], window: int,
+        patch_size: int = 4, mlp_ratio: float = 4.0, drop_path: float = 0.1,
+    ) -> None:
+        super().__init__()
+        if len(depths) != len(num_heads) or len(depths) < 2:
+            raise ValueError("depths and num_heads need one entry per stage, at least two stages")
+        stride = patch_size * 2 ** (len(depths) - 1)
+        rows, cols = output_window(config)
+        sizes = (config.input_height_cells, config.input_width_cells, rows.start, cols.start,
+                 config.task.grid_height_cells, config.task.grid_width_cells)
+        if any(size % stride for size in sizes):
+            raise ValueError(f"input grid, output grid and its offset {sizes} must be multiples of the stride {stride}")
+        self.patch_size = patch_size
+        self.window_cells = (rows.start, cols.start, rows.stop - rows.start, cols.stop - cols.start)
+        grid = (config.input_height_cells // patch_size, config.input_width_cells // patch_size)
+        rates = torch.linspace(0, drop_path, sum(depths)).tolist()
+        occupancy_channels = len(HISTORY_OCCUPANCY_CHANNELS) * config.num_history_steps
+        self.occupancy_embed = PatchEmbed(occupancy_channels, embed_dim, patch_size)
+        self.map_embed = PatchEmbed(len(ROAD_MAP_CHANNELS), embed_dim, patch_size)
+        self.flow_embed = PatchEmbed(2, embed_dim, patch_size)
+        self.flow_norm = nn.LayerNorm(embed_dim)
+        self.flow_stage = SwinStage(embed_dim, depths[0], num_heads[0], grid, window, mlp_ratio, rates[: depths[0]])
+        self.norm = nn.LayerNorm(embed_dim)
+        self.stages = nn.ModuleList()
+        for i, (depth, heads) in enumerate(zip(depths, num_heads)):
+            resolution = (grid[0] >> i, grid[1] >> i)
+            drop = rates[sum(depths[:i]): sum(depths[: i + 1])]
+            last = i == len(depths) - 1
+            self.stages.append(SwinStage(embed_dim << i, depth, heads, resolution, window, mlp_ratio, drop, not last))
+        self.channels = [embed_dim] + [embed_dim << i for i in range(len(depths))]
+
+    def _crop(self, x: torch.Tensor, stride: int) -> torch.Tensor:
+        """[B, h, w, C] at `stride` cells -> [B, C, h', w'] over the output grid's window."""
+        top, left, height, width = (size // stride for size in self.window_cells)
+        return x[:, top: top + height, left: left + width].permute(0, 3, 1, 2).contiguous()
+
+    def forward(self, inputs: ModelInputs) -> list[torch.Tensor]:
+        p = self.patch_size
+        x = self.occupancy_embed(inputs.history_occupancy.flatten(1, 2))
+        top, left, _, _ = (size // p for size in self.window_cells)
+        road = self.map_embed(inputs.road_map)  # [B, H/p, W/p, C], padded into the input grid
+        road = F.pad(road, (0, 0, left, x.shape[2] - left - road.shape[2], top, x.shape[1] - top - road.shape[1]))
+        x = self.norm(x + road)
+        flow, flow_skip = self.flow_stage(self.flow_norm(self.flow_embed(inputs.history_flow)))
+        skips = [self._crop(flow_skip, p)]
+        for i, stage in enumerate(self.stages):
+            x, skip = stage(x)
+            if i == 0:
+                x = x + flow
+            skips.append(self._crop(skip, p << i))
+        return skips
+
+
+def _conv(in_channels: int, out_channels: int) -> nn.Sequential:
+    """3x3 conv and ELU, size kept."""
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, 3, padding=1), nn.ELU())
+
+
+class WaypointConv(nn.Module):
+    """A 2D module applied to every waypoint's map at once: [B, K, C, H, W] -> [B, K, C', H', W']."""
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.module(x.flatten(0, 1)).unflatten(0, x.shape[:2])
+
+
+class TemporalMix(nn.Module):
+    """Residual 3D conv across waypoints: x + ELU(Conv3d over (K, H, W) with kernel (k, 1, 1))."""
+
+    def __init__(self, channels: int, kernel: int = 3) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(channels, channels, (kernel, 1, 1), padding=(kernel // 2, 0, 0))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + F.elu(self.conv(x.transpose(1, 2))).transpose(1, 2)
+
+
+class SkipProjection(nn.Module):
+    """A waypoint-independent skip [B, C, H, W] -> per-waypoint features [B, K, C', H, W]: ELU of one
+    1x1 conv to K x C' channels. Equal to the original's 3D conv (kernel K x 1 x 1, 'same') over the skip
+    repeated K times (a per-waypoint linear map), at 1/K of its cost."""
+
+    def __init__(self, in_channels: int, out_channels: int, num_waypoints: int) -> None:
+        super().__init__()
+        self.num_waypoints = num_waypoints
+        self.conv = nn.Conv2d(in_channels, num_waypoints * out_channels, 1)
+
+    def forward(self, skip: torch.Tensor) -> torch.Tensor:
+        return F.elu(self.conv(skip)).unflatten(1, (self.num_waypoints, -1))
+
+
+def _upsample(x: torch.Tensor) -> torch.Tensor:
+    """[B, K, C, H, W] -> [B, K, C, 2H, 2W], bilinear."""
+    return F.interpolate(x.flatten(0, 1), scale_factor=2, mode="bilinear", align_corners=False).unflatten(0, x.shape[:2])
+
+
+class OutputBranch(nn.Module):
+    """Stride 4 -> 1 for two output channels: 2x upsampling, a 3x3 conv, and a 3x3 conv to 2 x 4
+    channels shuffled into 2x2 sub-pixels (the full-resolution map is never convolved)."""
+
+    def __init__(self, in_channels: int, channels: int) -> None:
+        super().__init__()
+        self.conv = WaypointConv(_conv(in_channels, channels))
+        self.out = WaypointConv(nn.Sequential(nn.Conv2d(channels, 2 * 4, 3, padding=1), nn.PixelShuffle(2)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.conv(_upsample(x)))
+
+
+class PyramidDecoder(nn.Module):
+    """Per-waypoint tokens [B, K, C, h, w] at stride 16 and the encoder's skips -> [B, K, 4, 16h, 16w].
+
+    Stride 16: a 3x3 conv (or, `recurrent`, a ConvLSTM rolled out over the waypoints); then at strides 8
+    and 4: upsampling, the stage skip (per-waypoint projection), a 3D conv across waypoints (not when
+    recurrent: the LSTM carries time) and a 3x3 conv. At stride 4 the flow branch adds the flow skip;
+    occupancy and flow each end in an `OutputBranch`.
+    """
+
+    def __init__(
+        self, dim: int, skip_channels: Sequence[int], channels: Sequence[int], num_waypoints: int, recurrent: bool,
+    ) -> None:
+        super().__init__()
+        flow_skip, skip_4, skip_8 = skip_channels
+        c16, c8, c4, c2 = channels
+        self.recurrent = ConvLSTMCell(dim, c16, 3) if recurrent else None
+        self.first = None if recurrent else WaypointConv(_conv(dim, c16))
+        self.skip_8 = SkipProjection(skip_8, c16, num_waypoints)
+        self.skip_4 = SkipProjection(skip_4, c8, num_waypoints)
+        self.mix_8 = None if recurrent else TemporalMix(c16)
+        self.mix_4 = None if recurrent else TemporalMix(c8)
+        self.conv_8 = WaypointConv(_conv(c16, c8))
+        self.conv_4 = WaypointConv(_conv(c8, c4))
+        self.flow_skip = SkipProjection(flow_skip, c4, num_waypoints)
+        self.occupancy = OutputBranch(c4, c2)
+        self.flow = OutputBranch(c4, c2)
+
+    def _roll_out(self, x: torch.Tensor) -> torch.Tensor:
+        state = None
+        hidden = []
+        for k in range(x.shape[1]):
+            state = self.recurrent(x[:, k], state)
+            hidden.append(state[0])
+        return torch.stack(hidden, dim=1)
+
+    def forward(self, x: torch.Tensor, skips: Sequence[torch.Tensor]) -> torch.Tensor:
+        flow_skip, skip_4, skip_8 = skips
+        x = self._roll_out(x) if self.recurrent is not None else self.first(x)
+        for skip, project, mix, conv in ((skip_8, self.skip_8, self.mix_8, self.conv_8),
+                                         (skip_4, self.skip_4, self.mix_4, self.conv_4)):
+            x = _upsample(x) + project(skip)
+            x = conv(x if mix is None else mix(x))
+        return torch.cat([self.occupancy(x), self.flow(x + self.flow_skip(flow_skip))], dim=2)
+
+
+class OFMPNetSwin(OccupancyFlowModel):
+    """OFMPNet: Swin encoder, flow-guided deformable attention, agent cross-attention per waypoint,
+    pyramid decoder (module docstring). Returns [B, K, 4, H, W]."""
+
+    def __init__(
+        self, feature_config: FeatureConfig, embed_dim: int = 96, depths: Sequence[int] = (2, 2, 2),
+        num_heads: Sequence[int] = (3, 6, 12), window: int = 8, patch_size: int = 4, mlp_ratio: float = 4.0,
+        drop_path: float = 0.1, deform_heads: int = 8, traj_heads: int = 6, traj_temporal_dim: int = 128,
+        traj_temporal_heads: int = 4, cross_attn_dim: int = 128, cross_attn_heads: int = 4,
+        cross_attn_hidden: int = 512, cross_attn_eps: float = 1e-5, decoder_channels: Sequence[int] = (192, 128, 96, 48),
+        recurrent: bool = False,
+    ) -> None:
+        super().__init__(feature_config)
+        if len(depths) != 3:
+            raise ValueError("the decoder takes skips at strides 4 and 8 and tokens at 16: three stages")
+        k = self.num_waypoints
+        self.encoder = SwinEncoder(feature_config, embed_dim, depths, num_heads, window, patch_size, mlp_ratio, drop_path)
+        flow_channels, skip_4, skip_8, dim = self.encoder.channels
+        rows, cols = output_window(feature_config)
+        stride = patch_size * 4
+        resolution = ((rows.stop - rows.start) // stride, (cols.stop - cols.start) // stride)
+        self.deformable = FlowGuidedDeformableAttention(dim, resolution, deform_heads, num_groups=k)
+        self.motion_embed = nn.Conv2d(2, dim, 1)
+        self.trajectory = TrajectoryEncoder(
+            dim, traj_heads, feature_config.num_history_steps, mlp_ratio=mlp_ratio, temporal_dim=traj_temporal_dim,
+            temporal_heads=traj_temporal_heads, num_observed=feature_config.num_observed_agents,
+        )
+        self.cross_attention = WaypointCrossAttention(
+            k, dim, dim, cross_attn_dim, cross_attn_heads, cross_attn_hidden, cross_attn_eps
+        )
+        self.decoder = PyramidDecoder(dim, (flow_channels, skip_4, skip_8), decoder_channels, k, recurrent)
+
+    def forward(self, inputs: ModelInputs) -> torch.Tensor:
+        *skips, tokens = self.encoder(inputs)
+        b, c, h, w = tokens.shape
+        attended, offsets = self.deformable(tokens)
+        tokens = tokens + attended
+        motion = self.motion_embed(offsets.flatten(0, 1)).unflatten(0, offsets.shape[:2])  # [B, K, C, h, w]
+        queries = (tokens[:, None] + motion).flatten(3).transpose(2, 3)  # [B, K, h*w, C]
+        agents, agent_mask = self.trajectory(inputs.agents, inputs.agent_types, inputs.agent_valid)
+        queries = self.cross_attention(queries, agents, agent_mask)
+        return self.decoder(queries.transpose(2, 3).unflatten(3, (h, w)), skips)
+
+
+_PRESETS = {
+    "paper": {},
+    "small": {
+        "embed_dim": 32, "num_heads": (1, 2, 4), "drop_path": 0.0, "traj_heads": 4, "traj_temporal_dim": 32,
+        "traj_temporal_heads": 2, "cross_attn_dim": 64, "cross_attn_heads": 2, "cross_attn_hidden": 128,
+        "decoder_channels": (64, 48, 32, 16),
+    },
+}
+
+
+@register_model("ofmpnet_swin_t")
+def ofmpnet_swin_t(preset: str = "paper", **overrides) -> OFMPNetSwin:
+    """OFMPNet, Swin-T encoder (patch 4, embed 96, depths 2-2-2, heads 3-6-12, window 8), 3D-conv pyramid
+    decoder."""
+    return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": False, **overrides})
+
+
+@register_model("ofmpnet_swin_t_lstm")
+def ofmpnet_swin_t_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
+    """`ofmpnet_swin_t` with a ConvLSTM decoder rolling out over the waypoints."""
+    return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": True, **overrides})

@@ -1,0 +1,250 @@
+"""U-Net family on the output grid: U-Net-LSTM (ULSTM), recurrent residual attention U-Net (R2AttU), UNeXt.
+
+Inputs are brought to the output grid by a centre crop (`base.grid_sequence` / `base.grid_stack`). Fixes
+over OFPNet:
+
+- ULSTM: the ConvLSTMs at 1/2 and 1/8 scale run over all 11 history frames (every frame through the
+  shared encoder); OFPNet fed them one frame, so the hidden-to-gate half of their weights never got a
+  gradient.
+- R2AttU: the recurrent conv really recurs, h = f(x), then `steps` times h = f(x + h); OFPNet's version
+  computed f(x + x) after overwriting x, the same output for any t.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ofmpnet.features import FeatureConfig, ModelInputs
+from ofmpnet.models.base import (
+    FRAME_CHANNELS,
+    OccupancyFlowModel,
+    UNetDecoder,
+    UNetEncoder,
+    build,
+    conv_bn_relu,
+    grid_sequence,
+    grid_stack,
+    make_head,
+    stacked_channels,
+)
+from ofmpnet.models.layers.convlstm import ConvLSTM
+from ofmpnet.models.registry import register_model
+
+
+class UNetLSTM(OccupancyFlowModel):
+    """U-Net whose encoder sees every history frame (shared weights, frames batched); at the
+    `recurrent_levels` a ConvLSTM runs over the frames and its last hidden state is the level's feature,
+    elsewhere the current frame's feature is. Decoded to all waypoints at once by one head, or by
+    separate occupancy and flow heads."""
+
+    def __init__(
+        self, feature_config: FeatureConfig, widths: Sequence[int] = (64, 128, 256, 512),
+        recurrent_levels: Sequence[int] = (1, 3), separate_heads: bool = False,
+    ) -> None:
+        super().__init__(feature_config)
+        self.encoder = UNetEncoder(FRAME_CHANNELS, widths)
+        self.recurrent = nn.ModuleDict(
+            {str(level): ConvLSTM(widths[level], widths[level]) for level in recurrent_levels}
+        )
+        self.decoder = UNetDecoder(widths)
+        self.head = make_head(separate_heads, widths[0], self.num_waypoints)
+
+    def forward(self, inputs: ModelInputs) -> torch.Tensor:
+        frames = grid_sequence(inputs, self.feature_config)
+        batch, steps = frames.shape[:2]
+        features = []
+        for level, feature in enumerate(self.encoder(frames.flatten(0, 1))):
+            feature = feature.unflatten(0, (batch, steps))
+            lstm = self.recurrent[str(level)] if str(level) in self.recurrent else None
+            features.append(feature[:, -1] if lstm is None else lstm(feature)[1][0])
+        return self.head(self.decoder(features))
+
+
+class RecurrentConv(nn.Module):
+    """Alom et al.'s recurrent conv layer: h = f(x), then `steps` times h = f(x + h), one shared f."""
+
+    def __init__(self, channels: int, steps: int) -> None:
+        super().__init__()
+        if steps < 1:
+            raise ValueError(f"recurrent steps must be >= 1, got {steps}")
+        self.steps = steps
+        self.conv = conv_bn_relu(channels, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.conv(x)
+        for _ in range(self.steps):
+            h = self.conv(x + h)
+        return h
+
+
+class RRCNNBlock(nn.Module):
+    """Recurrent residual block: a 1x1 conv to `out_channels`, then two recurrent convs added back."""
+
+    def __init__(self, in_channels: int, out_channels: int, steps: int = 2) -> None:
+        super().__init__()
+        self.project = nn.Conv2d(in_channels, out_channels, 1)
+        self.recurrent = nn.Sequential(RecurrentConv(out_channels, steps), RecurrentConv(out_channels, steps))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.project(x)
+        return x + self.recurrent(x)
+
+
+class R2AttUNet(OccupancyFlowModel):
+    """R2AttU-Net (recurrent residual blocks, attention-gated skips) over the stacked history frames."""
+
+    def __init__(
+        self, feature_config: FeatureConfig, widths: Sequence[int] = (64, 128, 256, 512, 1024), steps: int = 2
+    ) -> None:
+        super().__init__(feature_config)
+        block = functools.partial(RRCNNBlock, steps=steps)
+        self.encoder = UNetEncoder(stacked_channels(feature_config), widths, block)
+        self.decoder = UNetDecoder(widths, block, gated=True)
+        self.head = make_head(False, widths[0], self.num_waypoints)
+
+    def forward(self, inputs: ModelInputs) -> torch.Tensor:
+        return self.head(self.decoder(self.encoder(grid_stack(inputs, self.feature_config))))
+
+
+class ChannelLayerNorm(nn.LayerNorm):
+    """LayerNorm over the channels of [B, C, H, W] (the token norm of UNeXt, without flattening)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+def shift_groups(x: torch.Tensor, dim: int, shift_size: int) -> torch.Tensor:
+    """UNeXt's shift: channels split into `shift_size` groups, group i moved by i - shift_size // 2 cells
+    along spatial `dim` of [B, C, H, W], zero-filled (no wrap-around)."""
+    pad = shift_size // 2
+    length = x.shape[dim]
+    shifted = []
+    for group, offset in zip(x.chunk(shift_size, dim=1), range(-pad, pad + 1)):
+        step = min(abs(offset), length)
+        kept = group.narrow(dim, max(-offset, 0), length - step)
+        zeros = group.new_zeros(group.narrow(dim, 0, step).shape)
+        shifted.append(torch.cat([zeros, kept] if offset > 0 else [kept, zeros], dim=dim))
+    return torch.cat(shifted, dim=1)
+
+
+class ShiftedMLPBlock(nn.Module):
+    """UNeXt's tokenised MLP block, x + MLP(LN(x)): width shift, token FC, depthwise conv, GELU, height
+    shift, token FC. The FCs act on each cell's channels, as 1x1 convs."""
+
+    def __init__(self, dim: int, mlp_ratio: float = 1.0, shift_size: int = 5) -> None:
+        super().__init__()
+        hidden = int(dim * mlp_ratio)
+        self.shift_size = shift_size
+        self.norm = ChannelLayerNorm(dim)
+        self.fc1 = nn.Conv2d(dim, hidden, 1)
+        self.dwconv = nn.Conv2d(hidden, hidden, 3, padding=1, groups=hidden)
+        self.fc2 = nn.Conv2d(hidden, dim, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.fc1(shift_groups(self.norm(x), 3, self.shift_size))
+        y = F.gelu(self.dwconv(y))
+        return x + self.fc2(shift_groups(y, 2, self.shift_size))
+
+
+class TokenStage(nn.Module):
+    """Encoder token stage: overlapping patch embedding (3x3 conv, stride 2, LN), shifted-MLP block, LN."""
+
+    def __init__(self, in_channels: int, dim: int) -> None:
+        super().__init__()
+        self.embed = nn.Sequential(nn.Conv2d(in_channels, dim, 3, stride=2, padding=1), ChannelLayerNorm(dim))
+        self.block = ShiftedMLPBlock(dim)
+        self.norm = ChannelLayerNorm(dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.block(self.embed(x)))
+
+
+class UpAdd(nn.Module):
+    """UNeXt decoder stage: conv-BN-ReLU, 2x bilinear upsampling, the skip added; then, on the token
+    stages, a shifted-MLP block and LN."""
+
+    def __init__(self, in_channels: int, out_channels: int, tokenised: bool) -> None:
+        super().__init__()
+        self.conv = conv_bn_relu(in_channels, out_channels)
+        self.tokens = (
+            nn.Sequential(ShiftedMLPBlock(out_channels), ChannelLayerNorm(out_channels)) if tokenised else None
+        )
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(self.conv(x), size=skip.shape[-2:], mode="bilinear", align_corners=False) + skip
+        return x if self.tokens is None else self.tokens(x)
+
+
+class UNeXt(OccupancyFlowModel):
+    """UNeXt (Valanarasu & Patel, 2022) over the stacked history frames: conv stages (conv-BN-ReLU, 2x
+    max-pool), then tokenised shifted-MLP stages down to 1/32 scale; a decoder of additive skips; separate
+    occupancy and flow heads (or one joint head) at full resolution."""
+
+    def __init__(
+        self, feature_config: FeatureConfig, conv_widths: Sequence[int] = (64, 128, 256),
+        token_widths: Sequence[int] = (512, 512), separate_heads: bool = True,
+    ) -> None:
+        super().__init__(feature_config)
+        ins = [stacked_channels(feature_config), *conv_widths[:-1]]
+        self.conv_stages = nn.ModuleList(conv_bn_relu(i, o) for i, o in zip(ins, conv_widths))
+        ins = [conv_widths[-1], *token_widths[:-1]]
+        self.token_stages = nn.ModuleList(TokenStage(i, o) for i, o in zip(ins, token_widths))
+        widths = [*conv_widths, *token_widths]
+        # Decoder stage i goes from width i + 1 to width i; the deepest len(token_widths) stages are tokenised.
+        self.up = nn.ModuleList(
+            UpAdd(widths[i + 1], widths[i], tokenised=i >= len(conv_widths) - 1) for i in range(len(widths) - 1)
+        )
+        self.final = conv_bn_relu(conv_widths[0], conv_widths[0])
+        self.head = make_head(separate_heads, conv_widths[0], self.num_waypoints)
+
+    def forward(self, inputs: ModelInputs) -> torch.Tensor:
+        x = grid_stack(inputs, self.feature_config)
+        size = x.shape[-2:]
+        skips = []
+        for stage in self.conv_stages:
+            x = F.max_pool2d(stage(x), 2)
+            skips.append(x)
+        for stage in self.token_stages:
+            x = stage(x)
+            skips.append(x)
+        for up, skip in zip(reversed(self.up), reversed(skips[:-1])):
+            x = up(x, skip)
+        x = F.interpolate(self.final(x), size=size, mode="bilinear", align_corners=False)
+        return self.head(x)
+
+
+_ULSTM = {"paper": {"widths": (64, 128, 256, 512)}, "small": {"widths": (16, 32, 64, 128)}}
+_R2ATTU = {"paper": {"widths": (64, 128, 256, 512, 1024)}, "small": {"widths": (16, 32, 64, 128, 256)}}
+_UNEXT = {
+    "paper": {"conv_widths": (64, 128, 256), "token_widths": (512, 512)},
+    "small": {"conv_widths": (16, 32, 64), "token_widths": (128, 128)},
+}
+
+
+@register_model("ofmpnet_ulstm")
+def ofmpnet_ulstm(preset: str = "paper", **overrides) -> UNetLSTM:
+    """U-Net 64-128-256-512 with ConvLSTMs over the history at 1/2 and 1/8 scale, one joint head."""
+    return build(UNetLSTM, _ULSTM, preset, {"separate_heads": False, **overrides})
+
+
+@register_model("ofmpnet_ulstm_h")
+def ofmpnet_ulstm_h(preset: str = "paper", **overrides) -> UNetLSTM:
+    """`ofmpnet_ulstm` with separate occupancy and flow heads."""
+    return build(UNetLSTM, _ULSTM, preset, {"separate_heads": True, **overrides})
+
+
+@register_model("ofmpnet_r2attu")
+def ofmpnet_r2attu(preset: str = "paper", **overrides) -> R2AttUNet:
+    """Recurrent residual attention U-Net, t = 2 recurrent steps."""
+    return build(R2AttUNet, _R2ATTU, preset, overrides)
+
+
+@register_model("ofmpnet_unext_h")
+def ofmpnet_unext_h(preset: str = "paper", **overrides) -> UNeXt:
+    """UNeXt (3 conv stages, 2 shifted-MLP token stages) with separate occupancy and flow heads."""
+    return build(UNeXt, _UNEXT, preset, {"separate_heads": True, **overrides})

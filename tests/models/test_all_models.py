@@ -1,0 +1,113 @@
+"""Every registered model, in the manner of timm's model tests, at the `small` preset: forward and
+backward on example inputs, output shape and finiteness, a gradient for every parameter, determinism in
+eval mode, learning on a fixed batch of a simulated scene; and the `ofmpnet models` table."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from ofmpnet import models
+from ofmpnet.cli import main
+from ofmpnet.data.random_scenes import random_scene
+from ofmpnet.features import OUTPUT_CHANNELS, build_inputs
+from ofmpnet.grids import build_grids
+from ofmpnet.losses import WAYPOINT_KEYS, OccupancyFlowLoss, Targets
+from ofmpnet.models.registry import count_parameters
+
+MODELS = models.list_models()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on a shared 2-core machine, two threads spin against other processes."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _build(name: str) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return models.create(name, preset="small")
+
+
+def _skip_if_parameter_free(model: torch.nn.Module) -> None:
+    if count_parameters(model) == 0:
+        pytest.skip("a parameter-free baseline: nothing to train")
+
+
+def test_registry_lists_the_issue_models():
+    expected = {"ofmpnet_swin_t", "ofmpnet_swin_t_lstm", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm",
+                "ofmpnet_ulstm_h", "ofmpnet_r2attu", "ofmpnet_unext_h", "cv"}
+    assert expected <= set(MODELS)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_forward_backward(name):
+    model = _build(name)
+    inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(1))
+    out = model(inputs)
+    height, width = model.output_size
+    assert out.shape == (2, model.num_waypoints, len(OUTPUT_CHANNELS), height, width)
+    assert out.dtype == torch.float32
+    assert torch.isfinite(out).all()
+    _skip_if_parameter_free(model)
+    out.square().mean().backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, f"parameters without gradient: {missing[:5]}"
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_eval_mode_is_deterministic(name):
+    model = _build(name).eval()
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        assert torch.equal(model(inputs), model(inputs))
+
+
+@pytest.fixture(scope="module")
+def simulated_batch():
+    """A random WOMD-schema scene as (ModelInputs, Targets) at the small preset's sizes."""
+    config = models.create("ofmpnet_swin_t", preset="small").feature_config
+    scenes = [random_scene(3, num_slots=48, num_roadgraph_points=2000)]
+    inputs = build_inputs(scenes, config)
+    targets = Targets.from_grids(build_grids(scenes, config.task, keys=WAYPOINT_KEYS.values()))
+    return config, inputs, targets
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_learns_on_a_fixed_batch(name, simulated_batch):
+    """15 Adam steps cut the loss by a fifth (the acceptance run: 200 steps, by half)."""
+    config, inputs, targets = simulated_batch
+    model = _build(name)
+    assert model.feature_config == config
+    _skip_if_parameter_free(model)
+    loss = OccupancyFlowLoss()
+    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+    history = []
+    for _ in range(15):
+        total = loss(model(inputs), targets)["total"]
+        optimiser.zero_grad()
+        total.backward()
+        optimiser.step()
+        history.append(total.item())
+    assert all(torch.isfinite(torch.tensor(history)))
+    assert min(history[-3:]) < 0.8 * history[0], history
+
+
+def test_models_command_table(capsys):
+    names = ["ofmpnet_swin_t", "cv"]
+    assert main(["models", *names, "--preset", "small", "--repeat", "0", "--json"]) == 0
+    cards = json.loads(capsys.readouterr().out)
+    assert [card["model"] for card in cards] == names
+    for card in cards:
+        assert card["params"] == count_parameters(models.create(card["model"], preset="small"))
+        assert card["grid"] == "128x128" and card["latency_ms"] is None
+    assert cards[0]["macs"] > 10**9
+    assert main(["models", "cv", "--preset", "small", "--repeat", "1", "--threads", "1"]) == 0
+    header, row = capsys.readouterr().out.splitlines()
+    assert header.split()[:4] == ["model", "grid", "params", "(M)"] and row.split()[:3] == ["cv", "128x128", "0.00"]

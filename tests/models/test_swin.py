@@ -1,0 +1,172 @@
+"""OFMPNet-Swin and its building blocks: the paper-size parameter count, the token grid and skips, and
+the fixes over the original (agents from valid flags, deformable keys from the deformed samples, no
+NaN for empty scenes)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from ofmpnet import models
+from ofmpnet.features import FeatureConfig
+from ofmpnet.models.layers.attention import WaypointCrossAttention
+from ofmpnet.models.layers.convlstm import ConvLSTM, ConvLSTMCell
+from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
+from ofmpnet.models.layers.swin import SwinStage, WindowAttention
+from ofmpnet.models.layers.trajectory import TrajectoryEncoder
+from ofmpnet.models.swin import OFMPNetSwin
+
+ORIGINAL_PARAMETERS = 13_277_788  # the original OFMPNet (Swin-T, FG-MSA), trainable
+
+
+def _trainable(model: torch.nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+@pytest.mark.parametrize("name", ["ofmpnet_swin_t", "ofmpnet_swin_t_lstm"])
+def test_paper_size_builds_for_the_challenge_grid(name):
+    model = models.create(name)
+    assert model.feature_config == FeatureConfig()
+    assert model.output_size == (256, 256)
+    if name == "ofmpnet_swin_t":
+        assert abs(_trainable(model) - ORIGINAL_PARAMETERS) <= 0.1 * ORIGINAL_PARAMETERS
+
+
+def test_encoder_crops_every_scale_to_the_output_grid():
+    model = models.create("ofmpnet_swin_t", preset="small")
+    flow, skip_4, skip_8, tokens = model.encoder(model.example_inputs(1))
+    h, w = model.output_size
+    assert flow.shape == (1, 32, h // 4, w // 4)
+    assert skip_4.shape == (1, 32, h // 4, w // 4)
+    assert skip_8.shape == (1, 64, h // 8, w // 8)
+    assert tokens.shape == (1, 128, h // 16, w // 16)
+
+
+def test_history_outside_the_output_grid_reaches_the_output():
+    """Agents in the input grid's margin are seen: the wide input is encoded before cropping."""
+    model = models.create("ofmpnet_swin_t", preset="small").eval()
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(0))
+    inputs.history_occupancy.zero_()
+    before = model(inputs)
+    inputs.history_occupancy[:, 0, :, 10:20, 10:20] = 1.0  # margin: the output grid starts at cell 64
+    assert not torch.allclose(model(inputs), before)
+
+
+def test_grid_not_a_multiple_of_the_stride_is_refused():
+    config = dataclasses.replace(FeatureConfig(), input_height_cells=520, input_width_cells=520)
+    with pytest.raises(ValueError, match="stride"):
+        OFMPNetSwin(config)
+
+
+def test_no_valid_agent_gives_a_finite_output():
+    model = models.create("ofmpnet_swin_t", preset="small")
+    inputs = model.example_inputs(2)
+    inputs.agent_valid.zero_()
+    out = model(inputs)
+    assert torch.isfinite(out).all()
+    out.mean().backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_trajectory_encoder_with_zero_valid_agents():
+    encoder = TrajectoryEncoder(dim=32, num_heads=4, num_observed=3)
+    agents = torch.randn(2, 5, 11, 5, requires_grad=True)
+    valid = torch.zeros(2, 5, 11, dtype=torch.bool)
+    valid[0, 1, 4:] = True  # scene 0: one agent; scene 1: none
+    tokens, mask = encoder(agents, torch.zeros(2, 5, 3), valid)
+    assert mask.tolist() == [[False, True, False, False, False], [False] * 5]
+    assert torch.isfinite(tokens).all()
+    assert tokens[1].abs().sum() == 0 and tokens[0, 0].abs().sum() == 0 and tokens[0, 1].abs().sum() > 0
+    tokens.sum().backward()
+    assert torch.isfinite(agents.grad).all()
+    assert agents.grad[0, 1, 4:].abs().sum() > 0 and agents.grad[0, 1, :4].abs().sum() == 0
+
+
+def test_trajectory_encoder_uses_valid_flags_not_zero_positions():
+    """The SDC sits at (0, 0) at the current step; it must count as a valid agent."""
+    encoder = TrajectoryEncoder(dim=16, num_heads=2)
+    agents = torch.zeros(1, 2, 11, 5)
+    valid = torch.zeros(1, 2, 11, dtype=torch.bool)
+    valid[0, 0] = True
+    tokens, mask = encoder(agents, torch.zeros(1, 2, 3), valid)
+    assert mask[0].tolist() == [True, False]
+    assert tokens[0, 0].abs().sum() > 0
+
+
+def test_deformable_attention_offsets_change_its_output():
+    """Keys and values come from the deformed samples: with the position bias off, moving the offsets
+    still changes the output (in the original only the bias saw them)."""
+    torch.manual_seed(0)
+    attention = FlowGuidedDeformableAttention(32, (8, 8), num_heads=4, num_groups=4, position_bias=False)
+    x = torch.randn(2, 32, 8, 8)
+    out, offsets = attention(x)
+    assert offsets.shape == (2, 4, 2, 8, 8)
+    out.square().sum().backward()
+    assert attention.offset_proj.weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        attention.offset_proj.weight.mul_(3.0)
+        moved, moved_offsets = attention(x)
+    assert not torch.allclose(moved_offsets, offsets)
+    assert not torch.allclose(moved, out)
+
+
+def test_deformable_attention_with_zero_offsets_samples_the_tokens():
+    attention = FlowGuidedDeformableAttention(16, (4, 4), num_heads=2, num_groups=2, position_bias=False)
+    with torch.no_grad():
+        attention.offset_proj.weight.zero_()
+    x = torch.randn(1, 16, 4, 4)
+    q = attention.proj_q(x).flatten(2).view(1, 2, 8, 16).transpose(-1, -2)
+    k, v = attention.proj_kv(x).flatten(2).view(1, 2, 2, 8, 16).transpose(-1, -2).unbind(1)
+    expected = attention.proj_out(torch.softmax(q @ k.transpose(-1, -2) / 8 ** 0.5, -1).matmul(v).transpose(-1, -2).reshape(1, 16, 4, 4))
+    out, _ = attention(x)
+    assert torch.allclose(out, expected, atol=1e-5)
+
+
+def test_shifted_window_mask_keeps_wrapped_regions_apart():
+    torch.manual_seed(0)
+    attention = WindowAttention(8, 2, (8, 8), window=4, shift=2).eval()
+    x = torch.randn(1, 8, 8, 8)
+    base = attention(x)
+    # After the cyclic shift, cells (0, 0) and (7, 7) share a window but came from opposite corners.
+    poked = x.clone()
+    poked[0, 0, 0] += 10.0
+    out = attention(poked)
+    assert torch.allclose(out[0, 7, 7], base[0, 7, 7], atol=1e-6)
+    assert not torch.allclose(out[0, 1, 1], base[0, 1, 1])
+
+
+def test_swin_stage_downsamples():
+    stage = SwinStage(16, depth=2, num_heads=2, resolution=(16, 16), window=8)
+    merged, features = stage(torch.randn(2, 16, 16, 16))
+    assert merged.shape == (2, 8, 8, 32) and features.shape == (2, 16, 16, 16)
+
+
+def test_waypoint_cross_attention_blocks_are_independent_and_skip_empty_scenes():
+    torch.manual_seed(0)
+    block = WaypointCrossAttention(3, dim=16, context_dim=8, attn_dim=8, num_heads=2, hidden_dim=32)
+    x = torch.randn(2, 3, 5, 16)
+    context = torch.randn(2, 4, 8)
+    valid = torch.tensor([[True, True, False, False], [False] * 4])
+    out = block(x, context, valid)
+    assert torch.equal(out[1], x[1])
+    with torch.no_grad():
+        block.ffn[2].weight[1].zero_()
+        block.ffn[2].bias[1].zero_()
+    changed = block(x, context, valid)
+    assert torch.allclose(changed[0, 1], x[0, 1]) and torch.allclose(changed[0, [0, 2]], out[0, [0, 2]])
+    context[0, 2:] = 100.0  # masked agents do not matter
+    assert torch.allclose(block(x, context, valid), changed)
+
+
+def test_convlstm_runs_a_sequence_and_carries_state():
+    torch.manual_seed(0)
+    lstm = ConvLSTM(3, 4, kernel_size=3)
+    x = torch.randn(2, 5, 3, 6, 6)
+    hidden, (h, c) = lstm(x)
+    assert hidden.shape == (2, 5, 4, 6, 6) and torch.equal(hidden[:, -1], h) and c.shape == h.shape
+    step = lstm.cell(x[:, 0])
+    assert torch.allclose(step[0], hidden[:, 0])
+    with pytest.raises(ValueError):
+        ConvLSTMCell(3, 4, kernel_size=2)

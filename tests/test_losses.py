@@ -1,0 +1,151 @@
+"""The training loss: each term against a hand computation, the original's defects fixed (flow not
+doubled, trace gradients into occupancy), finiteness on empty scenes, targets from the grids."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from ofmpnet.config import TaskConfig
+from ofmpnet.data.random_scenes import random_scene
+from ofmpnet.grids import build_grids
+from ofmpnet.losses import (
+    WAYPOINT_KEYS,
+    LossConfig,
+    OccupancyFlowLoss,
+    Targets,
+    focal_bce,
+    masked_flow_l1,
+    warp,
+)
+
+B, K, H, W = 2, 8, 16, 16
+
+
+def _empty_targets() -> Targets:
+    zeros = torch.zeros(B, K, H, W)
+    return Targets(zeros, zeros.clone(), zeros.clone(), torch.zeros(B, K, 2, H, W))
+
+
+def test_empty_scene_is_finite_with_finite_gradients():
+    output = torch.randn(B, K, 4, H, W, requires_grad=True)
+    terms = OccupancyFlowLoss()(output, _empty_targets())
+    assert set(terms) == {"observed", "occluded", "flow", "trace", "total"}
+    assert all(torch.isfinite(value) for value in terms.values())
+    assert terms["flow"] == 0
+    terms["total"].backward()
+    assert torch.isfinite(output.grad).all()
+
+
+def test_focal_bce_matches_the_formula():
+    logits = torch.tensor([-2.0, 0.0, 3.0])
+    target = torch.tensor([1.0, 0.0, 1.0])
+    p = torch.sigmoid(logits)
+    bce = -(target * torch.log(p) + (1 - target) * torch.log(1 - p))
+    p_t = torch.where(target == 1, p, 1 - p)
+    alpha_t = torch.where(target == 1, 0.25, 0.75)
+    expected = alpha_t * (1 - p_t) ** 2 * bce + bce
+    assert torch.allclose(focal_bce(logits, target, 0.25, 2.0), expected, atol=1e-6)
+
+
+def test_flow_loss_is_the_mean_l1_over_cells_with_flow():
+    """One cell of true flow (1, -2) at waypoint 0, predicted 0: L1 3, divided by K once (the original
+    divided by half the cell count and so doubled it)."""
+    true = torch.zeros(1, K, 2, H, W)
+    true[0, 0, :, 3, 4] = torch.tensor([1.0, -2.0])
+    pred = torch.zeros_like(true)
+    assert masked_flow_l1(pred, true, torch.ones(K)).item() == pytest.approx(3.0 / K)
+    pred[0, 0, :, 3, 4] = true[0, 0, :, 3, 4]
+    pred[0, 3] = 5.0  # no true flow there: ignored
+    assert masked_flow_l1(pred, true, torch.ones(K)).item() == 0.0
+
+
+def test_time_weights():
+    linear = LossConfig().time_weights(8)
+    assert linear.mean().item() == pytest.approx(1.0)
+    assert torch.allclose(linear, torch.arange(1, 9) / 4.5)
+    assert torch.equal(LossConfig(time_weighting="none").time_weights(8), torch.ones(8))
+    with pytest.raises(ValueError):
+        LossConfig(time_weighting="square")
+
+
+def test_flow_term_weights_late_waypoints_more():
+    true = torch.zeros(1, K, 2, H, W)
+    true[0, :, 0, 5, 5] = 1.0
+    early, late = true.clone(), true.clone()  # an error of 1 at the first / at the last waypoint only
+    early[0, 0, 0, 5, 5] = 0.0
+    late[0, -1, 0, 5, 5] = 0.0
+    weights = LossConfig().time_weights(K)
+    assert masked_flow_l1(late, true, weights) > masked_flow_l1(early, true, weights)
+
+
+def test_warp_with_integer_flow_shifts_the_image():
+    image = torch.arange(H * W, dtype=torch.float32).view(1, 1, H, W)
+    flow = torch.zeros(1, 2, H, W)
+    flow[:, 0] = 1.0  # dx: read one cell to the right
+    flow[:, 1] = -2.0  # dy: read two cells up
+    out = warp(image, flow)
+    assert torch.allclose(out[0, 0, 2:, :-1], image[0, 0, :-2, 1:], atol=1e-3)
+    assert out[0, 0, :2].abs().max() < 1e-3 and out[0, 0, :, -1].abs().max() < 1e-3  # zero outside
+
+
+def test_trace_gradients_reach_occupancy_and_flow():
+    targets = _empty_targets()
+    targets.observed[:, :, 5:8, 5:8] = 1
+    targets.flow_origin[:, :, 5:8, 6:9] = 1
+    output = torch.zeros(B, K, 4, H, W, requires_grad=True)
+    config = LossConfig(observed_weight=0, occluded_weight=0, flow_weight=0, trace_weight=1)
+    with torch.no_grad():
+        output[:, :, 2] = 0.3
+    OccupancyFlowLoss(config)(output, targets)["total"].backward()
+    for channel in range(4):
+        assert output.grad[:, :, channel].abs().sum() > 0, channel
+
+
+def test_trace_is_lowest_for_the_true_flow():
+    targets = _empty_targets()
+    targets.observed[:, :, 5:8, 5:8] = 1
+    targets.flow_origin[:, :, 5:8, 7:10] = 1  # origin two cells right: true backward flow dx = +2
+    config = LossConfig(observed_weight=0, occluded_weight=0, flow_weight=0, trace_weight=1)
+    loss = OccupancyFlowLoss(config)
+
+    def trace(dx: float) -> float:
+        output = torch.full((B, K, 4, H, W), 8.0)  # confident occupancy everywhere
+        output[:, :, 2], output[:, :, 3] = dx, 0.0
+        return loss(output, targets)["trace"].item()
+
+    assert trace(2.0) < trace(1.0) < trace(0.0)
+
+
+def test_weights_scale_terms():
+    output = torch.randn(B, K, 4, H, W)
+    targets = _empty_targets()
+    targets.observed[:, :, 2, 2] = 1
+    base = OccupancyFlowLoss(LossConfig(observed_weight=1.0))(output, targets)
+    scaled = OccupancyFlowLoss(LossConfig(observed_weight=10.0))(output, targets)
+    assert scaled["observed"].item() == pytest.approx(10 * base["observed"].item(), rel=1e-6)
+    assert scaled["occluded"].item() == pytest.approx(base["occluded"].item())
+    expected = F.binary_cross_entropy_with_logits(output[:, :, 0], targets.observed, reduction="none")
+    assert base["observed"].item() >= expected.mean().item()
+
+
+def test_loss_under_bf16_autocast_is_float32():
+    output = torch.randn(B, K, 4, H, W).bfloat16()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        terms = OccupancyFlowLoss()(output, _empty_targets())
+    assert terms["total"].dtype == torch.float32 and math.isfinite(terms["total"].item())
+
+
+def test_targets_from_grids():
+    config = TaskConfig(grid_height_cells=64, grid_width_cells=64, sdc_y_in_grid=48, sdc_x_in_grid=32)
+    scenes = [random_scene(seed, num_slots=32, num_roadgraph_points=100) for seed in (5, 6)]
+    grids = build_grids(scenes, config, keys=WAYPOINT_KEYS.values())
+    targets = Targets.from_grids(grids)
+    assert targets.observed.shape == targets.occluded.shape == targets.flow_origin.shape == (2, 8, 64, 64)
+    assert targets.flow.shape == (2, 8, 2, 64, 64) and targets.flow.dtype == torch.float32
+    flow = grids[WAYPOINT_KEYS["flow"]]
+    assert torch.equal(targets.flow[:, :, 0], flow[..., 0]) and torch.equal(targets.flow[:, :, 1], flow[..., 1])
+    assert torch.equal(targets.observed, grids[WAYPOINT_KEYS["observed"]][..., 0].float())
