@@ -1,0 +1,434 @@
+"""Challenge metrics: Waymo's golden values and unit case, a literal numpy port of the reference on
+random small grids, edge cases, the data-set accumulator (also across two gloo processes) and the CLI entry."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ofmpnet import metrics
+from ofmpnet.config import TaskConfig
+from ofmpnet.metrics import (
+    COUNT_NAMES, METRIC_NAMES, MetricsAccumulator, MetricsError, compute_metrics, metrics_command,
+)
+
+f32 = np.float32
+CHALLENGE = TaskConfig()
+TINY = TaskConfig(num_future_steps=40, num_waypoints=4, grid_height_cells=12, grid_width_cells=10)
+SMALL = TaskConfig(grid_height_cells=32, grid_width_cells=24)
+
+
+# ---------------------------------------------------------------------------------------------
+# A literal port of the reference (waymo-open-dataset 1.6.1 + Keras AUC), float32 numpy, one
+# waypoint at a time: an oracle for the vectorised, chunked implementation.
+
+def _keras_pr_auc(truth: np.ndarray, pred: np.ndarray) -> np.float32:
+    truth, pred = truth.ravel() != 0, np.clip(pred.ravel(), 0, 1).astype(f32)
+    bucket = np.maximum(np.ceil(pred * f32(99)) - 1, 0).astype(np.int64)
+    tp = np.cumsum(np.bincount(bucket[truth], minlength=100)[::-1])[::-1].astype(f32)
+    fp = np.cumsum(np.bincount(bucket[~truth], minlength=100)[::-1])[::-1].astype(f32)
+    fn = f32(truth.sum()) - tp
+    p = tp + fp
+    dtp, dp = tp[:-1] - tp[1:], p[:-1] - p[1:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = np.where(dp > 0, dtp / dp, f32(0))
+        intercept = tp[1:] - slope * p[1:]
+        ratio = np.where((p[:-1] > 0) & (p[1:] > 0), p[:-1] / p[1:], f32(1))
+        total = tp[1:] + fn[1:]
+        increment = np.where(total > 0, slope * (dtp + intercept * np.log(ratio)) / total, f32(0))
+    return f32(increment.sum(dtype=f32))
+
+
+def _soft_iou(truth: np.ndarray, pred: np.ndarray) -> np.float32:
+    intersection = np.mean(pred * truth, dtype=f32)
+    union = np.mean(pred, dtype=f32) + np.mean(truth, dtype=f32) - intersection
+    return f32(intersection / union) if union != 0 else f32(0)
+
+
+def _epe(truth: np.ndarray, pred: np.ndarray) -> np.float32:
+    exists = ((truth[..., 0] != 0) | (truth[..., 1] != 0)).astype(f32)[..., None]
+    with np.errstate(over="ignore"):
+        error = np.sqrt(np.sum(((truth - pred) * exists) ** 2, axis=-1, dtype=f32))
+    count = exists.sum(dtype=np.float64)
+    return f32(error.sum(dtype=np.float64) / count) if count else f32(0)
+
+
+def _warp(origin: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    b, h, w = origin.shape
+    padded = np.pad(origin, ((0, 0), (2, 2), (2, 2)))
+    x = np.arange(w, dtype=f32)[None, None, :] + flow[..., 0] + f32(1) + f32(1)
+    y = np.arange(h, dtype=f32)[None, :, None] + flow[..., 1] + f32(1) + f32(1)
+    x0, y0 = np.clip(np.floor(x), 0, w + 2), np.clip(np.floor(y), 0, h + 2)
+    ax, ay = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
+    xi, yi, bi = x0.astype(np.int64), y0.astype(np.int64), np.arange(b)[:, None, None]
+    tl, tr = padded[bi, yi, xi], padded[bi, yi, xi + 1]
+    bl, br = padded[bi, yi + 1, xi], padded[bi, yi + 1, xi + 1]
+    top, bottom = ax * (tr - tl) + tl, ax * (br - bl) + bl
+    return ay * (bottom - top) + top
+
+
+def reference_numpy(true: dict, pred: dict, config: TaskConfig) -> dict:
+    values = {name: [] for name in METRIC_NAMES}
+    counts = dict.fromkeys(COUNT_NAMES, 0)
+    has_obs, has_occ = {-1: True}, {-1: True}
+    for k in range(config.num_waypoints):
+        t_obs, t_occ = true["observed_occupancy"][:, k], true["occluded_occupancy"][:, k]
+        p_obs, p_occ = pred["observed_occupancy"][:, k], pred["occluded_occupancy"][:, k]
+        has_obs[k], has_occ[k] = t_obs.max() > 0, t_occ.max() > 0
+        if has_obs[k]:
+            counts["num_waypoints_with_observed_occupancy"] += 1
+            values["vehicles_observed_auc"].append(_keras_pr_auc(t_obs, p_obs))
+            values["vehicles_observed_iou"].append(_soft_iou(t_obs, p_obs))
+        if has_occ[k]:
+            counts["num_waypoints_with_occluded_occupancy"] += 1
+            values["vehicles_occluded_auc"].append(_keras_pr_auc(t_occ, p_occ))
+            values["vehicles_occluded_iou"].append(_soft_iou(t_occ, p_occ))
+        if (has_obs[k] and has_obs[k - 1]) or (has_occ[k] and has_occ[k - 1]):
+            counts["num_waypoints_with_flow"] += 1
+            values["vehicles_flow_epe"].append(_epe(true["flow"][:, k], pred["flow"][:, k]))
+            warped = _warp(true["flow_origin_occupancy"][:, k, ..., 0], pred["flow"][:, k])[..., None]
+            grounded = np.clip(p_obs + p_occ, 0, 1) * warped
+            all_truth = np.clip(t_obs + t_occ, 0, 1)
+            values["vehicles_flow_warped_occupancy_auc"].append(_keras_pr_auc(all_truth, grounded))
+            values["vehicles_flow_warped_occupancy_iou"].append(_soft_iou(all_truth, grounded))
+    return {**{name: float(np.mean(v, dtype=np.float64)) if v else 0.0 for name, v in values.items()}, **counts}
+
+
+def assert_metrics_close(ours: dict, theirs: dict, tolerance: float = 1e-5) -> None:
+    for name in METRIC_NAMES:
+        assert ours[name] == pytest.approx(theirs[name], abs=tolerance), name
+    for name in COUNT_NAMES:
+        assert ours[name] == theirs[name], name
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes
+
+def random_scene(rng: np.random.Generator, config: TaskConfig, batch: int = 1) -> tuple[dict, dict]:
+    """Sparse boxes moving one waypoint to the next, and a noisy prediction of them."""
+    k, h, w = config.num_waypoints, config.grid_height_cells, config.grid_width_cells
+    obs, occ, origin = (np.zeros((batch, k, h, w, 1), f32) for _ in range(3))
+    flow = np.zeros((batch, k, h, w, 2), f32)
+    for b in range(batch):
+        for _ in range(rng.integers(1, 6)):
+            y, x = rng.integers(0, h - 3), rng.integers(0, w - 3)
+            dy, dx = rng.integers(-2, 3), rng.integers(-2, 3)
+            target = occ if rng.random() < 0.3 else obs
+            def box(j: int) -> tuple[slice, slice]:
+                top, left = y + dy * j, x + dx * j
+                return slice(max(top, 0), max(top + 3, 0)), slice(max(left, 0), max(left + 3, 0))
+
+            for j in range(k):
+                target[(b, j, *box(j))] = 1
+                flow[(b, j, *box(j))] = (-dx + rng.normal(0, 0.1), -dy + rng.normal(0, 0.1))
+                origin[(b, j, *box(j - 1))] = 1
+    true = {"observed_occupancy": obs, "occluded_occupancy": occ, "flow": flow, "flow_origin_occupancy": origin}
+    pred = {
+        "observed_occupancy": np.clip(0.7 * obs + rng.uniform(0, 0.4, obs.shape), 0, 1).astype(f32),
+        "occluded_occupancy": rng.uniform(0, 0.3, occ.shape).astype(f32),
+        "flow": (flow + rng.normal(0, 0.7, flow.shape)).astype(f32),
+    }
+    return true, pred
+
+
+def golden(womd_dir: Path) -> tuple[dict, dict, dict]:
+    """The golden truth, the README's four predictions of it, and Waymo's metrics of them."""
+    grids = np.load(womd_dir / "golden" / "one_example_challenge_grids.npz")
+    stored = np.load(womd_dir / "golden" / "one_example_challenge_predictions.npz")
+    true = {key: grids[f"waypoint/vehicles/{key}"] for key in metrics.TRUE_KEYS}
+    obs, occ, flow = true["observed_occupancy"], true["occluded_occupancy"], true["flow"]
+    u8 = lambda key: stored[key].astype(f32) / f32(255)  # noqa: E731
+    predictions = {
+        "perfect": (obs, occ, flow),
+        "constant": (np.full_like(obs, f32(0.1)), np.full_like(obs, f32(0.05)), np.zeros_like(flow)),
+        "random": (u8("random_obs_u8"), u8("random_occ_u8"), stored["random_flow_half_cells_i8"].astype(f32) / f32(2)),
+        "noisy_truth": (np.clip(f32(0.7) * obs + f32(0.3) * u8("noisy_mix_u8"), 0, 1),
+                        np.clip(f32(0.5) * occ + f32(0.5) * u8("random_occ_u8"), 0, 1), flow + f32(0.5)),
+    }
+    predictions = {name: dict(zip(metrics.PRED_KEYS, arrays)) for name, arrays in predictions.items()}
+    expected = json.loads((womd_dir / "golden" / "one_example_challenge_metrics.json").read_text())
+    return true, predictions, expected
+
+
+def waymo_unit_case() -> tuple[dict, dict]:
+    box = np.zeros((4, 8, 256, 256, 1), f32)
+    true_box, pred_box = box.copy(), box.copy()
+    true_box[:, :, 100:120, 100:120] = 1
+    pred_box[:, :, 110:130, 110:130] = 1
+    true = {"observed_occupancy": true_box, "occluded_occupancy": f32(0.2) * true_box,
+            "flow": np.full((4, 8, 256, 256, 2), f32(0.5)), "flow_origin_occupancy": true_box}
+    pred = {"observed_occupancy": pred_box, "occluded_occupancy": f32(0.2) * pred_box,
+            "flow": np.full((4, 8, 256, 256, 2), f32(3.5))}
+    return true, pred
+
+
+# ---------------------------------------------------------------------------------------------
+# Against Waymo
+
+@pytest.mark.parametrize("name", ["perfect", "constant", "random", "noisy_truth"])
+def test_golden_metrics(womd_dir: Path, name: str) -> None:
+    true, predictions, expected = golden(womd_dir)
+    assert_metrics_close(compute_metrics(true, predictions[name], CHALLENGE), expected[name])
+
+
+def test_waymo_unit_case() -> None:
+    true, pred = waymo_unit_case()
+    expected = {
+        "vehicles_observed_auc": 0.0717172, "vehicles_occluded_auc": 0.0717172,
+        "vehicles_observed_iou": 0.142857149, "vehicles_occluded_iou": 0.0256410223,
+        "vehicles_flow_epe": 4.24263191, "vehicles_flow_warped_occupancy_auc": 0.131904349,
+        "vehicles_flow_warped_occupancy_iou": 0.105625018,
+    }
+    assert_metrics_close(compute_metrics(true, pred, CHALLENGE), {**expected, **dict.fromkeys(COUNT_NAMES, 8)})
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_matches_literal_port_on_random_scenes(seed: int) -> None:
+    true, pred = random_scene(np.random.default_rng(seed), SMALL, batch=3)
+    assert_metrics_close(compute_metrics(true, pred, SMALL), reference_numpy(true, pred, SMALL), 1e-6)
+
+
+# Values that stress the edges: signed zeros, bucket edges k/99 and their float neighbours, above 1.
+# (No negative values: with them a soft-IoU union can cancel to rounding noise, which no two
+# summation orders agree on; negative predictions are checked against the reference elsewhere.)
+_edges = [f32(i) / f32(99) for i in (0, 1, 2, 50, 98, 99)]
+_values = st.sampled_from([f32(0), f32(-0.0), f32(1), f32(1.5), f32(0.3), *_edges,
+                           *(np.nextafter(e, f32(2)) for e in _edges), *(np.nextafter(e, f32(0)) for e in _edges[1:])])
+
+
+@st.composite
+def _tiny_case(draw: st.DrawFn) -> tuple[dict, dict]:
+    batch = draw(st.integers(1, 3))
+    shape = (batch, TINY.num_waypoints, TINY.grid_height_cells, TINY.grid_width_cells)
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    pool = np.array([draw(_values) for _ in range(8)], f32)
+    sparse = lambda p: (rng.random(shape + (1,)) < p) * pool[rng.integers(0, 8, shape + (1,))]  # noqa: E731
+    steps = [f32(-0.0), f32(0.5), f32(-1.25), f32(2.7), f32(30)]
+    flow = (rng.random(shape + (2,)) < 0.3) * rng.choice(steps, shape + (2,))
+    true = {"observed_occupancy": sparse(0.2).astype(f32), "occluded_occupancy": sparse(0.05).astype(f32),
+            "flow": flow.astype(f32), "flow_origin_occupancy": sparse(0.2).astype(f32)}
+    pred = {"observed_occupancy": pool[rng.integers(0, 8, shape + (1,))], "occluded_occupancy": sparse(0.5).astype(f32),
+            "flow": rng.normal(0, draw(st.sampled_from([0.5, 3.0, 20.0])), shape + (2,)).astype(f32)}
+    return true, pred
+
+
+@settings(max_examples=60, deadline=None)
+@given(_tiny_case())
+def test_matches_literal_port_on_edge_values(case: tuple[dict, dict]) -> None:
+    true, pred = case
+    assert_metrics_close(compute_metrics(true, pred, TINY), reference_numpy(true, pred, TINY), 1e-6)
+
+
+def test_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> None:
+    true, pred = random_scene(np.random.default_rng(7), SMALL, batch=2)
+    whole = compute_metrics(true, pred, SMALL)
+    # 16 slices in chunks of 3: five full chunks and a remainder of one.
+    monkeypatch.setitem(metrics._CHUNK_CELLS, "cpu", 3 * SMALL.grid_height_cells * SMALL.grid_width_cells)
+    assert compute_metrics(true, pred, SMALL) == whole
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs and edge cases
+
+def test_inputs_numpy_torch_and_unbatched_agree(womd_dir: Path) -> None:
+    true, predictions, _ = golden(womd_dir)
+    pred = predictions["noisy_truth"]
+    expected = compute_metrics(true, pred, CHALLENGE)
+    as_torch = {key: torch.from_numpy(value) for key, value in pred.items()}
+    assert compute_metrics(true, as_torch, CHALLENGE) == expected
+    batched = {key: value[None] for key, value in true.items()}
+    assert compute_metrics(batched, pred, CHALLENGE) == expected
+
+
+def test_strided_and_misaligned_tensors() -> None:
+    true, pred = random_scene(np.random.default_rng(3), SMALL)
+    expected = compute_metrics(true, pred, SMALL)
+    flow = torch.from_numpy(true["flow"])
+    storage = torch.zeros(flow.numel() + 1)
+    misaligned = storage[1:].view(flow.shape).copy_(flow)  # odd storage offset
+    transposed = torch.from_numpy(np.ascontiguousarray(pred["flow"].transpose(0, 1, 3, 2, 4))).transpose(2, 3)
+    assert compute_metrics({**true, "flow": misaligned}, {**pred, "flow": transposed}, SMALL) == expected
+
+
+def test_empty_truth_scores_zero() -> None:
+    true, pred = random_scene(np.random.default_rng(0), SMALL)
+    empty = {key: np.zeros_like(value) for key, value in true.items()}
+    assert compute_metrics(empty, pred, SMALL) == {**dict.fromkeys(METRIC_NAMES, 0.0), **dict.fromkeys(COUNT_NAMES, 0)}
+
+
+def test_all_zero_prediction() -> None:
+    true, _ = waymo_unit_case()
+    zeros = {key: np.zeros_like(true[key]) for key in metrics.PRED_KEYS}
+    result = compute_metrics(true, zeros, CHALLENGE)
+    prevalence = 400 / 65536  # every cell in bucket 0: precision = prevalence at every recall
+    assert result["vehicles_observed_auc"] == pytest.approx(prevalence, rel=1e-6)
+    assert result["vehicles_flow_warped_occupancy_auc"] == pytest.approx(prevalence, rel=1e-6)
+    assert result["vehicles_observed_iou"] == result["vehicles_flow_warped_occupancy_iou"] == 0
+    assert result["vehicles_flow_epe"] == pytest.approx(np.sqrt(0.5), rel=1e-6)
+    assert result == pytest.approx(reference_numpy(true, zeros, CHALLENGE), abs=1e-6)
+
+
+def test_out_of_range_probabilities_clip_for_auc_only() -> None:
+    true, pred = random_scene(np.random.default_rng(4), SMALL)
+    rng = np.random.default_rng(5)
+    wild = {**pred, "observed_occupancy": rng.uniform(-1, 2, pred["observed_occupancy"].shape).astype(f32)}
+    clipped = {**wild, "observed_occupancy": np.clip(wild["observed_occupancy"], 0, 1)}
+    ours, ours_clipped = compute_metrics(true, wild, SMALL), compute_metrics(true, clipped, SMALL)
+    assert ours["vehicles_observed_auc"] == ours_clipped["vehicles_observed_auc"]
+    assert ours["vehicles_observed_iou"] != ours_clipped["vehicles_observed_iou"]  # IoU uses raw values
+    assert_metrics_close(ours, reference_numpy(true, wild, SMALL), 1e-6)
+
+
+def test_negative_zero_flow_is_no_flow() -> None:
+    true, pred = random_scene(np.random.default_rng(6), SMALL)
+    signed = {**true, "flow": np.where(true["flow"] == 0, f32(-0.0), true["flow"])}
+    assert compute_metrics(signed, pred, SMALL) == compute_metrics(true, pred, SMALL)
+
+
+@pytest.mark.parametrize(("role", "key", "value"), [
+    ("pred", "observed_occupancy", np.nan), ("pred", "flow", np.nan), ("pred", "occluded_occupancy", np.inf),
+    ("true", "flow_origin_occupancy", np.nan), ("true", "flow", -np.inf), ("true", "observed_occupancy", np.nan),
+])
+def test_non_finite_input_is_a_clear_error(role: str, key: str, value: float) -> None:
+    true, pred = random_scene(np.random.default_rng(1), SMALL)
+    arrays = true if role == "true" else pred
+    arrays[key] = arrays[key].copy()
+    arrays[key][0, 3, 5, 7, 0] = value
+    with pytest.raises(MetricsError, match=rf"{role}\['{key}'\] holds NaN or infinite values"):
+        compute_metrics(true, pred, SMALL)
+
+
+def test_huge_finite_flow_is_no_error() -> None:
+    true, pred = random_scene(np.random.default_rng(2), SMALL)
+    pred["flow"] = np.full_like(pred["flow"], f32(3e38))
+    assert_metrics_close(compute_metrics(true, pred, SMALL), reference_numpy(true, pred, SMALL), 1e-6)
+
+
+def test_bad_inputs_name_the_key() -> None:
+    true, pred = random_scene(np.random.default_rng(0), SMALL)
+    with pytest.raises(MetricsError, match=r"pred\['flow'\] is missing"):
+        compute_metrics(true, {k: v for k, v in pred.items() if k != "flow"}, SMALL)
+    with pytest.raises(MetricsError, match=r"true\['observed_occupancy'\] has shape"):
+        compute_metrics({**true, "observed_occupancy": true["observed_occupancy"][:, :4]}, pred, SMALL)
+    with pytest.raises(MetricsError, match="scene"):
+        compute_metrics(true, {k: np.concatenate([v, v]) for k, v in pred.items()}, SMALL)
+
+
+# ---------------------------------------------------------------------------------------------
+# The data-set accumulator
+
+def _scenes(count: int, seed: int = 0) -> list[tuple[dict, dict]]:
+    rng = np.random.default_rng(seed)
+    return [random_scene(rng, SMALL) for _ in range(count)]
+
+
+def _batch(scenes: list[tuple[dict, dict]]) -> tuple[dict, dict]:
+    return tuple({key: np.concatenate([scene[i][key] for scene in scenes]) for key in scenes[0][i]} for i in range(2))
+
+
+def test_accumulator_is_the_mean_of_single_scene_calls() -> None:
+    scenes = _scenes(7)
+    accumulator = MetricsAccumulator(SMALL)
+    for part in (scenes[:1], scenes[1:4], scenes[4:]):  # batches of 1, 3 and 3 scenes
+        accumulator.update(*_batch(part))
+    singles = [compute_metrics(true, pred, SMALL) for true, pred in scenes]
+    result = accumulator.compute()
+    for name in METRIC_NAMES + COUNT_NAMES:
+        assert result[name] == pytest.approx(np.mean([single[name] for single in singles]), abs=1e-6), name
+
+
+def test_pooled_accumulator_is_one_big_batch() -> None:
+    scenes = _scenes(5, seed=1)
+    accumulator = MetricsAccumulator(SMALL, pooled=True)
+    for true, pred in scenes:
+        accumulator.update(true, pred)
+    assert accumulator.compute() == pytest.approx(compute_metrics(*_batch(scenes), SMALL), abs=1e-7)
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_accumulators_merge(pooled: bool) -> None:
+    scenes = _scenes(4, seed=2)
+    whole, first, second = (MetricsAccumulator(SMALL, pooled=pooled) for _ in range(3))
+    for i, scene in enumerate(scenes):
+        whole.update(*scene)
+        (first if i % 2 else second).update(*scene)
+    first.merge(second)
+    assert first.compute() == pytest.approx(whole.compute(), abs=1e-12)
+    with pytest.raises(MetricsError):
+        first.merge(MetricsAccumulator(SMALL, pooled=not pooled))
+    first.reset()
+    assert first.compute() == {**dict.fromkeys(METRIC_NAMES, 0.0), **dict.fromkeys(COUNT_NAMES, 0)}
+
+
+_DDP_WORKER = textwrap.dedent("""
+    import json, sys
+    import numpy as np, torch.distributed as dist
+    sys.path.insert(0, {tests!r})
+    from test_metrics import SMALL, _scenes
+    from ofmpnet.metrics import MetricsAccumulator
+    rank = int(sys.argv[1])
+    dist.init_process_group("gloo", init_method={store!r}, rank=rank, world_size=2)
+    results = {{}}
+    for pooled in (False, True):
+        accumulator = MetricsAccumulator(SMALL, pooled=pooled)
+        for true, pred in _scenes(5, seed=3)[rank::2]:  # 3 scenes on rank 0, 2 on rank 1
+            accumulator.update(true, pred)
+        results[str(pooled)] = accumulator.compute()
+    dist.destroy_process_group()
+    print(json.dumps(results))
+""")
+
+
+def test_accumulator_across_two_gloo_processes(tmp_path: Path) -> None:
+    script = tmp_path / "worker.py"
+    script.write_text(_DDP_WORKER.format(tests=str(Path(__file__).parent), store=f"file://{tmp_path / 'store'}"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    workers = [subprocess.Popen([sys.executable, str(script), str(rank)], stdout=subprocess.PIPE, env=env, text=True)
+               for rank in range(2)]
+    outputs = [worker.communicate(timeout=300)[0] for worker in workers]
+    assert [worker.returncode for worker in workers] == [0, 0]
+    for pooled in (False, True):
+        single = MetricsAccumulator(SMALL, pooled=pooled)
+        for true, pred in _scenes(5, seed=3):
+            single.update(true, pred)
+        expected = single.compute()
+        for output in outputs:
+            assert json.loads(output)[str(pooled)] == pytest.approx(expected, abs=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI entry point and devices
+
+def test_metrics_command(womd_dir: Path, tmp_path: Path) -> None:
+    true, predictions, expected = golden(womd_dir)
+    np.savez(tmp_path / "truth.npz", **{f"waypoint/vehicles/{key}": value for key, value in true.items()})
+    np.savez(tmp_path / "pred.npz", **predictions["random"])
+    result = metrics_command(tmp_path / "truth.npz", tmp_path / "pred.npz", womd_dir / "challenge_config.textproto")
+    assert_metrics_close(result, expected["random"])
+    json.dumps(result)
+    np.savez(tmp_path / "bad.npz", flow=predictions["random"]["flow"])
+    with pytest.raises(MetricsError, match="observed_occupancy"):
+        metrics_command(tmp_path / "truth.npz", tmp_path / "bad.npz", CHALLENGE)
+    with pytest.raises(MetricsError, match="not a readable npz"):
+        metrics_command(tmp_path / "missing.npz", tmp_path / "pred.npz", CHALLENGE)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu(womd_dir: Path) -> None:
+    true, predictions, expected = golden(womd_dir)
+    for name, pred in predictions.items():
+        cuda = {key: torch.from_numpy(value).cuda() for key, value in pred.items()}
+        result = compute_metrics(true, cuda, CHALLENGE)
+        assert_metrics_close(result, expected[name])
+        assert result == pytest.approx(compute_metrics(true, pred, CHALLENGE), abs=1e-6)
