@@ -1,4 +1,5 @@
-"""`ofmpnet` command line: `ofmpnet grids ...`, `ofmpnet metrics ...`."""
+"""`ofmpnet` command line: `ofmpnet grids ...`, `ofmpnet metrics ...`, `ofmpnet simulate ...`,
+`ofmpnet models`."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import argparse
 import json
 import logging
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,6 +18,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.config import ConfigError, TaskConfig
 from ofmpnet.data import OfmpnetDataError, read_scenes
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
+from ofmpnet.sim import command as simulate_command
 
 GRID_KEY_SETS = {"all": ALL_KEYS, "training": TRAINING_KEYS}
 
@@ -45,6 +48,52 @@ def _metrics(args: argparse.Namespace) -> int:
     return 0
 
 
+def model_card(name: str, preset: str, threads: int, repeat: int) -> dict[str, object]:
+    """Parameters, multiply-adds and CPU forward latency (batch 1, no gradients, best of `repeat`
+    after a warm-up; `repeat` 0 skips it) of model `name` at `preset`."""
+    import torch
+
+    from ofmpnet import models
+    from ofmpnet.models.registry import count_macs, count_parameters
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        model = models.create(name, preset).eval()
+        inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(0))
+        task = model.feature_config.task
+        card: dict[str, object] = {
+            "model": name, "params": count_parameters(model), "macs": count_macs(model, inputs),
+            "grid": f"{task.grid_height_cells}x{task.grid_width_cells}", "latency_ms": None,
+        }
+        if repeat:
+            best = float("inf")
+            with torch.no_grad():
+                for _ in range(repeat + 1):
+                    start = time.perf_counter()
+                    model(inputs)
+                    best = min(best, time.perf_counter() - start)
+            card["latency_ms"] = round(1000 * best, 1)
+        return card
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _models(args: argparse.Namespace) -> int:
+    from ofmpnet import models
+
+    names = args.names or models.list_models()
+    cards = [model_card(name, args.preset, args.threads, args.repeat) for name in names]
+    if args.json:
+        print(json.dumps(cards, indent=2))
+        return 0
+    print(f"{'model':<22} {'grid':>8} {'params (M)':>11} {'GMACs':>8} {f'CPU ms ({args.threads} thr)':>15}")
+    for card in cards:
+        latency = "-" if card["latency_ms"] is None else f"{card['latency_ms']:.0f}"
+        print(f"{card['model']:<22} {card['grid']:>8} {card['params'] / 1e6:>11.2f} {card['macs'] / 1e9:>8.1f} {latency:>15}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ofmpnet", description="Occupancy and flow prediction toolkit.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -65,6 +114,19 @@ def build_parser() -> argparse.ArgumentParser:
     metrics.add_argument("--pred", required=True, help="npz with observed_occupancy, occluded_occupancy, flow")
     metrics.add_argument("--config", required=True, help="task config: Waymo textproto or our YAML")
     metrics.set_defaults(run=_metrics)
+
+    simulate = commands.add_parser("simulate", help="write a synthetic WOMD-like data set; --stats PATH describes one")
+    simulate_command.add_arguments(simulate)
+    simulate.set_defaults(run=simulate_command.run)
+
+    zoo = commands.add_parser("models", help="table of every model: parameters, multiply-adds, CPU latency")
+    zoo.add_argument("names", nargs="*", help="models to show (default: all registered)")
+    zoo.add_argument("--preset", choices=["paper", "small"], default="paper",
+                     help="model size (default: paper, the 256x256 challenge grid)")
+    zoo.add_argument("--threads", type=int, default=2, help="CPU threads for the latency (default: 2)")
+    zoo.add_argument("--repeat", type=int, default=3, help="timed forwards, best kept; 0: no latency (default: 3)")
+    zoo.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    zoo.set_defaults(run=_models)
     return parser
 
 

@@ -1,0 +1,36 @@
+"""`ofmpnet simulate` run as a user would: writing a data set, describing it, refusing bad arguments."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from ofmpnet.cli import main
+
+
+def test_simulate_writes_a_dataset_and_describes_it(tmp_path, capsys):
+    out = tmp_path / "world"
+    code = main(["simulate", "--out", str(out), "--scenes", "2", "--seed", "1", "--splits", "validation,testing", "--quiet"])
+    assert code == 0
+    assert json.loads(capsys.readouterr().out) == {
+        "written": {"validation": 2, "testing": 2}, "out": str(out), "format": "tf_example"}
+    assert (out / "tf_example" / "validation" / "validation_tfexample.tfrecord-00000-of-00001").is_file()
+    assert len((out / "occupancy_flow_challenge" / "testing_scenario_ids.txt").read_text().split()) == 2
+    assert main(["simulate", "--stats", str(out), "--real", str(out / "tf_example" / "testing" / "*")]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["synthetic"]["scenes"] == figures["real"]["scenes"] == 2
+    assert figures["real"]["moving_vehicles_within_8s"]["counted"] == 0  # the testing split has no future
+    assert abs(sum(figures["synthetic"]["speed_histogram"]["share"]) - 1) < 1e-3
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--scenes", "2"], "needs --out and --scenes"),
+    (["--out", "X", "--scenes", "2", "--shards", "3"], "3 shards for 2 scenes"),
+    (["--out", "X", "--scenes", "2", "--splits", "train"], "unknown or no splits"),
+    (["--out", "X", "--scenes", "0"], "must be >= 1"),
+])
+def test_simulate_rejects_bad_arguments(tmp_path, capsys, arguments, message):
+    arguments = [str(tmp_path / a) if a == "X" else a for a in arguments]
+    assert main(["simulate", *arguments, "--quiet"]) == 2
+    assert message in capsys.readouterr().err
