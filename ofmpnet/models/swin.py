@@ -63,7 +63,7 @@ class SwinEncoder(nn.Module):
         occupancy_channels = len(HISTORY_OCCUPANCY_CHANNELS) * config.num_history_steps
         self.occupancy_embed = PatchEmbed(occupancy_channels, embed_dim, patch_size)
         self.map_embed = PatchEmbed(len(ROAD_MAP_CHANNELS), embed_dim, patch_size)
-        self.flow_embed = PatchEmbed(2, embed_dim, patch_size)
+        self.flow_embed = PatchEmbed(3, embed_dim, patch_size)
         self.flow_norm = nn.LayerNorm(embed_dim)
         self.flow_stage = SwinStage(embed_dim, depths[0], num_heads[0], grid, window, mlp_ratio, rates[: depths[0]])
         self.norm = nn.LayerNorm(embed_dim)
@@ -87,7 +87,7 @@ class SwinEncoder(nn.Module):
         road = self.map_embed(inputs.road_map)  # [B, H/p, W/p, C], padded into the input grid
         road = F.pad(road, (0, 0, left, x.shape[2] - left - road.shape[2], top, x.shape[1] - top - road.shape[1]))
         x = self.norm(x + road)
-        flow, flow_skip = self.flow_stage(self.flow_norm(self.flow_embed(inputs.history_flow)))
+        flow, flow_skip = self.flow_stage(self.flow_norm(self.flow_embed(_flow_features(inputs.history_flow))))
         skips = [self._crop(flow_skip, p)]
         for i, stage in enumerate(self.stages):
             x, skip = stage(x)
@@ -95,6 +95,18 @@ class SwinEncoder(nn.Module):
                 x = x + flow
             skips.append(self._crop(skip, p << i))
         return skips
+
+
+_FLOW_SCALE_CELLS = 16.0  # a typical vehicle displacement over one second, in grid cells
+
+
+def _flow_features(flow: torch.Tensor) -> torch.Tensor:
+    """[B, 2, H, W] flow in cells -> [B, 3, H, W]: (dx, dy) / 16 and log(1 + |flow|).
+
+    The patch embedding's LayerNorm is blind to a patch's overall scale, so (dx, dy) alone would keep
+    only the direction of motion; the log magnitude is not proportional to it and keeps the speed.
+    """
+    return torch.cat((flow / _FLOW_SCALE_CELLS, torch.log1p(flow.norm(dim=1, keepdim=True))), dim=1)
 
 
 def _conv(in_channels: int, out_channels: int) -> nn.Sequential:

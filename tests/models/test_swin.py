@@ -170,3 +170,21 @@ def test_convlstm_runs_a_sequence_and_carries_state():
     assert torch.allclose(step[0], hidden[:, 0])
     with pytest.raises(ValueError):
         ConvLSTMCell(3, 4, kernel_size=2)
+
+
+def test_flow_branch_tells_speeds_apart():
+    """The flow patch embedding normalises each patch; the speed must survive it (the original kept only
+    the direction of motion)."""
+    from ofmpnet.models.swin import _flow_features
+
+    model = models.create("ofmpnet_swin_t", preset="small").eval()
+    encoder = model.encoder
+    embeddings = []
+    for speed in (5.0, 20.0, 80.0):
+        flow = torch.zeros(1, 2, 16, 16)
+        flow[:, 0] = speed
+        with torch.no_grad():
+            embeddings.append(encoder.flow_norm(encoder.flow_embed(_flow_features(flow))).flatten())
+    similarity = torch.nn.functional.cosine_similarity
+    assert similarity(embeddings[0], embeddings[1], dim=0) < 0.99
+    assert similarity(embeddings[1], embeddings[2], dim=0) < 0.99
