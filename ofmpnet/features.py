@@ -218,9 +218,8 @@ def _pad_stack(arrays: list[np.ndarray], fill: float | int | bool, device: torch
 
 def _to_cells(frame: SdcFrame, x: torch.Tensor, y: torch.Tensor, task: TaskConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """SDC-frame meters -> integer (row, col) of the task grid, Waymo's rounding; may be off the grid."""
-    col = torch.round(x * frame.ppm).long() + task.sdc_x_in_grid
-    row = torch.round(-y * frame.ppm).long() + task.sdc_y_in_grid
-    return row, col
+    col, row, _ = frame.to_cells(x, y)
+    return row.long() + task.sdc_y_in_grid, col.long() + task.sdc_x_in_grid
 
 
 def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.Tensor:
