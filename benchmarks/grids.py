@@ -35,13 +35,12 @@ def time_ours(scenes: list, config: TaskConfig, keys: tuple[str, ...], repeat: i
     for scene in scenes:
         build_grids(scene, config, keys, device=device)
         best = float("inf")
-        for _ in range(repeat):
+        for _ in range(max(repeat, 1)):
             start = time.perf_counter()
-            grids = build_grids(scene, config, keys, device=device)
+            build_grids(scene, config, keys, device=device)
             if device.startswith("cuda"):
                 torch.cuda.synchronize()
             best = min(best, time.perf_counter() - start)
-        del grids
         seconds.append(best)
     return seconds
 
