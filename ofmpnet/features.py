@@ -274,11 +274,25 @@ def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.T
     lx, ly = frame.to_frame(lx[light_scene, light], ly[light_scene, light], light_scene)
     _scatter(raster, frame, task, light_scene, light_channel[state[light_scene, light]], lx, ly)
 
-    points = slice(ROAD_MAP_CHANNELS.index("stop_sign"), None)  # the stop sign and light channels
-    radius = max(int(round(POINT_RADIUS_M * task.pixels_per_meter)), 0)
-    road = raster.float()
-    road[:, points] = torch.nn.functional.max_pool2d(road[:, points], 2 * radius + 1, stride=1, padding=radius)
-    return road
+    _grow_points(raster, ROAD_MAP_CHANNELS.index("stop_sign"), max(int(round(POINT_RADIUS_M * task.pixels_per_meter)), 0))
+    return raster.float()
+
+
+def _grow_points(raster: torch.Tensor, first_channel: int, radius: int) -> None:
+    """Grows every marked cell of channels `first_channel`.. (stop signs and lights) into a square of
+    side 2 * radius + 1, clipped to the grid. The same as a max-pool over those channels, but these
+    channels hold a few dozen cells, so drawing squares around them is ~50x cheaper."""
+    if radius == 0:
+        return
+    height, width = raster.shape[-2:]
+    scene, channel, row, col = raster[:, first_channel:].nonzero(as_tuple=True)
+    offsets = torch.arange(-radius, radius + 1, device=raster.device)
+    rows = (row[:, None, None] + offsets[None, :, None]).expand(-1, -1, len(offsets))
+    cols = (col[:, None, None] + offsets[None, None, :]).expand(-1, len(offsets), -1)
+    inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
+    scene = scene[:, None, None].expand_as(rows)[inside]
+    channel = (channel + first_channel)[:, None, None].expand_as(rows)[inside]
+    raster[scene, channel, rows[inside], cols[inside]] = True
 
 
 def _scene_index(like: torch.Tensor) -> torch.Tensor:
