@@ -193,18 +193,16 @@ def _history_grids(scenes: list[Scene], config: FeatureConfig, device: torch.dev
             for field in ("past_occupancy", "current_occupancy")]
     grids = build_grids(scenes, input_task(config), keys=keys + ["timestep/vehicles/current_flow"], device=device)
 
-    def steps(name: str) -> torch.Tensor:  # [B, T, Hin, Win] bool
-        history = torch.cat([grids[f"timestep/{name}/past_occupancy"], grids[f"timestep/{name}/current_occupancy"]], dim=-1)
-        return history.permute(0, 3, 1, 2)
-
-    channels = []
-    for group in HISTORY_OCCUPANCY_CHANNELS:
-        occupied = steps(names[group][0])
-        for name in names[group][1:]:
-            occupied = occupied | steps(name)
-        channels.append(occupied)
-    flow = grids["timestep/vehicles/current_flow"][:, :, :, 0].permute(0, 3, 1, 2).contiguous()  # [B, 2, Hin, Win]
-    return torch.stack(channels, dim=1).float(), flow
+    flow = grids["timestep/vehicles/current_flow"]  # [B, Hin, Win, 1, 2]
+    b, h, w = flow.shape[:3]
+    history = torch.empty((b, len(HISTORY_OCCUPANCY_CHANNELS), config.num_history_steps, h, w), device=flow.device)
+    for channel, group in enumerate(HISTORY_OCCUPANCY_CHANNELS):
+        for field, steps in (("past_occupancy", slice(0, -1)), ("current_occupancy", slice(-1, None))):
+            occupied = grids[f"timestep/{names[group][0]}/{field}"]  # [B, Hin, Win, steps] bool
+            for name in names[group][1:]:
+                occupied = occupied | grids[f"timestep/{name}/{field}"]
+            history[:, channel, steps].copy_(occupied.permute(0, 3, 1, 2))  # bool -> float32 in the copy
+    return history, flow[:, :, :, 0].permute(0, 3, 1, 2).contiguous()
 
 
 def _pad_stack(arrays: list[np.ndarray], fill: float | int | bool, device: torch.device) -> torch.Tensor:
