@@ -25,7 +25,7 @@ import torch
 
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
-from ofmpnet.grids import SceneBatch, SdcFrame, build_grids
+from ofmpnet.grids import SceneBatch, SdcFrame, build_grids, stack_padded
 
 # Channels of `ModelInputs.road_map`, in order.
 ROAD_MAP_CHANNELS = (
@@ -205,15 +205,6 @@ def _history_grids(scenes: list[Scene], config: FeatureConfig, device: torch.dev
     return history, flow[:, :, :, 0].permute(0, 3, 1, 2).contiguous()
 
 
-def _pad_stack(arrays: list[np.ndarray], fill: float | int | bool, device: torch.device) -> torch.Tensor:
-    """[B, max length, ...] of per-scene arrays padded with `fill`."""
-    length = max(len(array) for array in arrays)
-    out = np.full((len(arrays), length) + arrays[0].shape[1:], fill, dtype=arrays[0].dtype)
-    for i, array in enumerate(arrays):
-        out[i, : len(array)] = array
-    return torch.from_numpy(out).to(device)
-
-
 def _to_cells(frame: SdcFrame, x: torch.Tensor, y: torch.Tensor, task: TaskConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """SDC-frame meters -> integer (row, col) of the task grid, Waymo's rounding; may be off the grid."""
     col, row, _ = frame.to_cells(x, y)
@@ -227,8 +218,8 @@ def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.T
     b, h, w = len(scenes), task.grid_height_cells, task.grid_width_cells
     px, py = frame.to_frame(frame.batch.roadgraph_x, frame.batch.roadgraph_y, _scene_index(frame.batch.roadgraph_x))
     valid = frame.batch.roadgraph_valid
-    kind = _pad_stack([scene.roadgraph_type for scene in scenes], -1, device)
-    ident = _pad_stack([scene.roadgraph_id for scene in scenes], -1, device)
+    kind = stack_padded([scene.roadgraph_type for scene in scenes], -1, device)
+    ident = stack_padded([scene.roadgraph_id for scene in scenes], -1, device)
     channel_of_type = torch.full((_NUM_ROAD_TYPES,), -1, dtype=torch.long, device=device)
     for name, types in ROAD_TYPES.items():
         channel_of_type[list(types)] = ROAD_MAP_CHANNELS.index(name)
@@ -262,10 +253,10 @@ def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.T
     _scatter(raster, frame, task, drawn_scene, channel[drawn_scene, drawn], px[drawn_scene, drawn], py[drawn_scene, drawn])
 
     # Current traffic-light states at their stop points.
-    light_valid = _pad_stack([scene.traffic_light_valid[CURRENT_STEP] for scene in scenes], False, device)
-    light_state = _pad_stack([scene.traffic_light_state[CURRENT_STEP] for scene in scenes], 0, device)
-    lx = _pad_stack([scene.traffic_light_x[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
-    ly = _pad_stack([scene.traffic_light_y[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
+    light_valid = stack_padded([scene.traffic_light_valid[CURRENT_STEP] for scene in scenes], False, device)
+    light_state = stack_padded([scene.traffic_light_state[CURRENT_STEP] for scene in scenes], 0, device)
+    lx = stack_padded([scene.traffic_light_x[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
+    ly = stack_padded([scene.traffic_light_y[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
     light_channel = torch.tensor([ROAD_MAP_CHANNELS.index(name) for name in _LIGHT_CHANNEL_OF_STATE], device=device)
     state = torch.where((light_state >= 0) & (light_state < len(light_channel)), light_state, 0)
     light_scene, light = light_valid.nonzero(as_tuple=True)
@@ -322,8 +313,8 @@ def _agents(
     device = batch.x.device
     valid = batch.valid[:, :, :t]
     x, y = frame.to_frame(batch.x[:, :, :t], batch.y[:, :, :t], _scene_index(batch.x[:, :, 0])[..., None].expand_as(valid))
-    vx = _pad_stack([scene.velocity_x[:, :t].astype(np.float32) for scene in scenes], 0.0, device)
-    vy = _pad_stack([scene.velocity_y[:, :t].astype(np.float32) for scene in scenes], 0.0, device)
+    vx = stack_padded([scene.velocity_x[:, :t].astype(np.float32) for scene in scenes], 0.0, device)
+    vy = stack_padded([scene.velocity_y[:, :t].astype(np.float32) for scene in scenes], 0.0, device)
     yaw = batch.bbox_yaw[:, :, :t]
     if task.normalize_sdc_yaw:
         cos, sin = frame.cos[:, None, None], frame.sin[:, None, None]

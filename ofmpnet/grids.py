@@ -93,31 +93,34 @@ class SceneBatch:
     def from_scenes(cls, scenes: Sequence[Scene], device: torch.device | str | None = None) -> SceneBatch:
         if not scenes:
             raise ValueError("build_grids needs at least one scene")
-        num_agents = max(scene.num_agents for scene in scenes)
-        num_points = max(len(scene.roadgraph_valid) for scene in scenes)
-
-        def stack(values: list[np.ndarray], dtype: np.dtype, length: int) -> torch.Tensor:
-            padded = np.zeros((len(values), length) + values[0].shape[1:], dtype=dtype)
-            for i, value in enumerate(values):
-                padded[i, : len(value)] = value
-            return torch.from_numpy(padded).to(device)
-
         sdc = [scene.sdc_index for scene in scenes]
         fields = {
-            name: stack([getattr(scene, name) for scene in scenes], np.float32, num_agents)
+            name: stack_padded([getattr(scene, name) for scene in scenes], 0, device, np.float32)
             for name in ("x", "y", "bbox_yaw", "length", "width")
         }
         return cls(
             **fields,
-            valid=stack([scene.valid for scene in scenes], np.bool_, num_agents),
-            agent_type=stack([scene.agent_type for scene in scenes], np.int64, num_agents),
+            valid=stack_padded([scene.valid for scene in scenes], 0, device, np.bool_),
+            agent_type=stack_padded([scene.agent_type for scene in scenes], 0, device, np.int64),
             sdc_x=_float32([scene.x[i, CURRENT_STEP] for scene, i in zip(scenes, sdc)], device),
             sdc_y=_float32([scene.y[i, CURRENT_STEP] for scene, i in zip(scenes, sdc)], device),
             sdc_yaw=_float32([scene.bbox_yaw[i, CURRENT_STEP] for scene, i in zip(scenes, sdc)], device),
-            roadgraph_x=stack([scene.roadgraph_xyz[:, 0] for scene in scenes], np.float32, num_points),
-            roadgraph_y=stack([scene.roadgraph_xyz[:, 1] for scene in scenes], np.float32, num_points),
-            roadgraph_valid=stack([scene.roadgraph_valid for scene in scenes], np.bool_, num_points),
+            roadgraph_x=stack_padded([scene.roadgraph_xyz[:, 0] for scene in scenes], 0, device, np.float32),
+            roadgraph_y=stack_padded([scene.roadgraph_xyz[:, 1] for scene in scenes], 0, device, np.float32),
+            roadgraph_valid=stack_padded([scene.roadgraph_valid for scene in scenes], 0, device, np.bool_),
         )
+
+
+def stack_padded(
+    arrays: Sequence[np.ndarray], fill: float | int | bool, device: torch.device | str | None = None,
+    dtype: type | None = None,
+) -> torch.Tensor:
+    """[B, max length, ...] tensor of per-scene arrays (of `dtype`, default the first's), padded with `fill`."""
+    length = max(len(array) for array in arrays)
+    out = np.full((len(arrays), length) + arrays[0].shape[1:], fill, dtype=dtype or arrays[0].dtype)
+    for i, array in enumerate(arrays):
+        out[i, : len(array)] = array
+    return torch.from_numpy(out).to(device)
 
 
 def _float32(values: Sequence[float] | np.ndarray, device: torch.device | str | None) -> torch.Tensor:
