@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NamedTuple, TypeVar
 
@@ -27,11 +26,11 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from ofmpnet.data.errors import ErrorPolicy, OfmpnetDataError, RecordError
-from ofmpnet.data.io import PathSpec, expand_paths, parse_scene
+from ofmpnet.data.errors import ErrorPolicy, OfmpnetDataError
+from ofmpnet.data.io import PathSpec, expand_paths, scenes_of_file
 from ofmpnet.data.scenario import ConversionConfig
 from ofmpnet.data.scene import Scene
-from ofmpnet.data.tfrecord import Compression, TFRecordReader
+from ofmpnet.data.tfrecord import Compression
 from ofmpnet.features import FeatureConfig, ModelInputs, build_inputs
 from ofmpnet.grids import build_grids
 from ofmpnet.losses import WAYPOINT_KEYS, Targets
@@ -188,21 +187,10 @@ class SceneShards(IterableDataset):
                 return by_file or (index + position) % consumers == consumer
 
             policy = _SharePolicy(owns)
-            if os.path.getsize(path) == 0:
-                # A valid TFRecord of no records, but as a data shard almost surely a failed copy.
-                policy.handle(RecordError("empty file (0 bytes, no records)", path=path), count=False)
-                continue
-            with TFRecordReader(path, compression=self.compression, on_error=policy) as records:
-                for record in records:
-                    if not owns(record.index):
-                        continue
-                    try:
-                        scene = parse_scene(record.data, self.conversion)
-                    except OfmpnetDataError as error:
-                        policy.handle(error.locate(path, record.index, record.offset))
-                        continue
-                    count += 1
-                    yield scene
+            for scene in scenes_of_file(path, compression=self.compression, config=self.conversion, policy=policy,
+                                        wanted=owns):
+                count += 1
+                yield scene
             self.skipped += policy.skipped
         level = logging.WARNING if self.skipped else logging.INFO
         logger.log(level, "consumer %d of %d, epoch %d: %d scenes read, %d records skipped (%s split)",

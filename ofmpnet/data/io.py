@@ -5,7 +5,7 @@ from __future__ import annotations
 import glob
 import logging
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 
 from google.protobuf import unknown_fields
 from google.protobuf.message import DecodeError
@@ -107,18 +107,33 @@ def _iterate(
     files: list[str], compression: Compression, config: ConversionConfig | None, policy: ErrorPolicy
 ) -> Iterator[Scene]:
     for path in files:
-        if os.path.getsize(path) == 0:
-            # A valid TFRecord file of no records, but as a data shard almost surely a failed copy.
-            policy.handle(RecordError("empty file (0 bytes, no records)", path=path), count=False)
-            continue
-        with TFRecordReader(path, compression=compression, on_error=policy) as records:
-            for record in records:
-                try:
-                    scene = parse_scene(record.data, config)
-                except OfmpnetDataError as error:
-                    policy.handle(error.locate(path, record.index, record.offset))
-                    continue
-                yield scene
+        yield from scenes_of_file(path, compression=compression, config=config, policy=policy)
+
+
+def scenes_of_file(
+    path: str,
+    *,
+    compression: Compression,
+    config: ConversionConfig | None,
+    policy: ErrorPolicy,
+    wanted: Callable[[int], bool] | None = None,
+) -> Iterator[Scene]:
+    """The Scenes of one TFRecord file, errors handed to `policy`; records whose index `wanted` rejects
+    are framed (CRC-checked) but not parsed."""
+    if os.path.getsize(path) == 0:
+        # A valid TFRecord file of no records, but as a data shard almost surely a failed copy.
+        policy.handle(RecordError("empty file (0 bytes, no records)", path=path), count=False)
+        return
+    with TFRecordReader(path, compression=compression, on_error=policy) as records:
+        for record in records:
+            if wanted is not None and not wanted(record.index):
+                continue
+            try:
+                scene = parse_scene(record.data, config)
+            except OfmpnetDataError as error:
+                policy.handle(error.locate(path, record.index, record.offset))
+                continue
+            yield scene
 
 
 def read_scenes(
