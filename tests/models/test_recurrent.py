@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-import ofmpnet.models.recurrent  # noqa: F401  (registers the family)
 from ofmpnet import models
 
 RECURRENT = ("ofmpnet_lstm", "ofmpnet_ca_lstm")

@@ -6,8 +6,6 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-import ofmpnet.models.baseline  # noqa: F401  (registers cv)
-import ofmpnet.models.unets  # noqa: F401  (registers the family)
 from ofmpnet import models
 from ofmpnet.models.unets import RecurrentConv, shift_groups
 
