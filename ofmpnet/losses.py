@@ -4,6 +4,7 @@ For model output [B, K, 4, H, W] (`features.OUTPUT_CHANNELS`) and `Targets` (Way
 vehicles), the loss is
 
     lambda_O * (occ(observed) + occ(occluded)) + lambda_F * flow + lambda_W * trace
+        + lambda_I * iou(observed) + lambda_T * iou(trace)
 
 - occ: per-cell sigmoid focal loss (alpha, gamma) plus binary cross-entropy, averaged over cells and
   waypoints;
@@ -14,7 +15,12 @@ vehicles), the loss is
 - trace: the true flow-origin occupancy warped by the predicted flow, times the predicted occupancy of
   all vehicles (clip(sigmoid(observed) + sigmoid(occluded), 0, 1), as the metrics do), against the true
   occupancy of all vehicles, binary cross-entropy averaged over cells and waypoints. The prediction is
-  used on both sides of the product (the original used the true occupancy, so only the flow learned).
+  used on both sides of the product (the original used the true occupancy, so only the flow learned);
+- iou (beyond the paper, off by default): 1 - the metrics' soft IoU of the predicted observed occupancy,
+  and of the trace's flow-grounded occupancy, each over the batch per waypoint, averaged over the
+  waypoints where prediction or truth is non-empty. The cross-entropies are minimised by calibrated, and
+  so blurred, probabilities where a vehicle's place is uncertain; soft IoU rewards committing to one
+  place. Under DDP each rank's IoU is over its own batch.
 
 Everything is computed in float32 (autocast off) and stays finite for empty scenes: no flow cells,
 no occupancy.
@@ -90,6 +96,8 @@ class LossConfig:
     occluded_weight: float = 1000.0
     flow_weight: float = 1.0
     trace_weight: float = 1000.0
+    observed_iou_weight: float = 0.0
+    trace_iou_weight: float = 0.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     time_weighting: str = "linear"  # "linear" (the paper's WL) or "none"
@@ -145,19 +153,37 @@ def warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(image, torch.stack([x, y], dim=-1), mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
-def trace_bce(output: torch.Tensor, targets: Targets) -> torch.Tensor:
-    """Flow-trace loss: BCE of clip(sigmoid(obs) + sigmoid(occ)) x warp(origin, pred flow) against the
-    true occupancy of all vehicles, mean over cells and waypoints."""
-    occupancy = torch.clamp(torch.sigmoid(output[:, :, 0]) + torch.sigmoid(output[:, :, 1]), 0, 1)  # [B, K, H, W]
+def flow_grounded(output: torch.Tensor, targets: Targets) -> tuple[torch.Tensor, torch.Tensor]:
+    """The metrics' flow-grounded occupancy, clip(sigmoid(obs) + sigmoid(occ)) x warp(origin, pred flow),
+    and the true occupancy of all vehicles, both [B, K, H, W]."""
+    occupancy = torch.clamp(torch.sigmoid(output[:, :, 0]) + torch.sigmoid(output[:, :, 1]), 0, 1)
     warped = warp(targets.flow_origin.flatten(0, 1)[:, None], output[:, :, 2:].flatten(0, 1))[:, 0]
-    p = (occupancy.flatten(0, 1) * warped).clamp(_EPS, 1 - _EPS)
-    truth = torch.clamp(targets.observed + targets.occluded, 0, 1).flatten(0, 1)
+    truth = torch.clamp(targets.observed + targets.occluded, 0, 1)
+    return occupancy * warped.unflatten(0, occupancy.shape[:2]), truth
+
+
+def trace_bce(output: torch.Tensor, targets: Targets) -> torch.Tensor:
+    """Flow-trace loss: BCE of the flow-grounded occupancy against the true occupancy of all vehicles,
+    mean over cells and waypoints."""
+    p, truth = flow_grounded(output, targets)
+    p = p.clamp(_EPS, 1 - _EPS)
     return -(truth * torch.log(p) + (1 - truth) * torch.log1p(-p)).mean()
+
+
+def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """1 - soft IoU (sum p t / sum (p + t - p t)) of probabilities p against truth [B, K, H, W], over the
+    batch per waypoint, averaged over the waypoints with a non-empty union (0 if there is none)."""
+    intersection = (p * truth).sum(dim=(0, 2, 3))
+    union = p.sum(dim=(0, 2, 3)) + truth.sum(dim=(0, 2, 3)) - intersection
+    counted = union > 0
+    iou = intersection / union.clamp(min=_EPS)
+    return ((1 - iou) * counted).sum() / counted.sum().clamp(min=1)
 
 
 class OccupancyFlowLoss(torch.nn.Module):
     """`loss(output [B, K, 4, H, W], targets) -> dict` of the weighted terms "observed", "occluded",
-    "flow", "trace" and their sum "total" (each a scalar tensor)."""
+    "flow", "trace", those IoU terms whose weight is not zero ("observed_iou", "trace_iou"), and their sum
+    "total" (each a scalar tensor)."""
 
     def __init__(self, config: LossConfig | None = None) -> None:
         super().__init__()
@@ -177,5 +203,9 @@ class OccupancyFlowLoss(torch.nn.Module):
                 ),
                 "trace": c.trace_weight * trace_bce(output, targets),
             }
+            if c.observed_iou_weight:
+                terms["observed_iou"] = c.observed_iou_weight * soft_iou_loss(torch.sigmoid(output[:, :, 0]), targets.observed)
+            if c.trace_iou_weight:
+                terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*flow_grounded(output, targets))
         terms["total"] = sum(terms.values())
         return terms

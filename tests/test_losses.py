@@ -19,6 +19,7 @@ from ofmpnet.losses import (
     Targets,
     focal_bce,
     masked_flow_l1,
+    soft_iou_loss,
     warp,
 )
 
@@ -130,6 +131,43 @@ def test_weights_scale_terms():
     assert scaled["occluded"].item() == pytest.approx(base["occluded"].item())
     expected = F.binary_cross_entropy_with_logits(output[:, :, 0], targets.observed, reduction="none")
     assert base["observed"].item() >= expected.mean().item()
+
+
+def test_soft_iou_loss_is_one_minus_the_soft_iou_over_the_batch_per_waypoint():
+    truth = torch.zeros(B, K, H, W)
+    truth[0, 0, 2:4, 2:4] = 1  # 4 true cells at waypoint 0, in scene 0
+    truth[1, 1, 5, 5] = 1  # 1 true cell at waypoint 1, in scene 1
+    p = torch.zeros_like(truth)
+    p[0, 0, 2:4, 2:4] = 0.5  # waypoint 0: intersection 2, union 4 + 2 - 2 = 4 -> IoU 0.5
+    p[1, 0, 9, 9] = 1.0  # ... plus a false positive in the other scene: union 5 -> IoU 0.4
+    p[1, 1, 5, 5] = 1.0  # waypoint 1: exact -> IoU 1; waypoints 2-7: empty, not counted
+    assert soft_iou_loss(p, truth).item() == pytest.approx(((1 - 0.4) + 0) / 2)
+    assert soft_iou_loss(truth, truth).item() == 0
+    assert soft_iou_loss(torch.zeros_like(truth), torch.zeros_like(truth)).item() == 0
+
+
+def test_iou_terms_are_off_by_default_and_favour_the_committed_prediction():
+    """A prediction hedged over the true cell and its neighbour (0.5 on each) costs IoU; committing to the
+    true cell costs none. The flow grounding (zero flow, origin at the true cell) masks the neighbour."""
+    targets = _empty_targets()
+    targets.observed[:, :, 5, 5] = 1
+    targets.flow_origin[:, :, 5, 5] = 1
+    config = LossConfig(observed_weight=0, occluded_weight=0, flow_weight=0, trace_weight=0,
+                        observed_iou_weight=1, trace_iou_weight=1)
+    sharp = torch.full((B, K, 4, H, W), -20.0)
+    sharp[:, :, 2:] = 0
+    sharp[:, :, 0, 5, 5] = 20
+    blurred = sharp.clone()
+    blurred[:, :, 0, 5, 4:6] = 0  # p = 0.5 on the true cell and its neighbour
+    sharp_terms, blurred_terms = OccupancyFlowLoss(config)(sharp, targets), OccupancyFlowLoss(config)(blurred, targets)
+    assert sharp_terms["observed_iou"].item() == pytest.approx(0, abs=1e-6)
+    assert sharp_terms["trace_iou"].item() == pytest.approx(0, abs=1e-6)
+    assert blurred_terms["observed_iou"].item() == pytest.approx(1 - 0.5 / 1.5, rel=1e-5)
+    assert blurred_terms["trace_iou"].item() == pytest.approx(1 - 0.5 / 1.0, rel=1e-5)
+    assert "observed_iou" not in OccupancyFlowLoss()(sharp, targets)
+    terms = OccupancyFlowLoss(LossConfig(observed_iou_weight=1, trace_iou_weight=1))(
+        torch.randn(B, K, 4, H, W, requires_grad=True), _empty_targets())
+    assert all(torch.isfinite(value) for value in terms.values())
 
 
 def test_loss_under_bf16_autocast_is_float32():
