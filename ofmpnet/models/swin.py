@@ -18,9 +18,12 @@ Pipeline, for K waypoints:
 Fixes over the original: keys and values of the deformable attention come from the deformed samples;
 cross-attention LayerNorms use eps 1e-5 (not 1e3); agent validity comes from the valid flags; the
 pedestrian/cyclist history is encoded too; no Python loops over agents or waypoints (except the
-recurrence of the LSTM variant). Beyond it, optional (`present_skip=True`; the small Swin-T config
-turns it on): the current occupancy, at full resolution, feeds every waypoint's observed-occupancy logits
-through a zero-initialised 3x3 conv.
+recurrence of the LSTM variant). Beyond it, optional (the small Swin-T config turns both on):
+`present_skip=True` feeds the current occupancy, at full resolution, to every waypoint's observed-occupancy
+logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to that conv's input the current
+vehicles moved on at constant velocity by the history flow to each waypoint, and their flow to the
+output flow, so that the network starts as the constant-velocity prediction and learns its residual
+(`layers.present.PresentSkip`).
 """
 
 from __future__ import annotations
@@ -32,10 +35,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from ofmpnet.features import HISTORY_OCCUPANCY_CHANNELS, ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
-from ofmpnet.models.base import OccupancyFlowModel, build, crop_to_output, output_window
+from ofmpnet.models.base import OccupancyFlowModel, build, output_window
 from ofmpnet.models.layers.attention import WaypointCrossAttention
 from ofmpnet.models.layers.convlstm import ConvLSTMCell
 from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
+from ofmpnet.models.layers.present import PresentSkip
 from ofmpnet.models.layers.swin import PatchEmbed, SwinStage
 from ofmpnet.models.layers.trajectory import TrajectoryEncoder
 from ofmpnet.models.registry import register_model
@@ -100,7 +104,6 @@ class SwinEncoder(nn.Module):
 
 
 _FLOW_SCALE_CELLS = 16.0  # a typical vehicle displacement over one second, in grid cells
-_PRESENT_LOGIT_SCALE = 8.0
 
 
 def _flow_features(flow: torch.Tensor) -> torch.Tensor:
@@ -226,11 +229,13 @@ class OFMPNetSwin(OccupancyFlowModel):
         drop_path: float = 0.1, deform_heads: int = 8, traj_heads: int = 6, traj_temporal_dim: int = 128,
         traj_temporal_heads: int = 4, cross_attn_dim: int = 128, cross_attn_heads: int = 4,
         cross_attn_hidden: int = 512, cross_attn_eps: float = 1e-5, decoder_channels: Sequence[int] = (192, 128, 96, 48),
-        recurrent: bool = False, present_skip: bool = False,
+        recurrent: bool = False, present_skip: bool = False, extrapolated_skip: bool = False,
     ) -> None:
         super().__init__(feature_config)
         if len(depths) != 3:
             raise ValueError("the decoder takes skips at strides 4 and 8 and tokens at 16: three stages")
+        if extrapolated_skip and not present_skip:
+            raise ValueError("extrapolated_skip feeds the present skip: it needs present_skip=True")
         k = self.num_waypoints
         self.encoder = SwinEncoder(feature_config, embed_dim, depths, num_heads, window, patch_size, mlp_ratio, drop_path)
         flow_channels, skip_4, skip_8, dim = self.encoder.channels
@@ -247,14 +252,8 @@ class OFMPNetSwin(OccupancyFlowModel):
             k, dim, dim, cross_attn_dim, cross_attn_heads, cross_attn_hidden, cross_attn_eps
         )
         self.decoder = PyramidDecoder(dim, (flow_channels, skip_4, skip_8), decoder_channels, k, recurrent)
-        # The present, at full resolution, straight into every waypoint's observed-occupancy logits: the
-        # decoder's stride-4 features cannot place a vehicle to the cell. Zero at the start, so the network
-        # begins as the paper's; its output is in units of `_PRESENT_LOGIT_SCALE` logits, so that Adam's
-        # steps of about lr reach a confident logit in hundreds of steps, not thousands.
-        self.present = nn.Conv2d(len(HISTORY_OCCUPANCY_CHANNELS), k, 3, padding=1) if present_skip else None
-        if self.present is not None:
-            nn.init.zeros_(self.present.weight)
-            nn.init.zeros_(self.present.bias)
+        # Without the extrapolation, zero at the start: the network begins as the paper's.
+        self.present = PresentSkip(feature_config, extrapolated_skip) if present_skip else None
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         *skips, tokens = self.encoder(inputs)
@@ -268,8 +267,9 @@ class OFMPNetSwin(OccupancyFlowModel):
         output = self.decoder(queries.transpose(2, 3).unflatten(3, (h, w)), skips)
         if self.present is None:
             return output
-        present = self.present(crop_to_output(inputs.history_occupancy[:, :, -1], self.feature_config))
-        return torch.cat([output[:, :, :1] + _PRESENT_LOGIT_SCALE * present[:, :, None], output[:, :, 1:]], dim=2)
+        logits, flow = self.present(inputs)
+        flow = output[:, :, 2:] if flow is None else output[:, :, 2:] + flow
+        return torch.cat([output[:, :, :1] + logits[:, :, None], output[:, :, 1:2], flow], dim=2)
 
 
 _PRESETS = {

@@ -202,10 +202,10 @@ def test_present_skip_starts_as_the_paper_model_and_learns():
     assert torch.equal(plain(inputs), skipping(inputs))  # zero-initialised: the paper's network
     skipping.train()
     skipping(inputs)[:, :, 0].sum().backward()
-    assert skipping.present.weight.grad.abs().sum() > 0
+    assert skipping.present.logits.weight.grad.abs().sum() > 0
     with torch.no_grad():
-        skipping.present.weight.zero_()
-        skipping.present.weight[:, 0, 1, 1] = 1.0  # the vehicle now, into every waypoint
+        skipping.present.logits.weight.zero_()
+        skipping.present.logits.weight[:, 0, 1, 1] = 1.0  # the vehicle now, into every waypoint
         shifted = skipping(inputs) - plain(inputs)
     present = crop_to_output(inputs.history_occupancy[:, 0, -1], skipping.feature_config)
     assert torch.allclose(shifted[:, :, 0], 8.0 * present[:, None].expand_as(shifted[:, :, 0]))
