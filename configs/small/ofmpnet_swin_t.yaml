@@ -1,10 +1,16 @@
-# ofmpnet_swin_t (small preset, simulated data, 2-core CPU).
+# ofmpnet_swin_t (small preset, simulated data, 2-core CPU): the model `make demo` trains.
 extends: ../small.yaml
 name: small_ofmpnet_swin_t
 model:
   name: ofmpnet_swin_t
   overrides:
-    # The present at full resolution into the observed logits. In `make demo` on this machine (9 minutes,
-    # 200 validation scenes) it raised observed soft IoU 0.407 -> 0.426 and flow-grounded soft IoU
-    # 0.513 -> 0.540 (one run each).
+    # Beyond the paper (see README, "Models"): the present at full resolution into the observed logits,
+    # and the present extrapolated at constant velocity, so that the network starts as the
+    # constant-velocity prediction and learns its residual.
     present_skip: true
+    extrapolated_skip: true
+loss:
+  # Beyond the paper: soft-IoU terms, and the flow term doubled against them.
+  observed_iou_weight: 100
+  trace_iou_weight: 100
+  flow_weight: 2
