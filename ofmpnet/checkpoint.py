@@ -36,11 +36,12 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as error:
-        detail = next((line for line in str(error).splitlines() if "GLOBAL" in line), str(error))
-        raise CheckpointError(f"refusing to load {path}: it holds objects other than tensors and plain "
-                              f"containers, which could run code ({detail})") from error
     except Exception as error:  # torch reports truncation and corruption through many exception types
+        # weights_only names the class or function it refused; a damaged file fails on its bytes instead.
+        refused = [line for line in str(error).splitlines() if "GLOBAL" in line or "allowed global" in line]
+        if isinstance(error, pickle.UnpicklingError) and refused:
+            raise CheckpointError(f"refusing to load {path}: it holds objects other than tensors and plain "
+                                  f"containers, which could run code ({refused[0].strip()})") from error
         raise CheckpointError(f"cannot read checkpoint {path} (truncated or corrupt?): {error}") from error
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise CheckpointError(f"{path} is not a checkpoint (no state_dict)")

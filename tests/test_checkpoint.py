@@ -42,7 +42,18 @@ def test_read_errors_name_the_file(tmp_path: Path):
     truncated.write_bytes(truncated.read_bytes()[:500])
     with pytest.raises(CheckpointError, match="truncated.ckpt"):
         read_checkpoint(truncated)
+    garbage = tmp_path / "garbage.ckpt"
+    garbage.write_bytes(bytes(range(256)) * 8)
+    with pytest.raises(CheckpointError, match="garbage.ckpt.*truncated or corrupt"):
+        read_checkpoint(garbage)
     other = tmp_path / "other.ckpt"
     torch.save({"weights": torch.ones(1)}, other)
     with pytest.raises(CheckpointError, match="not a checkpoint"):
         read_checkpoint(other)
+
+
+def test_a_pickled_object_is_refused_as_code_not_called_corrupt(tmp_path: Path):
+    hostile = tmp_path / "hostile.ckpt"
+    torch.save({"state_dict": {}, "payload": Path("x")}, hostile)
+    with pytest.raises(CheckpointError, match=r"refusing to load .*hostile.ckpt.*could run code \(.*Path"):
+        read_checkpoint(hostile)
