@@ -11,6 +11,6 @@ model:
     extrapolated_skip: true
 loss:
   # Beyond the paper: soft-IoU terms, and the flow term doubled against them.
-  observed_iou_weight: 100
+  observed_iou_weight: 400
   trace_iou_weight: 100
   flow_weight: 2
