@@ -41,7 +41,7 @@ def extrapolate(occupancy: torch.Tensor, flow: torch.Tensor, intervals: Sequence
     k = len(intervals)
     if smoothing > 1:
         weight = occupancy[:, None]
-        flow = _box_sum(flow * weight, smoothing) / _box_sum(weight, smoothing).clamp(min=1e-6)
+        flow = _window_mean(flow * weight, smoothing) / _window_mean(weight, smoothing).clamp(min=1e-6)
     scale = torch.as_tensor(intervals, dtype=flow.dtype, device=flow.device).view(1, k, 1, 1)
     rows = torch.arange(h, dtype=flow.dtype, device=flow.device).view(1, 1, h, 1)
     cols = torch.arange(w, dtype=flow.dtype, device=flow.device).view(1, 1, 1, w)
@@ -65,8 +65,8 @@ def extrapolate(occupancy: torch.Tensor, flow: torch.Tensor, intervals: Sequence
     return arrived.clamp(max=1), moved_flow.movedim(-1, 2)
 
 
-def _box_sum(x: torch.Tensor, size: int) -> torch.Tensor:
-    """Mean over each cell's `size` x `size` window (its constant factor cancels in a ratio)."""
+def _window_mean(x: torch.Tensor, size: int) -> torch.Tensor:
+    """Mean over each cell's `size` x `size` window, zero padding counted."""
     return F.avg_pool2d(x, size, stride=1, padding=size // 2)
 
 
