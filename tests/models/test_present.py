@@ -114,3 +114,13 @@ def test_the_skip_starts_as_the_constant_velocity_prediction():
 def test_the_extrapolated_variant_passes_every_model_check(check_model):
     torch.manual_seed(0)
     check_model(models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True))
+
+
+def test_the_extrapolated_variant_runs_under_bf16_autocast():
+    """Under bf16 autocast the output is finite, and float32 (the float32 extrapolated flow promotes it)."""
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True)
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(0))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        output = model(inputs)
+    assert output.dtype == torch.float32 and torch.isfinite(output).all()
