@@ -18,6 +18,7 @@ re-exported from `ofmpnet.data`: import `ofmpnet.data.dataset`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import logging
@@ -114,10 +115,15 @@ class SampleCache:
         return sample
 
     def path(self, scenario_id: str) -> Path:
-        """The entry of a scene: under a digest of the builder's settings and the package version, so that a
-        new feature config or new feature code never reads old samples."""
+        """The entry of a scene, in `directory`."""
+        return self.directory / f"{scenario_id}.npz"
+
+    @functools.cached_property
+    def directory(self) -> Path:
+        """The folder of this builder's entries: a digest of its settings and the package version, so that a
+        new feature config or new feature code never reads old samples (computed once, not per sample)."""
         digest = hashlib.sha1(f"{version('ofmpnet')} {_CACHE_FORMAT} {self.builder!r}".encode()).hexdigest()[:12]
-        return Path(self.folder) / digest / f"{scenario_id}.npz"
+        return Path(self.folder) / digest
 
 
 def _encode_sample(sample: Batch) -> dict[str, np.ndarray]:
