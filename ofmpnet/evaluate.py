@@ -43,8 +43,8 @@ from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
-    is_model_name, load_model, model_from_checkpoint, model_spec, predict, read_scenario_ids, registered_model,
-    scene_batches,
+    checkpoint_path, is_model_name, load_model, model_from_checkpoint, model_spec, predict, read_scenario_ids,
+    registered_model, scene_batches,
 )
 from ofmpnet.metrics import WAYPOINT_COUNT_NAMES, MetricsAccumulator
 from ofmpnet.models.base import OccupancyFlowModel
@@ -309,14 +309,9 @@ def write_results(rows: Sequence[dict[str, Any]], out_dir: str | os.PathLike) ->
     return paths
 
 
-def _checkpoint_path(path: str) -> str:
-    """argparse type of --checkpoint: the path, spelt so that `load_model` never reads it as a model name."""
-    return os.path.join(".", path) if is_model_name(path) else path
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The `evaluate` subcommand's options."""
-    parser.add_argument("--checkpoint", dest="sources", action="append", type=_checkpoint_path, metavar="CKPT",
+    parser.add_argument("--checkpoint", dest="sources", action="append", type=checkpoint_path, metavar="CKPT",
                         help="a trained model's checkpoint; repeatable, rows keep the order of "
                              "--checkpoint and --model")
     parser.add_argument("--model", dest="sources", action="append", type=registered_model, metavar="NAME",

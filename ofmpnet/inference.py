@@ -56,6 +56,12 @@ def registered_model(name: str) -> str:
     return name
 
 
+def checkpoint_path(path: str) -> str:
+    """argparse type of a `--checkpoint PATH` flag: the path, spelt so that `load_model` never reads it as a
+    registered model name (a checkpoint file called `cv`, say)."""
+    return os.path.join(".", path) if is_model_name(path) else path
+
+
 def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -> OccupancyFlowModel:
     """The model a read checkpoint names (`model_spec`), built as it was trained, with its weights;
     errors name the file `path` it came from."""

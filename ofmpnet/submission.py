@@ -42,10 +42,12 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import expand_paths
-from ofmpnet.inference import load_model, predict, read_scenario_ids, registered_model, scene_batches
+from ofmpnet.inference import (
+    checkpoint_path, load_model, predict, read_scenario_ids, registered_model, scene_batches,
+)
 from ofmpnet.metrics import PRED_KEYS
 from ofmpnet.models.base import OccupancyFlowModel
-from ofmpnet.models.registry import count_parameters
+from ofmpnet.models.registry import PRESETS, count_parameters
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
 
 logger = logging.getLogger(__name__)
@@ -449,9 +451,9 @@ def _boolean(text: str) -> bool:
 def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
     """The `predict` subcommand's options; one metadata flag per ChallengeSubmission field."""
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", help="a checkpoint written by `ofmpnet train`")
+    source.add_argument("--checkpoint", type=checkpoint_path, help="a checkpoint written by `ofmpnet train`")
     source.add_argument("--model", type=registered_model, help="a registered model name (fresh weights; `cv` has none)")
-    parser.add_argument("--preset", choices=["paper", "small"], default="paper",
+    parser.add_argument("--preset", choices=PRESETS, default="paper",
                         help="size of a --model (default: paper, the challenge's 256x256 grid)")
     parser.add_argument("--data", nargs="+", required=True,
                         help="the split's TFRecord shards or globs (validation or testing); one output shard each")

@@ -47,11 +47,13 @@ from ofmpnet.config import TaskConfig
 from ofmpnet.features import FeatureConfig, ROAD_MAP_CHANNELS
 from ofmpnet.data.io import PathSpec
 from ofmpnet.inference import (
-    SceneBatchItems, is_model_name, load_model, predict, read_scenario_ids, registered_model, scene_batches,
+    SceneBatchItems, checkpoint_path, is_model_name, load_model, predict, read_scenario_ids, registered_model,
+    scene_batches,
 )
 from ofmpnet.losses import warp
 from ofmpnet.metrics import METRIC_NAMES, compute_metrics
 from ofmpnet.models.base import crop_to_output
+from ofmpnet.models.registry import PRESETS
 
 # Panel rows: (key of SceneView.truth / .pred, title, what the prediction panel shows when not obvious).
 ROWS = (
@@ -398,13 +400,13 @@ def index_page(rows: Sequence[tuple[str, Mapping[str, float]]], num_waypoints: i
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The `visualize` subcommand's options."""
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", help="a checkpoint written by `ofmpnet train`")
+    source.add_argument("--checkpoint", type=checkpoint_path, help="a checkpoint written by `ofmpnet train`")
     source.add_argument("--model", type=registered_model, help="a registered model instead, e.g. cv (built at --preset)")
     parser.add_argument("--data", required=True, nargs="+", help="TFRecord files or globs (motion tf.Examples or Scenarios)")
     parser.add_argument("--out", required=True, help="output folder: OUT/index.html, OUT/<id>.gif, OUT/<id>/waypoint_<k>.png")
     parser.add_argument("--scenes", type=int, default=8, help="at most this many scenes, in file order (default: 8)")
     parser.add_argument("--scenario-ids", help="only the scenes listed in this file, one id per line")
-    parser.add_argument("--preset", choices=["paper", "small"], default="paper", help="size of a --model (default: paper)")
+    parser.add_argument("--preset", choices=PRESETS, default="paper", help="size of a --model (default: paper)")
     parser.add_argument("--scale", type=int, help="pixels per grid cell (default: panels about 384 pixels wide)")
     parser.add_argument("--device", default="cpu", help="torch device of the model (default: cpu)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -78,3 +78,14 @@ def test_errors_are_one_line_unless_debug(tmp_path, capsys):
     assert "none.npz: not a readable npz file" in capsys.readouterr().err
     with pytest.raises(MetricsError, match="none.npz"):
         main(["--debug", *args])
+
+
+@pytest.mark.parametrize("command", ["evaluate", "predict", "visualize"])
+def test_a_checkpoint_named_like_a_model_is_read_as_a_file(command, tmp_path, monkeypatch, capsys):
+    """`--checkpoint cv` is the file ./cv, not the registered baseline, in every command that takes one."""
+    monkeypatch.chdir(tmp_path)
+    Path("cv").write_bytes(b"not a checkpoint")
+    Path("empty.tfrecord").write_bytes(b"")
+    extra = {"evaluate": [], "predict": ["--out", "out"], "visualize": ["--out", "out"]}[command]
+    assert main([command, "--checkpoint", "cv", "--data", "empty.tfrecord", *extra]) == 2
+    assert "cannot read checkpoint cv (truncated or corrupt?)" in capsys.readouterr().err
