@@ -153,13 +153,22 @@ def warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(image, torch.stack([x, y], dim=-1), mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
+def grounded_occupancy(observed: torch.Tensor, occluded: torch.Tensor, origin: torch.Tensor,
+                       flow: torch.Tensor) -> torch.Tensor:
+    """The metrics' flow-grounded occupancy [B, K, H, W]: clip(observed + occluded, 0, 1) (probabilities
+    [B, K, H, W]) times the flow-origin occupancy `origin` [B, K, H, W] backward-warped by `flow`
+    [B, K, 2, H, W]."""
+    occupancy = torch.clamp(observed + occluded, 0, 1)
+    warped = warp(origin.flatten(0, 1)[:, None], flow.flatten(0, 1))[:, 0]
+    return occupancy * warped.unflatten(0, occupancy.shape[:2])
+
+
 def flow_grounded(output: torch.Tensor, targets: Targets) -> tuple[torch.Tensor, torch.Tensor]:
-    """The metrics' flow-grounded occupancy, clip(sigmoid(obs) + sigmoid(occ)) x warp(origin, pred flow),
-    and the true occupancy of all vehicles, both [B, K, H, W]."""
-    occupancy = torch.clamp(torch.sigmoid(output[:, :, 0]) + torch.sigmoid(output[:, :, 1]), 0, 1)
-    warped = warp(targets.flow_origin.flatten(0, 1)[:, None], output[:, :, 2:].flatten(0, 1))[:, 0]
-    truth = torch.clamp(targets.observed + targets.occluded, 0, 1)
-    return occupancy * warped.unflatten(0, occupancy.shape[:2]), truth
+    """The predicted flow-grounded occupancy (`grounded_occupancy` of the output against the true flow
+    origin) and the true occupancy of all vehicles, both [B, K, H, W]."""
+    predicted = grounded_occupancy(torch.sigmoid(output[:, :, 0]), torch.sigmoid(output[:, :, 1]),
+                                   targets.flow_origin, output[:, :, 2:])
+    return predicted, torch.clamp(targets.observed + targets.occluded, 0, 1)
 
 
 def trace_bce(output: torch.Tensor, targets: Targets) -> torch.Tensor:

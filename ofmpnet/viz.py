@@ -50,7 +50,7 @@ from ofmpnet.inference import (
     SceneBatchItems, checkpoint_path, is_model_name, load_model, predict, read_scenario_ids, registered_model,
     scene_batches,
 )
-from ofmpnet.losses import warp
+from ofmpnet.losses import grounded_occupancy
 from ofmpnet.metrics import METRIC_NAMES, compute_metrics
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.models.registry import PRESETS
@@ -179,10 +179,11 @@ def render_flow(base: np.ndarray, flow: np.ndarray, occupancy: np.ndarray, max_m
 def flow_grounded_occupancy(origin: np.ndarray, flow: np.ndarray, observed: np.ndarray,
                             occluded: np.ndarray) -> np.ndarray:
     """[K, H, W]: `origin` [K, H, W] (the true flow-origin occupancy) backward-warped by `flow` [K, H, W, 2],
-    each cell reading the origin at (x + dx, y + dy), times clip(observed + occluded, 0, 1)."""
-    origin, flow = (torch.as_tensor(np.asarray(a, dtype=np.float32)) for a in (origin, flow))
-    warped = warp(origin[:, None], flow.permute(0, 3, 1, 2))[:, 0].numpy()
-    return warped * np.clip(observed + occluded, 0, 1)
+    each cell reading the origin at (x + dx, y + dy), times clip(observed + occluded, 0, 1): the loss's and
+    the metrics' `losses.grounded_occupancy` of one scene."""
+    observed, occluded, origin, flow = (torch.as_tensor(np.asarray(a, dtype=np.float32))[None]
+                                        for a in (observed, occluded, origin, flow))
+    return grounded_occupancy(observed, occluded, origin, flow.permute(0, 1, 4, 2, 3))[0].numpy()
 
 
 @dataclasses.dataclass
