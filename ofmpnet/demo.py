@@ -16,6 +16,7 @@ from pathlib import Path
 from ofmpnet.evaluate import BASELINE, evaluate_models, format_table, write_results
 from ofmpnet.sim.writer import write_dataset
 from ofmpnet.training_config import load_run_config
+from ofmpnet.viz import visualize
 
 # The repository's configs/ (the demo runs from a clone: `make demo`).
 DEFAULT_CONFIG = str(Path(__file__).resolve().parents[1] / "configs" / "small" / "ofmpnet_swin_t.yaml")
@@ -35,8 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the demo's five steps, saying what each does, and prints the comparison table."""
-    from ofmpnet.train import train  # Lightning loads only here
-    from ofmpnet.viz import visualize
+    from ofmpnet.train import last_checkpoint, train  # Lightning loads only here
 
     out = Path(args.out)
     data = out / "data"
@@ -50,16 +50,16 @@ def run(args: argparse.Namespace) -> int:
         write_dataset(data, seed=args.seed, num_scenes=scenes, shards=min(shards, scenes), splits=[split],
                       workers=max(args.workers, 1))
 
-    step(2, f"training the small Swin-T for at most {args.train_time} (progress bar below)")
     config = load_run_config(args.config, [
         "name=run", f"out_dir={out}", f"data.root={data}", f"data.num_workers={args.workers}", f"seed={args.seed}",
     ])
+    step(2, f"training {config.model.name} ({config.model.preset}) for at most {args.train_time} (progress bar below)")
     run_dir = train(config, max_time=args.train_time)
-    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    checkpoint = last_checkpoint(run_dir)
 
-    validation = str(data / "tf_example" / "validation" / "*")
+    validation = config.data.val_paths()
     step(3, f"scoring {checkpoint} and the constant-velocity baseline on the {args.val_scenes} validation scenes")
-    rows = evaluate_models([checkpoint, BASELINE], validation, names=["ofmpnet_swin_t (demo)", BASELINE],
+    rows = evaluate_models([checkpoint, BASELINE], validation, names=[f"{config.model.name} (demo)", BASELINE],
                            preset=config.model.preset, num_workers=args.workers, progress=True)
     json_path, markdown_path = write_results(rows, out)
 

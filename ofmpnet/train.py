@@ -355,6 +355,11 @@ class ShardDataModule(L.LightningDataModule):
                           pin_memory=section.pin_memory and torch.cuda.is_available())
 
 
+def last_checkpoint(run_dir: Path) -> Path:
+    """The `last.ckpt` of a run folder: the latest state, what `--resume` continues."""
+    return run_dir / "checkpoints" / f"{LAST}.ckpt"
+
+
 def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int | None = None,
                   devices: int | str | None = None) -> tuple[L.Trainer, OccupancyFlowModule, ShardDataModule]:
     """The Trainer, module and data of a run (flags override the config's bounds and devices)."""
@@ -418,7 +423,7 @@ def train(run: RunConfig, *, resume: str | os.PathLike | bool = False, **bounds:
     trainer, module, data = build_trainer(run, **bounds)
     ckpt_path = None
     if resume:
-        ckpt_path = Path(resume) if not isinstance(resume, bool) else run.run_dir / "checkpoints" / f"{LAST}.ckpt"
+        ckpt_path = Path(resume) if not isinstance(resume, bool) else last_checkpoint(run.run_dir)
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"nothing to resume: {ckpt_path} does not exist")
     if trainer.is_global_zero:

@@ -45,7 +45,7 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.features import FeatureConfig, ROAD_MAP_CHANNELS
-from ofmpnet.data.io import PathSpec
+from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.inference import (
     SceneBatchItems, checkpoint_path, is_model_name, load_model, predict, read_scenario_ids, registered_model,
     scene_batches,
@@ -433,6 +433,8 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     returns the index page's path and the scenario ids shown."""
     if scenes < 1:
         raise ValueError("scenes must be at least 1")
+    patterns = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    files = expand_paths(patterns)  # a bad path fails before the model loads
     model = load_model(source, preset=preset, device=device)
     config = model.feature_config
     label = str(source) if is_model_name(source) else Path(source).name
@@ -440,7 +442,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     out = Path(out)
     rows: list[tuple[str, dict[str, float]]] = []
     with tqdm(total=scenes, desc="visualize", unit="scene", disable=not progress) as bar:
-        for items in scene_batches(data, config, batch_size=min(scenes, 4), scenario_ids=scenario_ids):
+        for items in scene_batches(files, config, batch_size=min(scenes, 4), scenario_ids=scenario_ids):
             pred = predict(model, items.inputs)
             truth = items.targets.truth_grids()
             for i, view in enumerate(itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows))):
@@ -451,7 +453,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
                 bar.update(1)
             if len(rows) == scenes:
                 break
-    described = " ".join(map(str, [data] if isinstance(data, (str, os.PathLike)) else data))
+    described = " ".join(map(str, patterns))
     if not rows:
         raise ValueError(f"no scene to visualize in {described}")
     with atomic_path(out / "index.html") as temp:
