@@ -63,6 +63,10 @@ class TaskConfig:
     def fields(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls))
 
+    def differing_fields(self, other: TaskConfig) -> list[str]:
+        """The names of the fields whose values differ between this config and `other`, in field order."""
+        return [name for name in self.fields() if getattr(self, name) != getattr(other, name)]
+
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "<dict>") -> TaskConfig:
         unknown = sorted(set(values) - set(cls.fields()))

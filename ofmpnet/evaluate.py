@@ -110,7 +110,7 @@ def _load(source: str | os.PathLike, preset: str, device: torch.device | str, na
 def _task_differences(first: TaskConfig, second: TaskConfig) -> str:
     """The fields in which two task configs differ, as `name first vs second, ...`."""
     return ", ".join(f"{field} {getattr(first, field)} vs {getattr(second, field)}"
-                     for field in TaskConfig.fields() if getattr(first, field) != getattr(second, field))
+                     for field in first.differing_fields(second))
 
 
 def _common_task(candidates: Sequence[_Candidate], config: TaskConfig | str | os.PathLike | None) -> TaskConfig:
