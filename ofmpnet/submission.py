@@ -251,7 +251,7 @@ def write_submission(
     task = model.feature_config.task
     if task != CHALLENGE_TASK and not allow_any_task:
         differ = ", ".join(f"{name}={getattr(task, name)} (challenge: {getattr(CHALLENGE_TASK, name)})"
-                           for name in TaskConfig.fields() if getattr(task, name) != getattr(CHALLENGE_TASK, name))
+                           for name in task.differing_fields(CHALLENGE_TASK))
         raise SubmissionError(f"the model predicts for another task than the challenge's: {differ}; the server "
                               "scores only the challenge's grid (allow_any_task / --allow-any-task writes it anyway)")
     files = sorted(set(expand_paths(data)))
@@ -478,13 +478,14 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_predict(args: argparse.Namespace) -> int:
     """`ofmpnet predict`: writes the shards (and the archive), prints a JSON summary."""
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    model = load_model(args.checkpoint or args.model, preset=args.preset, device=device)
     values = read_metadata_file(args.metadata) if args.metadata else {}
     values.update({name: getattr(args, name) for name in METADATA_FIELDS if getattr(args, name) is not None})
-    values.setdefault("num_model_parameters", format_parameter_count(count_parameters(model)))
+    ids = read_scenario_ids(args.ids) if args.ids else None  # the inputs' errors before the model loads
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    model = load_model(args.checkpoint or args.model, preset=args.preset, device=device)
+    if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
+        values["num_model_parameters"] = format_parameter_count(count_parameters(model))
     metadata = build_metadata(values)
-    ids = read_scenario_ids(args.ids) if args.ids else None
     summary = write_submission(model, args.data, args.out, metadata, scenario_ids=ids, batch_size=args.batch_size,
                                num_workers=args.workers, allow_any_task=args.allow_any_task, progress=not args.quiet)
     if args.archive:

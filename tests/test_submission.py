@@ -229,8 +229,10 @@ def test_round_trip_loses_only_the_quantisation(sim_dataset, small_checkpoint, t
     ids = sorted(read_scenario_ids(sim_dataset / "occupancy_flow_challenge" / "validation_scenario_ids.txt"))[:4]
     (tmp_path / "ids.txt").write_text("\n".join(ids) + "\n")
     archive = tmp_path / "validation.tar.gz"
+    metadata = tmp_path / "metadata.yaml"  # the parameter count left empty: the model's own is filled in
+    metadata.write_text(EXAMPLE_METADATA.read_text() + "\nnum_model_parameters:\n")
     code = main(["predict", "--checkpoint", str(small_checkpoint), "--data", *data, "--out", str(tmp_path / "shards"),
-                 "--ids", str(tmp_path / "ids.txt"), "--metadata", str(EXAMPLE_METADATA), "--allow-any-task",
+                 "--ids", str(tmp_path / "ids.txt"), "--metadata", str(metadata), "--allow-any-task",
                  "--archive", str(archive), "--quiet"])
     assert code == 0
     model = load_model(small_checkpoint)
