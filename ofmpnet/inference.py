@@ -180,8 +180,7 @@ def scene_batches(
     `SceneShards`)."""
     transform = _EvaluationSample(config, with_targets, keep_scenes, scenario_ids)
     dataset = SceneShards(data, transform, rank=rank, world_size=world_size)
-    if num_workers > 0:
-        dataset.record_counts()  # once here, not in every worker
+    dataset.prepare_for_workers(num_workers)
     loader = DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=_collate)
     for batch in loader:
         if batch is not None:

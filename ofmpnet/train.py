@@ -348,10 +348,10 @@ class ShardDataModule(L.LightningDataModule):
         section = self.run.data
         dataset = SceneShards(section.val_paths(), self.builder, rank=self.trainer.global_rank,
                               world_size=self.trainer.world_size, tagged=True)
-        if section.num_workers > 0:
-            dataset.record_counts()  # once here, not in every worker at every validation
+        workers = min(section.num_workers, len(dataset.files))
+        dataset.prepare_for_workers(workers)
         return DataLoader(dataset, batch_size=section.val_batch_size or section.batch_size,
-                          num_workers=min(section.num_workers, len(dataset.files)), collate_fn=collate_tagged,
+                          num_workers=workers, collate_fn=collate_tagged,
                           pin_memory=section.pin_memory and torch.cuda.is_available())
 
 

@@ -259,6 +259,14 @@ class SceneShards(IterableDataset):
             self._record_counts = [self._count(path) for path in self.files]
         return self._record_counts
 
+    def prepare_for_workers(self, num_workers: int) -> None:
+        """Counts the files' records now, once, when `num_workers` DataLoader workers will split them by
+        file over several consumers (`consumer_files`); else they need no counts. Call it before the
+        DataLoader starts, so that its workers do not each scan the files again."""
+        consumers = self.world_size * max(num_workers, 1)
+        if num_workers > 0 and 1 < consumers <= len(self.files):
+            self.record_counts()
+
     def _count(self, path: str) -> int:
         """Records of one file; where its framing breaks, those before the break (reading skips the rest)."""
         try:

@@ -187,6 +187,21 @@ def test_ddp_plan_gives_every_rank_the_same_full_batches(tmp_path: Path):
     assert len(set(seen)) == len(seen) and set(seen) <= set(ids)
 
 
+@pytest.mark.parametrize("files, world_size, workers, counted", [
+    (3, 1, 2, True),  # a file split over two workers: balanced by record count
+    (3, 1, 0, False),  # one consumer: nothing to balance
+    (1, 1, 2, False),  # fewer files than consumers: record split
+    (3, 2, 2, False),  # 4 consumers, 3 files: record split
+])
+def test_records_are_counted_before_workers_only_where_the_split_needs_them(tmp_path, files, world_size, workers, counted):
+    pattern, _ = _write(tmp_path / "data", files=files, per_file=2)
+    dataset = SceneShards(pattern, rank=0, world_size=world_size)
+    dataset.prepare_for_workers(workers)
+    assert (dataset._record_counts is not None) == counted
+    if counted:
+        assert dataset._record_counts == [2] * files
+
+
 def test_plan_counts_the_records_before_broken_framing(tmp_path: Path, caplog: pytest.LogCaptureFixture):
     pattern, _ = _write(tmp_path / "cut", files=1, per_file=4)
     path = Path(pattern.replace("*", "shard-000"))
