@@ -46,12 +46,13 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.features import FeatureConfig, ROAD_MAP_CHANNELS
 from ofmpnet.data.io import PathSpec, expand_paths
+from ofmpnet.evaluate import COLUMNS
 from ofmpnet.inference import (
     SceneBatchItems, checkpoint_path, is_model_name, load_model, predict, read_scenario_ids, registered_model,
     scene_batches,
 )
 from ofmpnet.losses import grounded_occupancy
-from ofmpnet.metrics import METRIC_NAMES, compute_metrics
+from ofmpnet.metrics import compute_metrics
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.models.registry import PRESETS
 
@@ -89,15 +90,6 @@ HEAT_STOPS = np.array([0.0, 0.4, 0.75, 1.0])
 HEAT_COLOURS = np.array([(120, 20, 40), (220, 60, 30), (250, 150, 30), (255, 230, 90)], dtype=np.float32) / 255
 
 MARGIN, GAP, ROW_LABEL, HEADER, FOOTER = 16, 12, 26, 84, 118
-METRIC_LABELS = {
-    "vehicles_observed_auc": "observed AUC",
-    "vehicles_occluded_auc": "occluded AUC",
-    "vehicles_observed_iou": "observed IoU",
-    "vehicles_occluded_iou": "occluded IoU",
-    "vehicles_flow_epe": "flow EPE",
-    "vehicles_flow_warped_occupancy_auc": "flow-warped AUC",
-    "vehicles_flow_warped_occupancy_iou": "flow-warped IoU",
-}
 
 
 # --- Colours ------------------------------------------------------------------------------------------
@@ -379,18 +371,18 @@ th:first-child,td:first-child{text-align:left}a{color:#8ab4f8}img{display:block;
 
 def index_page(rows: Sequence[tuple[str, Mapping[str, float]]], num_waypoints: int, label: str, data: str) -> str:
     """The static index: one table row per (scenario id, metrics) with its GIF, frame links and the
-    seven challenge metrics (the scene's own values, as `compute_metrics` gives them)."""
-    head = "".join(f'<th title="{name}">{METRIC_LABELS[name]}</th>' for name in METRIC_NAMES)
+    seven challenge metrics in `evaluate`'s columns (the scene's own values, as `compute_metrics` gives them)."""
+    head = "".join(f'<th title="{column.key}">{column.header}</th>' for column in COLUMNS)
     body = []
     for scenario_id, metrics in rows:
         name = html.escape(_file_name(scenario_id))
         frames = " ".join(f'<a href="{name}/waypoint_{k}.png">{k}</a>' for k in range(1, num_waypoints + 1))
-        cells = "".join(f'<td data-metric="{metric}">{metrics[metric]:.4f}</td>' for metric in METRIC_NAMES)
+        cells = "".join(f'<td data-metric="{column.key}">{metrics[column.key]:.4f}</td>' for column in COLUMNS)
         body.append(f'<tr><td>{html.escape(scenario_id)}<a href="{name}.gif"><img src="{name}.gif" width="240" '
                     f'alt="{html.escape(scenario_id)}"></a>frames: {frames}</td>{cells}</tr>')
     return (f'<!doctype html>\n<html><head><meta charset="utf-8"><title>ofmpnet visualize: {html.escape(label)}</title>'
             f"<style>{_PAGE_STYLE}</style></head><body>\n<h1>{html.escape(label)}</h1>\n"
-            f"<p>{len(rows)} scene(s) of {html.escape(data)}; metrics of each scene alone (flow EPE in cells, "
+            f"<p>{len(rows)} scene(s) of {html.escape(data)}; metrics of each scene alone (EPE in cells, "
             f"lower is better; the rest higher is better).</p>\n"
             f"<table><thead><tr><th>scene</th>{head}</tr></thead><tbody>\n" + "\n".join(body)
             + "\n</tbody></table>\n</body></html>\n")
