@@ -9,16 +9,14 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from ofmpnet.atomic import atomic_path
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file that cannot be read or does not fit the objects it is loaded into."""
+from ofmpnet.errors import CheckpointError
 
 
 def write_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -> None:
@@ -37,12 +35,13 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # torch reports truncation and corruption through many exception types
-        # weights_only names the class or function it refused; a damaged file fails on its bytes instead.
-        refused = [line for line in str(error).splitlines() if "GLOBAL" in line or "allowed global" in line]
+        # weights_only names the global it refused; a damaged file fails on its bytes instead. Torch's own
+        # advice (load with weights_only=False) is left out: that would run the file's code.
+        refused = re.search(r"GLOBAL ([\w.]+)", str(error))
         if isinstance(error, pickle.UnpicklingError) and refused:
-            raise CheckpointError(f"refusing to load {path}: it holds objects other than tensors and plain "
-                                  f"containers, which could run code ({refused[0].strip()})") from error
-        raise CheckpointError(f"cannot read checkpoint {path} (truncated or corrupt?): {error}") from error
+            raise CheckpointError(f"refusing to load {path}: it holds a pickled {refused.group(1)}, which could "
+                                  f"run code; checkpoints hold only tensors and plain containers") from error
+        raise CheckpointError(f"checkpoint {path} is unreadable (truncated, corrupt, or not a checkpoint)") from error
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise CheckpointError(f"{path} is not a checkpoint (no state_dict)")
     return checkpoint

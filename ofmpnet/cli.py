@@ -18,9 +18,9 @@ from ofmpnet import demo as demo_command
 from ofmpnet import evaluate as evaluate_command
 from ofmpnet import submission, viz
 from ofmpnet.atomic import atomic_path
-from ofmpnet.checkpoint import CheckpointError
-from ofmpnet.config import ConfigError, TaskConfig
-from ofmpnet.data import OfmpnetDataError, read_scenes
+from ofmpnet.config import TaskConfig
+from ofmpnet.data import read_scenes
+from ofmpnet.errors import OfmpnetError
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
 from ofmpnet.sim import command as simulate_command
 from ofmpnet.training_config import add_train_arguments
@@ -164,7 +164,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (OfmpnetDataError, ConfigError, CheckpointError, ValueError, KeyError, OSError) as error:
+    except (OfmpnetError, OSError) as error:
         if args.debug:
             raise
         print(f"ofmpnet {args.command}: error: {error} (--debug shows the traceback)", file=sys.stderr)

@@ -11,11 +11,8 @@ import numpy as np
 import yaml
 from google.protobuf import text_format
 
+from ofmpnet.errors import ConfigError
 from ofmpnet.protos import occupancy_flow_metrics_pb2
-
-
-class ConfigError(ValueError):
-    """A task config file is unreadable or holds unknown or inconsistent fields."""
 
 
 @dataclasses.dataclass(frozen=True)

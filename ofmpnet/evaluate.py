@@ -42,6 +42,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
+from ofmpnet.errors import EvaluationError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
     checkpoint_path,
@@ -85,10 +86,6 @@ COLUMNS = (
     Column("vehicles_flow_warped_occupancy_auc", "flow-grounded AUC", True, _FLOW),
     Column("vehicles_flow_warped_occupancy_iou", "flow-grounded soft IoU", True, _FLOW),
 )
-
-
-class EvaluationError(ValueError):
-    """Nothing to evaluate, or models and config that cannot share one table."""
 
 
 @dataclasses.dataclass

@@ -28,6 +28,7 @@ import torch
 
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.errors import ConfigError
 from ofmpnet.reference_math import HALF_PI_FLOAT32, eigen_sincos, libm_sincos
 
 AGENT_TYPES: dict[str, int] = {
@@ -394,13 +395,13 @@ def build_grids(
     requested = list(ALL_KEYS if keys is None else dict.fromkeys(keys))
     unknown = [key for key in requested if key not in KNOWN_KEYS]
     if unknown:
-        raise KeyError(f"unknown grid key(s) {unknown}; known keys are ofmpnet.grids.KNOWN_KEYS")
+        raise ConfigError(f"unknown grid key(s) {unknown}; known keys are ofmpnet.grids.KNOWN_KEYS")
     batch = SceneBatch.from_scenes(scene_list, device)
     expected_steps = config.num_past_steps + 1 + config.num_future_steps
     if batch.num_steps != expected_steps:
-        raise ValueError(f"scenes have {batch.num_steps} steps, the config needs {expected_steps}")
+        raise ConfigError(f"scenes have {batch.num_steps} steps, the config needs {expected_steps}")
     if config.waypoint_size > config.num_past_steps + 1:
-        raise ValueError(
+        raise ConfigError(
             f"waypoint size {config.waypoint_size} exceeds the {config.num_past_steps + 1} history steps, "
             "so the first waypoint has no flow origin (Waymo's reference refuses this config too)"
         )

@@ -37,6 +37,7 @@ import dataclasses
 import torch
 import torch.nn.functional as F
 
+from ofmpnet.errors import ConfigError
 from ofmpnet.grids import Grids
 
 WAYPOINT_KEYS = {
@@ -110,9 +111,9 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         if self.time_weighting not in ("linear", "none"):
-            raise ValueError(f"time_weighting must be 'linear' or 'none', got {self.time_weighting!r}")
+            raise ConfigError(f"time_weighting must be 'linear' or 'none', got {self.time_weighting!r}")
         if self.trace not in TRACE_MODES:
-            raise ValueError(f"trace must be one of {', '.join(TRACE_MODES)}, got {self.trace!r}")
+            raise ConfigError(f"trace must be one of {', '.join(TRACE_MODES)}, got {self.trace!r}")
 
     def time_weights(self, num_waypoints: int, device: torch.device | None = None) -> torch.Tensor:
         """[K] weights of the flow loss per waypoint, mean 1."""

@@ -29,6 +29,7 @@ import torch
 import torch.distributed as dist
 
 from ofmpnet.config import TaskConfig
+from ofmpnet.errors import MetricsError
 
 METRIC_NAMES = (
     "vehicles_observed_auc",
@@ -70,10 +71,6 @@ _EXACT_INT = 2**24  # float32 holds every integer below this
 _CHUNK_CELLS = {"cpu": 2**16, "accelerator": 2**22}
 
 Grids = Mapping[str, "np.ndarray | torch.Tensor"]
-
-
-class MetricsError(ValueError):
-    """Metric inputs are missing, misshapen or hold non-finite values."""
 
 
 class _Stats(NamedTuple):

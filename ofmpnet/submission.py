@@ -42,6 +42,7 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import expand_paths
+from ofmpnet.errors import SubmissionError
 from ofmpnet.inference import (
     checkpoint_path,
     load_model,
@@ -85,10 +86,6 @@ REQUIRED_METADATA = ("account_name", "unique_method_name", "authors", "uses_lida
                      "uses_public_model_pretraining", "num_model_parameters")
 _PARAMETER_COUNT = re.compile(r"\d+[KMBT]")  # the proto's "integer number followed by a multiplier suffix"
 _EXAMPLES = 5  # ids named per kind of problem in a check report
-
-
-class SubmissionError(ValueError):
-    """A submission is incomplete or malformed: metadata missing, a shard unreadable, a scenario undecodable."""
 
 
 def shard_name(index: int, count: int) -> str:

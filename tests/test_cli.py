@@ -82,6 +82,16 @@ def test_errors_are_one_line_unless_debug(tmp_path, capsys):
         main(["--debug", *args])
 
 
+def test_a_bug_shows_its_traceback_not_one_line(tmp_path, monkeypatch):
+    """Only user errors (OfmpnetError, OSError) become one line; a ValueError from inside is a bug."""
+    def bug(cls, path):
+        raise ValueError("an internal mistake")
+
+    monkeypatch.setattr(TaskConfig, "load", classmethod(bug))
+    with pytest.raises(ValueError, match="an internal mistake"):
+        main(["grids", str(tmp_path / "none.tfrecord"), "--config", "x.yaml", "--out", str(tmp_path)])
+
+
 @pytest.mark.parametrize("command", ["evaluate", "predict", "visualize"])
 def test_a_checkpoint_named_like_a_model_is_read_as_a_file(command, tmp_path, monkeypatch, capsys):
     """`--checkpoint cv` is the file ./cv, not the registered baseline, in every command that takes one."""
@@ -90,4 +100,6 @@ def test_a_checkpoint_named_like_a_model_is_read_as_a_file(command, tmp_path, mo
     Path("empty.tfrecord").write_bytes(b"")
     extra = {"evaluate": [], "predict": ["--out", "out"], "visualize": ["--out", "out"]}[command]
     assert main([command, "--checkpoint", "cv", "--data", "empty.tfrecord", *extra]) == 2
-    assert "cannot read checkpoint cv (truncated or corrupt?)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "checkpoint cv is unreadable (truncated, corrupt, or not a checkpoint)" in err
+    assert "weights_only" not in err  # torch's advice to load it as code is not passed on

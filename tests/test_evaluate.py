@@ -140,7 +140,7 @@ def test_table_marks_the_best_per_column_and_what_beats_cv() -> None:
     ("no match", "no file matches this pattern"),
     ("empty data", "no scenes to evaluate in"),
     ("missing checkpoint", "checkpoint not found"),
-    ("corrupt checkpoint", "cannot read checkpoint"),
+    ("corrupt checkpoint", "is unreadable (truncated, corrupt, or not a checkpoint)"),
     ("config mismatch", "small_config.textproto (its value vs that one): cumulative_waypoints False vs True, "
                         "grid_height_cells 256 vs 128"),
     ("no listed id found", "none of the 1 listed scenario ids"),

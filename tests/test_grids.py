@@ -13,6 +13,7 @@ from ofmpnet.config import TaskConfig
 from ofmpnet.data import SceneError, read_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_VEHICLE
+from ofmpnet.errors import ConfigError
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
 from ofmpnet.reference_math import eigen_sincos, libm_sincos
 
@@ -126,15 +127,15 @@ def test_sdc_is_at_its_grid_cell_heading_up(example_scene):
 
 def test_bad_inputs_raise_clear_errors():
     scene = random_scene(9)
-    with pytest.raises(KeyError, match="unknown grid key"):
+    with pytest.raises(ConfigError, match="unknown grid key"):
         build_grids(scene, keys=["waypoint/vehicles/speed"])
     with pytest.raises(SceneError, match="exactly one SDC"):
         build_grids(dataclasses.replace(scene, is_sdc=np.zeros_like(scene.is_sdc)))
     with pytest.raises(ValueError, match="at least one scene"):
         build_grids([])
-    with pytest.raises(ValueError, match="91 steps, the config needs 51"):
+    with pytest.raises(ConfigError, match="91 steps, the config needs 51"):
         build_grids(scene, TaskConfig(num_future_steps=40, num_waypoints=4))
-    with pytest.raises(ValueError, match="no flow origin"):
+    with pytest.raises(ConfigError, match="no flow origin"):
         build_grids(scene, TaskConfig(num_waypoints=4))
 
 

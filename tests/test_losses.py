@@ -15,6 +15,7 @@ from torchmetrics.functional.classification import binary_average_precision
 from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.data.random_scenes import random_scene
+from ofmpnet.errors import ConfigError
 from ofmpnet.grids import build_grids
 from ofmpnet.losses import (
     WAYPOINT_KEYS,
@@ -75,7 +76,7 @@ def test_time_weights():
     assert linear.mean().item() == pytest.approx(1.0)
     assert torch.allclose(linear, torch.arange(1, 9) / 4.5)
     assert torch.equal(LossConfig(time_weighting="none").time_weights(8), torch.ones(8))
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         LossConfig(time_weighting="square")
 
 
@@ -232,7 +233,7 @@ def test_recursive_trace_term_carries_earlier_flow_errors():
     assert max(recursive(output, targets)["trace"].item(), per_waypoint(output, targets)["trace"].item()) < 1e-5
     output[:, 0, 2] = 0.0
     assert recursive(output, targets)["trace"] > 2 * per_waypoint(output, targets)["trace"]
-    with pytest.raises(ValueError, match="trace"):
+    with pytest.raises(ConfigError, match="trace"):
         LossConfig(trace="cumulative")
 
 

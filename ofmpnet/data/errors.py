@@ -5,8 +5,10 @@ from __future__ import annotations
 import logging
 import os
 
+from ofmpnet.errors import OfmpnetError
 
-class OfmpnetDataError(Exception):
+
+class OfmpnetDataError(OfmpnetError):
     """Base of every error the data layer raises on bad input.
 
     It carries where the problem is (file, record index, byte offset) when known; readers fill the

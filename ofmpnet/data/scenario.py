@@ -63,6 +63,7 @@ from google.protobuf.message import DecodeError
 from ofmpnet.data.example import INVALID
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_UNSET, Scene, SceneError
 from ofmpnet.data.stdsort import std_sort
+from ofmpnet.errors import ConfigError
 from ofmpnet.protos import map_pb2, scenario_pb2
 
 # Roadgraph sample types of the point features (the polyline types come from their sub-type).
@@ -96,13 +97,13 @@ class ConversionConfig:
     def __post_init__(self) -> None:
         for name in ("max_num_agents", "max_num_modeled_agents", "max_traffic_lights"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.max_roadgraph_samples < 0:
-            raise ValueError(f"max_roadgraph_samples must be >= 0, got {self.max_roadgraph_samples}")
+            raise ConfigError(f"max_roadgraph_samples must be >= 0, got {self.max_roadgraph_samples}")
         if not self.source_polyline_spacing > 0:
-            raise ValueError(f"source_polyline_spacing must be > 0, got {self.source_polyline_spacing}")
+            raise ConfigError(f"source_polyline_spacing must be > 0, got {self.source_polyline_spacing}")
         if self.roadgraph_order not in ("id", "type"):
-            raise ValueError(f"roadgraph_order must be 'id' or 'type', got {self.roadgraph_order!r}")
+            raise ConfigError(f"roadgraph_order must be 'id' or 'type', got {self.roadgraph_order!r}")
 
 
 def parse_scenario(payload: bytes) -> scenario_pb2.Scenario:

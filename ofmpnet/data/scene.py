@@ -22,7 +22,7 @@ CURRENT_STEP = NUM_PAST_STEPS
 TYPE_UNSET, TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER = 0, 1, 2, 3, 4
 
 
-class SceneError(OfmpnetDataError, ValueError):
+class SceneError(OfmpnetDataError):
     """A scene's content is missing or inconsistent: an undecodable record, a missing or wrongly sized
     feature, no SDC or several, non-finite values."""
 

@@ -11,6 +11,8 @@ import torch
 from torch import nn
 from torch.utils import flop_counter
 
+from ofmpnet.errors import ConfigError
+
 _BUILDERS: dict[str, Callable[..., nn.Module]] = {}
 PRESETS = ("paper", "small")
 # Modules whose import registers models; each file is one model family.
@@ -49,9 +51,9 @@ def create(name: str, preset: str = "paper", **overrides) -> nn.Module:
     narrow, for a 2-core CPU), with keyword `overrides` of its config."""
     _load_families()
     if name not in _BUILDERS:
-        raise KeyError(f"unknown model {name!r}; known: {', '.join(sorted(_BUILDERS)) or 'none'}")
+        raise ConfigError(f"unknown model {name!r}; known: {', '.join(sorted(_BUILDERS)) or 'none'}")
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     return _BUILDERS[name](preset=preset, **overrides)
 
 

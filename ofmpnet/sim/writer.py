@@ -18,6 +18,7 @@ from pathlib import Path
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data import TFRecordWriter, scene_to_example
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
+from ofmpnet.errors import ConfigError
 from ofmpnet.protos import map_pb2, scenario_pb2
 from ofmpnet.sim.roads import Feature
 from ofmpnet.sim.world import PRESETS, SPLITS, World, generate_worlds, scenario_id
@@ -146,16 +147,16 @@ def write_dataset(
     """Writes `num_scenes` scenes of each split in `shards` shards (with `workers` processes) and the
     challenge id lists; returns the scene count per split. `on_shard(path, count)` reports progress."""
     if num_scenes < 1 or shards < 1 or workers < 1:
-        raise ValueError(f"scenes, shards and workers must be >= 1, got {num_scenes}, {shards}, {workers}")
+        raise ConfigError(f"scenes, shards and workers must be >= 1, got {num_scenes}, {shards}, {workers}")
     if shards > num_scenes:
-        raise ValueError(f"{shards} shards for {num_scenes} scenes per split would leave shards empty")
+        raise ConfigError(f"{shards} shards for {num_scenes} scenes per split would leave shards empty")
     unknown = [name for name in splits if name not in SPLITS]
     if unknown or not splits:
-        raise ValueError(f"unknown or no splits {unknown}; choose from {', '.join(SPLITS)}")
+        raise ConfigError(f"unknown or no splits {unknown}; choose from {', '.join(SPLITS)}")
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     if fmt not in FORMATS:
-        raise ValueError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
+        raise ConfigError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     tasks = [(os.fspath(out), seed, split, num_scenes, shard, shards, preset, fmt, batch_size)
              for split in splits for shard in range(shards)]
     counts = dict.fromkeys(splits, 0)

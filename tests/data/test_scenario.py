@@ -17,6 +17,7 @@ from ofmpnet.data import (
 from ofmpnet.data.scenario import sample_directions, sample_polygon, sample_polyline
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS
 from ofmpnet.data.stdsort import std_sort
+from ofmpnet.errors import ConfigError
 from ofmpnet.protos import map_pb2, scenario_pb2
 
 ROADGRAPH_TYPES = set(range(0, 21))
@@ -305,9 +306,9 @@ def test_undecodable_bytes_are_rejected():
 
 
 def test_invalid_config_is_rejected():
-    with pytest.raises(ValueError, match="roadgraph_order"):
+    with pytest.raises(ConfigError, match="roadgraph_order"):
         ConversionConfig(roadgraph_order="name")
-    with pytest.raises(ValueError, match="max_num_agents"):
+    with pytest.raises(ConfigError, match="max_num_agents"):
         ConversionConfig(max_num_agents=0)
 
 

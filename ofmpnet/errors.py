@@ -1,0 +1,33 @@
+"""The user-error root, as torchmetrics' `TorchMetricsUserError`: every error that bad input, a bad
+config or a bad file causes derives from `OfmpnetError`, so that `ofmpnet` commands answer it in one
+line while a bug (any other exception) shows its traceback.
+
+This module imports nothing of the package: every layer may raise these. The data layer's errors
+(`ofmpnet.data.errors.OfmpnetDataError` and its subclasses) carry the file and record at fault.
+"""
+
+
+class OfmpnetError(Exception):
+    """Base of every error caused by the user's input rather than by a bug."""
+
+
+class ConfigError(OfmpnetError):
+    """A config (task, run, loss, world) that is unreadable, unknown, or holds unknown or inconsistent
+    values; also an unknown model, preset or grid key."""
+
+
+class CheckpointError(OfmpnetError):
+    """A checkpoint file that cannot be read or does not fit the model it is loaded into."""
+
+
+class MetricsError(OfmpnetError):
+    """Predictions or truth grids that the metrics cannot score: missing keys, wrong shapes, values
+    out of range, non-finite values."""
+
+
+class SubmissionError(OfmpnetError):
+    """Submission shards or an archive that the challenge server would refuse."""
+
+
+class EvaluationError(OfmpnetError):
+    """Nothing to evaluate, or models and a config that cannot share one table."""
