@@ -20,7 +20,7 @@ from ofmpnet import submission, viz
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
-from ofmpnet.errors import OfmpnetError
+from ofmpnet.errors import OfmpnetError, UsageError
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
 from ofmpnet.sim import command as simulate_command
 from ofmpnet.training_config import add_train_arguments
@@ -120,13 +120,13 @@ def build_parser() -> argparse.ArgumentParser:
     grids.add_argument("--device", default=None, help="torch device, e.g. cuda (default: cpu)")
     grids.add_argument("--no-compress", action="store_true", help="write uncompressed npz (faster, larger)")
     grids.add_argument("--quiet", action="store_true", help="no progress bar")
-    grids.set_defaults(run=_grids)
+    grids.set_defaults(run=_grids, parser=grids)
 
     metrics = commands.add_parser("metrics", help="Waymo occupancy-flow metrics of a prediction, as JSON")
     metrics.add_argument("--truth", required=True, help="npz with the golden waypoint/vehicles/* keys")
     metrics.add_argument("--pred", required=True, help="npz with observed_occupancy, occluded_occupancy, flow")
     metrics.add_argument("--config", required=True, help="task config: Waymo textproto or our YAML")
-    metrics.set_defaults(run=_metrics)
+    metrics.set_defaults(run=_metrics, parser=metrics)
 
     # Commands whose module defines its own flags: (name, help, add_arguments, run).
     modules = (
@@ -146,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, description, add_arguments, run in modules:
         command = commands.add_parser(name, help=description)
         add_arguments(command)
-        command.set_defaults(run=run)
+        command.set_defaults(run=run, parser=command)
 
     zoo = commands.add_parser("models", help="table of every model: parameters, multiply-adds, CPU latency")
     zoo.add_argument("names", nargs="*", help="models to show (default: all registered)")
@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     zoo.add_argument("--threads", type=int, default=2, help="CPU threads for the latency (default: 2)")
     zoo.add_argument("--repeat", type=int, default=3, help="timed forwards, best kept; 0: no latency (default: 3)")
     zoo.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    zoo.set_defaults(run=_models)
+    zoo.set_defaults(run=_models, parser=zoo)
     return parser
 
 
@@ -164,6 +164,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
+    except UsageError as error:
+        args.parser.error(str(error))
     except (OfmpnetError, OSError) as error:
         if args.debug:
             raise

@@ -11,6 +11,11 @@ class OfmpnetError(Exception):
     """Base of every error caused by the user's input rather than by a bug."""
 
 
+class UsageError(OfmpnetError):
+    """A command-line mistake that argparse cannot see: flags missing, or in conflict. `ofmpnet` answers it
+    as argparse does (`parser.error`: usage line, exit status 2)."""
+
+
 class ConfigError(OfmpnetError):
     """A config (task, run, loss, world) that is unreadable, unknown, or holds unknown or inconsistent
     values; also an unknown model, preset or grid key."""

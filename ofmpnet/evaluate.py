@@ -42,7 +42,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
-from ofmpnet.errors import EvaluationError
+from ofmpnet.errors import EvaluationError, UsageError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
     checkpoint_path,
@@ -342,7 +342,7 @@ def run(args: argparse.Namespace) -> int:
     (WORLD_SIZE > 1), every process scores its share of the scenes on its own GPU (or CPU, over gloo)
     and the first prints and writes the whole result."""
     if not args.sources:
-        raise EvaluationError("evaluate needs --checkpoint CKPT or --model NAME (each repeatable)")
+        raise UsageError("evaluate needs --checkpoint CKPT or --model NAME (each repeatable)")
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     distributed = int(os.environ.get("WORLD_SIZE", 1)) > 1
     if distributed:

@@ -42,7 +42,7 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import expand_paths
-from ofmpnet.errors import SubmissionError
+from ofmpnet.errors import SubmissionError, UsageError
 from ofmpnet.inference import (
     checkpoint_path,
     load_model,
@@ -512,7 +512,7 @@ def run_submit(args: argparse.Namespace) -> int:
     exit code 1 when it finds problems)."""
     if args.check:
         if args.folder or args.out:
-            raise ValueError("submit --check takes no folder or --out")
+            raise UsageError("submit --check takes no folder or --out")
         ids = read_scenario_ids(args.ids) if args.ids else None
         task = TaskConfig.load(args.config) if args.config else CHALLENGE_TASK
         report = check_submission(args.check, ids, task)
@@ -521,7 +521,7 @@ def run_submit(args: argparse.Namespace) -> int:
             print(f"ofmpnet submit: {args.check} is not a valid submission", file=sys.stderr)
         return 0 if report.ok else 1
     if not (args.folder and args.out):
-        raise ValueError("submit needs a shard folder and --out ARCHIVE, or --check ARCHIVE")
+        raise UsageError("submit needs a shard folder and --out ARCHIVE, or --check ARCHIVE")
     names = pack_submission(args.folder, args.out)
     print(json.dumps({"archive": args.out, "shards": len(names)}))
     return 0

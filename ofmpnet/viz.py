@@ -45,6 +45,7 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
+from ofmpnet.errors import UsageError
 from ofmpnet.evaluate import COLUMNS
 from ofmpnet.features import ROAD_MAP_CHANNELS, FeatureConfig
 from ofmpnet.inference import (
@@ -436,7 +437,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     `scenario_ids` when given), predicted by `source` (a registered model at `preset`, or a checkpoint);
     returns the index page's path and the scenario ids shown."""
     if scenes < 1:
-        raise ValueError("scenes must be at least 1")
+        raise UsageError("--scenes must be at least 1")
     patterns = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     files = expand_paths(patterns)  # a bad path fails before the model loads
     model = load_model(source, preset=preset, device=device)

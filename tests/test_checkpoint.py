@@ -44,7 +44,8 @@ def test_read_errors_name_the_file(tmp_path: Path):
         read_checkpoint(truncated)
     garbage = tmp_path / "garbage.ckpt"
     garbage.write_bytes(bytes(range(256)) * 8)
-    with pytest.raises(CheckpointError, match=r"garbage.ckpt is unreadable \(truncated, corrupt, or not a checkpoint\)$"):
+    unreadable = r"garbage.ckpt is unreadable \(truncated, corrupt, or not a checkpoint\)$"
+    with pytest.raises(CheckpointError, match=unreadable):
         read_checkpoint(garbage)
     other = tmp_path / "other.ckpt"
     torch.save({"weights": torch.ones(1)}, other)
@@ -55,5 +56,6 @@ def test_read_errors_name_the_file(tmp_path: Path):
 def test_a_pickled_object_is_refused_as_code_not_called_corrupt(tmp_path: Path):
     hostile = tmp_path / "hostile.ckpt"
     torch.save({"state_dict": {}, "payload": Path("x")}, hostile)
-    with pytest.raises(CheckpointError, match=r"refusing to load .*hostile.ckpt: it holds a pickled pathlib\.\w*Path, which could run code"):
+    refusal = r"refusing to load .*hostile.ckpt: it holds a pickled pathlib\.\w*Path, which could run code"
+    with pytest.raises(CheckpointError, match=refusal):
         read_checkpoint(hostile)

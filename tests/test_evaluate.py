@@ -4,6 +4,7 @@ restricts, the table marks the best and the comparison with cv, and bad input is
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -164,7 +165,9 @@ def test_bad_input_is_a_clear_error(case: str, message: str, womd_dir: Path, sma
         "names per model": ["--model", "cv", "--name", "a", "--name", "b", "--data", record],
         "no model": ["--data", record],
     }[case]
-    assert main(["evaluate", *arguments, "--quiet", "--out", str(tmp_path / "out")]) == 2
+    with pytest.raises(SystemExit) if case == "no model" else contextlib.nullcontext() as usage:
+        assert main(["evaluate", *arguments, "--quiet", "--out", str(tmp_path / "out")]) == 2
+    assert usage is None or usage.value.code == 2  # a usage error exits as argparse's do
     error = capsys.readouterr().err
     assert message in error
     if case in ("missing data", "no match", "empty data", "missing checkpoint", "corrupt checkpoint"):

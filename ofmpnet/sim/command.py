@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
+from ofmpnet.errors import UsageError
 from ofmpnet.sim.stats import scene_statistics
 from ofmpnet.sim.world import PRESETS, SPLITS
 from ofmpnet.sim.writer import FORMATS, write_dataset
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
         return 0
     if not args.out or args.scenes is None:
-        raise ValueError("simulate needs --out and --scenes (or --stats PATH)")
+        raise UsageError("simulate needs --out and --scenes (or --stats PATH)")
     splits = [name.strip() for name in args.splits.split(",") if name.strip()]
     total = args.shards * len(splits)
     with tqdm(total=total, desc="shards", unit="shard", disable=args.quiet) as progress:

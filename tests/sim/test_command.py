@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 
 import pytest
@@ -34,5 +35,7 @@ def test_simulate_writes_a_dataset_and_describes_it(tmp_path, capsys):
 ])
 def test_simulate_rejects_bad_arguments(tmp_path, capsys, arguments, message):
     arguments = [str(tmp_path / a) if a == "X" else a for a in arguments]
-    assert main(["simulate", *arguments, "--quiet"]) == 2
+    with pytest.raises(SystemExit) if "needs" in message else contextlib.nullcontext() as usage:
+        assert main(["simulate", *arguments, "--quiet"]) == 2
+    assert usage is None or usage.value.code == 2  # a usage error exits as argparse's do
     assert message in capsys.readouterr().err
