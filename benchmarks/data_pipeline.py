@@ -20,12 +20,10 @@ from pathlib import Path
 
 import torch
 
-from ofmpnet.data import TFRecordReader, parse_scene, write_scenes
-from ofmpnet.data.dataset import SampleBuilder, SceneShards
+from ofmpnet.data import SceneShards, TFRecordReader, parse_scene, write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.features import FeatureConfig, build_inputs
-from ofmpnet.grids import build_grids
-from ofmpnet.losses import WAYPOINT_KEYS, Targets
+from ofmpnet.samples import SampleBuilder, build_targets
 
 
 def _mean_seconds(items: list, function: Callable) -> float:
@@ -60,9 +58,7 @@ def main() -> None:
     stages = {
         "parse": _mean_seconds(payloads, parse_scene),
         "inputs": _mean_seconds(scenes, lambda scene: build_inputs([scene], config)),
-        "targets": _mean_seconds(
-            scenes, lambda scene: Targets.from_grids(build_grids([scene], config.task, keys=WAYPOINT_KEYS.values()))
-        ),
+        "targets": _mean_seconds(scenes, lambda scene: build_targets([scene], config.task)),
     }
     print(json.dumps({
         "samples": count,

@@ -21,7 +21,8 @@ import torch
 
 from ofmpnet import models
 from ofmpnet.features import ModelInputs
-from ofmpnet.losses import OccupancyFlowLoss, Targets
+from ofmpnet.losses import OccupancyFlowLoss
+from ofmpnet.samples import Targets
 
 
 def random_targets(model: torch.nn.Module, batch_size: int, device: torch.device) -> Targets:

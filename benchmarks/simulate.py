@@ -1,6 +1,6 @@
 """Throughput of `ofmpnet simulate`: scenes per second written, one process.
 
-    .venv/bin/python benchmarks/simulate.py [--scenes 64] [--preset default] [--format tf_example]
+    .venv/bin/python benchmarks/simulate.py [--scenes 64] [--recipe default] [--format tf_example]
 
 Writes one validation shard into a temporary folder (generation, serialization, TFRecord writing, as
 the command does) and prints JSON: scenes, seconds, scenes per second of wall and of CPU time, and the
@@ -15,28 +15,28 @@ import tempfile
 import time
 
 from ofmpnet.sim import writer
-from ofmpnet.sim.world import PRESETS, generate_worlds
+from ofmpnet.sim.world import RECIPES, generate_worlds
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    parser.add_argument("--recipe", choices=sorted(RECIPES), default="default")
     parser.add_argument("--format", choices=writer.FORMATS, default="tf_example")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as out:
         start, cpu = time.perf_counter(), time.process_time()
         writer.write_dataset(out, seed=args.seed, num_scenes=args.scenes, splits=["validation"],
-                             preset=args.preset, fmt=args.format)
+                             recipe=args.recipe, fmt=args.format)
         total, total_cpu = time.perf_counter() - start, time.process_time() - cpu
     cpu = time.process_time()
-    for _ in generate_worlds(args.seed, "validation", range(args.scenes), PRESETS[args.preset]):
+    for _ in generate_worlds(args.seed, "validation", range(args.scenes), RECIPES[args.recipe]):
         pass
     simulation_cpu = time.process_time() - cpu
     print(json.dumps({
         "scenes": args.scenes,
-        "preset": args.preset,
+        "recipe": args.recipe,
         "format": args.format,
         "seconds": round(total, 3),
         "scenes_per_second": round(args.scenes / total, 2),

@@ -37,10 +37,11 @@ from pathlib import Path
 import torch
 
 from ofmpnet import models
-from ofmpnet.data.dataset import Batch, SampleBuilder, SceneShards, collate_samples
+from ofmpnet.data import SceneShards
 from ofmpnet.features import FeatureConfig
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.models.base import feature_config_for
+from ofmpnet.samples import Batch, SampleBuilder, collate
 from ofmpnet.sim.writer import write_dataset
 from ofmpnet.training_config import OptimizerSection, TrainerSection
 
@@ -72,11 +73,8 @@ def make_batches(samples: list[Batch], batch_size: int, device: torch.device) ->
     """Full batches of consecutive samples, on `device`."""
     if len(samples) < batch_size:
         raise ValueError(f"{len(samples)} scenes cannot fill a batch of {batch_size}: raise --scenes")
-    return [
-        Batch(inputs.to(device), targets.to(device))
-        for inputs, targets in (collate_samples(samples[i:i + batch_size])
-                                for i in range(0, len(samples) - batch_size + 1, batch_size))
-    ]
+    return [collate(samples[i:i + batch_size]).to(device)
+            for i in range(0, len(samples) - batch_size + 1, batch_size)]
 
 
 def steps_seconds(step: Callable[[Batch], None], batches: list[Batch], device: torch.device, warmup: int,

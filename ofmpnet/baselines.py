@@ -16,10 +16,9 @@ import numpy as np
 import torch
 
 from ofmpnet.config import TaskConfig
-from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
+from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, Scene
 from ofmpnet.grids import build_grids
 
-_STEP_SECONDS = 0.1
 _KEYS = ("waypoint/vehicles/observed_occupancy", "waypoint/vehicles/flow")
 
 
@@ -28,7 +27,7 @@ def extrapolate(scene: Scene) -> Scene:
     all other agents have no future state. The history is unchanged."""
     now = scene.valid[:, CURRENT_STEP]
     future = slice(CURRENT_STEP + 1, NUM_STEPS)
-    seconds = (np.arange(CURRENT_STEP + 1, NUM_STEPS) - CURRENT_STEP) * _STEP_SECONDS
+    seconds = (np.arange(CURRENT_STEP + 1, NUM_STEPS) - CURRENT_STEP) * STEP_SECONDS
     fields = {}
     for name in ("x", "y", "bbox_yaw", "length", "width", "velocity_x", "velocity_y"):
         values = getattr(scene, name).copy()

@@ -25,14 +25,13 @@ the constant-velocity baseline that the other rows are compared with.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -42,50 +41,23 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
-from ofmpnet.errors import EvaluationError, UsageError
+from ofmpnet.errors import EvaluationError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
-    checkpoint_path,
     is_model_name,
     load_model,
     model_from_checkpoint,
     model_spec,
     predict,
-    read_scenario_ids,
-    registered_model,
     scene_batches,
 )
-from ofmpnet.metrics import WAYPOINT_COUNT_NAMES, MetricsAccumulator
+from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
 from ofmpnet.models.base import OccupancyFlowModel
-from ofmpnet.models.registry import PRESETS
 
 logger = logging.getLogger(__name__)
 
 BASELINE = "cv"  # the registered model that the table compares every other row with
 RESULTS_JSON, RESULTS_MARKDOWN = "metrics.json", "metrics.md"
-
-
-class Column(NamedTuple):
-    """A metric column of the table: its row key, header, direction and the per-waypoint count of
-    scenes its mean is over."""
-
-    key: str
-    header: str
-    higher_is_better: bool
-    counted_by: str
-
-
-_OBSERVED, _OCCLUDED, _FLOW = WAYPOINT_COUNT_NAMES
-# In the paper's order.
-COLUMNS = (
-    Column("vehicles_observed_auc", "observed AUC", True, _OBSERVED),
-    Column("vehicles_observed_iou", "observed soft IoU", True, _OBSERVED),
-    Column("vehicles_occluded_auc", "occluded AUC", True, _OCCLUDED),
-    Column("vehicles_occluded_iou", "occluded soft IoU", True, _OCCLUDED),
-    Column("vehicles_flow_epe", "EPE", False, _FLOW),
-    Column("vehicles_flow_warped_occupancy_auc", "flow-grounded AUC", True, _FLOW),
-    Column("vehicles_flow_warped_occupancy_iou", "flow-grounded soft IoU", True, _FLOW),
-)
 
 
 @dataclasses.dataclass
@@ -243,7 +215,7 @@ def _markdown_row(cells: Sequence[str]) -> str:
 
 def _header(first: str, last: str) -> list[str]:
     """A table's header and rule lines: `first`, the metric columns, `last`."""
-    headers = [first, *(column.header for column in COLUMNS), last]
+    headers = [first, *(column.label for column in METRICS), last]
     return [_markdown_row(headers), _markdown_row(["---"] + ["---:"] * (len(headers) - 1))]
 
 
@@ -251,13 +223,13 @@ def _escape(name: str) -> str:
     return name.replace("|", "\\|")
 
 
-def _beats(row: dict[str, Any], baseline: dict[str, Any]) -> list[Column]:
+def _beats(row: dict[str, Any], baseline: dict[str, Any]) -> list[Metric]:
     """The columns on which `row` is strictly better than `baseline`."""
-    def better(column: Column) -> bool:
+    def better(column: Metric) -> bool:
         value, reference = row[column.key], baseline[column.key]
         return value > reference if column.higher_is_better else value < reference
 
-    return [column for column in COLUMNS if better(column)]
+    return [column for column in METRICS if better(column)]
 
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -265,13 +237,13 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     value of each column in bold: higher is better, except EPE) and its number of scenes; then, when a
     `BASELINE` row is present, on which metrics each other row beats it."""
     best = {}
-    for column in COLUMNS:
+    for column in METRICS:
         values = [row[column.key] for row in rows]
         best[column.key] = max(values) if column.higher_is_better else min(values)
     lines = _header("model", "scenes")
     for row in rows:
         cells = []
-        for column in COLUMNS:
+        for column in METRICS:
             text = f"{row[column.key]:.4f}"
             cells.append(f"**{text}**" if len(rows) > 1 and row[column.key] == best[column.key] else text)
         lines.append(_markdown_row([_escape(row["name"]), *cells, str(row["num_scenes"])]))
@@ -281,8 +253,8 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
         lines += ["", f"Against the constant-velocity baseline ({_escape(baseline['name'])}):", ""]
         for row in others:
             beaten = _beats(row, baseline)
-            verdict = ", ".join(column.header for column in beaten) if beaten else "none"
-            rest = [column.header for column in COLUMNS if column not in beaten]
+            verdict = ", ".join(column.label for column in beaten) if beaten else "none"
+            rest = [column.label for column in METRICS if column not in beaten]
             lines.append(f"- {_escape(row['name'])} beats it on {verdict}"
                          + (f"; not on {', '.join(rest)}." if rest else "."))
     return "\n".join(lines) + "\n"
@@ -292,7 +264,7 @@ def _waypoint_table(row: dict[str, Any]) -> str:
     """Markdown: the row's metrics per waypoint, `-` where no scene counts the waypoint."""
     lines = [f"### {_escape(row['name'])}, per waypoint", "", *_header("waypoint", "scenes (obs. / occ. / flow)")]
     for number, waypoint in enumerate(row["per_waypoint"], start=1):
-        cells = [f"{waypoint[column.key]:.4f}" if waypoint[column.counted_by] else "-" for column in COLUMNS]
+        cells = [f"{waypoint[column.key]:.4f}" if waypoint[column.counted_by] else "-" for column in METRICS]
         counts = " / ".join(str(waypoint[name]) for name in WAYPOINT_COUNT_NAMES)
         lines.append(_markdown_row([str(number), *cells, counts]))
     return "\n".join(lines) + "\n"
@@ -312,57 +284,3 @@ def write_results(rows: Sequence[dict[str, Any]], out_dir: str | os.PathLike) ->
         with atomic_path(path) as temp:
             temp.write_text(text)
     return paths
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The `evaluate` subcommand's options."""
-    parser.add_argument("--checkpoint", dest="sources", action="append", type=checkpoint_path, metavar="CKPT",
-                        help="a trained model's checkpoint; repeatable, rows keep the order of "
-                             "--checkpoint and --model")
-    parser.add_argument("--model", dest="sources", action="append", type=registered_model, metavar="NAME",
-                        help="a registered model (e.g. cv, the constant-velocity baseline); repeatable")
-    parser.add_argument("--preset", choices=PRESETS, default="paper",
-                        help="size of the --model models (default: paper, the challenge grid)")
-    parser.add_argument("--name", dest="names", action="append", metavar="NAME",
-                        help="row names, one per model in order (default: model name, plus file stem for a checkpoint)")
-    parser.add_argument("--data", nargs="+", required=True, metavar="GLOB", help="TFRecord files or globs")
-    parser.add_argument("--config", help="task config (Waymo textproto or our YAML); must match the models' "
-                                         "task (default: the models' task)")
-    parser.add_argument("--scenario-ids", metavar="FILE",
-                        help="evaluate only these scenarios (one id a line, as validation_scenario_ids.txt)")
-    parser.add_argument("--out", metavar="DIR", help="also write DIR/metrics.json and DIR/metrics.md")
-    parser.add_argument("--batch-size", type=int, default=4, help="scenes per batch (default: 4)")
-    parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: 0)")
-    parser.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def run(args: argparse.Namespace) -> int:
-    """`ofmpnet evaluate`: prints the report; with --out, writes it and the rows too. Launched by torchrun
-    (WORLD_SIZE > 1), every process scores its share of the scenes on its own GPU (or CPU, over gloo)
-    and the first prints and writes the whole result."""
-    if not args.sources:
-        raise UsageError("evaluate needs --checkpoint CKPT or --model NAME (each repeatable)")
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    distributed = int(os.environ.get("WORLD_SIZE", 1)) > 1
-    if distributed:
-        cuda = torch.device(device).type == "cuda"
-        if cuda:
-            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-            torch.cuda.set_device(device)
-        dist.init_process_group("nccl" if cuda else "gloo")
-    try:
-        rows = evaluate_models(
-            args.sources, args.data, names=args.names, config=args.config, preset=args.preset,
-            scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
-            batch_size=args.batch_size, num_workers=args.workers, device=device,
-            progress=not args.quiet and (not distributed or dist.get_rank() == 0),
-        )
-        if not distributed or dist.get_rank() == 0:
-            print(format_report(rows))
-            if args.out:
-                write_results(rows, args.out)
-    finally:
-        if distributed:
-            dist.destroy_process_group()
-    return 0

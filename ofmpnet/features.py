@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Self
 
 import numpy as np
 import torch
@@ -68,8 +69,26 @@ class FeatureConfig:
         return self.task.num_past_steps + 1
 
 
+class TensorFields:
+    """Base of the dataclasses of tensors that share a leading batch axis (`ModelInputs`,
+    `samples.Targets`): moved, pinned and concatenated field by field."""
+
+    def map(self, function: Callable[[torch.Tensor], torch.Tensor]) -> Self:
+        """The same dataclass with `function` applied to each tensor field."""
+        return type(self)(**{field.name: function(getattr(self, field.name)) for field in dataclasses.fields(self)})
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Self:
+        return self.map(lambda tensor: tensor.to(device, non_blocking=non_blocking))
+
+    @classmethod
+    def cat(cls, parts: Sequence[Self]) -> Self:
+        """The parts joined along their batch axis."""
+        return cls(**{field.name: torch.cat([getattr(part, field.name) for part in parts])
+                      for field in dataclasses.fields(cls)})
+
+
 @dataclasses.dataclass
-class ModelInputs:
+class ModelInputs(TensorFields):
     """A batch of model inputs (all float32 unless noted), B scenes.
 
     - history_occupancy [B, 2, T, Hin, Win]: occupancy of HISTORY_OCCUPANCY_CHANNELS at the T = 11 history
@@ -87,12 +106,6 @@ class ModelInputs:
     agents: torch.Tensor
     agent_types: torch.Tensor
     agent_valid: torch.Tensor
-
-    def to(self, device: torch.device | str, non_blocking: bool = False) -> ModelInputs:
-        return ModelInputs(**{
-            field.name: getattr(self, field.name).to(device, non_blocking=non_blocking)
-            for field in dataclasses.fields(self)
-        })
 
     @property
     def batch_size(self) -> int:

@@ -12,8 +12,6 @@ it is read with `torch.load(weights_only=True)` only (`checkpoint.read_checkpoin
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import itertools
 import os
 from collections.abc import Iterator
@@ -25,12 +23,11 @@ from torch.utils.data import DataLoader
 
 from ofmpnet import models
 from ofmpnet.checkpoint import CheckpointError, read_checkpoint
-from ofmpnet.data.dataset import SampleBuilder, SceneShards, merge_fields
 from ofmpnet.data.io import PathSpec
-from ofmpnet.data.scene import Scene
+from ofmpnet.data.shards import SceneShards
 from ofmpnet.features import FeatureConfig, ModelInputs
-from ofmpnet.losses import Targets
 from ofmpnet.models.base import OccupancyFlowModel
+from ofmpnet.samples import Batch, SampleBuilder, collate
 
 STATE_PREFIX = "model."  # the LightningModule's attribute that holds the model
 
@@ -46,20 +43,6 @@ def model_spec(checkpoint: dict[str, Any], path: str | os.PathLike) -> dict[str,
 def is_model_name(source: str | os.PathLike) -> bool:
     """Whether `load_model` reads `source` as a registered model name (else as a checkpoint path)."""
     return not Path(source).suffix and str(source) in models.list_models()
-
-
-def registered_model(name: str) -> str:
-    """argparse type of a `--model NAME` flag: a registered model name, else a usage error listing them."""
-    known = models.list_models()
-    if name not in known:
-        raise argparse.ArgumentTypeError(f"unknown model {name!r}; known: {', '.join(known)}")
-    return name
-
-
-def checkpoint_path(path: str) -> str:
-    """argparse type of a `--checkpoint PATH` flag: the path, spelt so that `load_model` never reads it as a
-    registered model name (a checkpoint file called `cv`, say)."""
-    return os.path.join(".", path) if is_model_name(path) else path
 
 
 def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -> OccupancyFlowModel:
@@ -108,49 +91,6 @@ def predict(model: OccupancyFlowModel, inputs: ModelInputs) -> dict[str, torch.T
     return to_predictions(model(inputs))
 
 
-@dataclasses.dataclass
-class SceneBatchItems:
-    """What `scene_batches` yields: the scenario ids, the model inputs and (unless asked not to) the
-    truth of a batch of scenes, plus the scenes themselves when kept."""
-
-    scenario_ids: list[str]
-    inputs: ModelInputs
-    targets: Targets | None
-    scenes: list[Scene] | None
-
-
-@dataclasses.dataclass(frozen=True)
-class _EvaluationSample:
-    """Scene -> (id, ModelInputs, Targets | None, Scene | None) in a DataLoader worker; None for a scene
-    not in `wanted`."""
-
-    config: FeatureConfig
-    with_targets: bool
-    keep_scenes: bool
-    wanted: frozenset[str] | None
-
-    def __call__(self, scene: Scene) -> tuple | None:
-        if self.wanted is not None and scene.scenario_id not in self.wanted:
-            return None
-        sample = SampleBuilder(self.config)(scene)
-        return (scene.scenario_id, sample.inputs, sample.targets if self.with_targets else None,
-                scene if self.keep_scenes else None)
-
-
-def _collate(items: list[tuple | None]) -> SceneBatchItems | None:
-    """Stacks a DataLoader batch of `_EvaluationSample` results, leaving out the unwanted scenes."""
-    items = [item for item in items if item is not None]
-    if not items:
-        return None
-    ids, inputs, targets, scenes = zip(*items)
-    return SceneBatchItems(
-        scenario_ids=list(ids),
-        inputs=merge_fields(inputs, batched=False),
-        targets=None if targets[0] is None else merge_fields(targets, batched=False),
-        scenes=None if scenes[0] is None else list(scenes),
-    )
-
-
 def read_scenario_ids(path: str | os.PathLike) -> frozenset[str]:
     """The scenario ids of a list file (one per line, as Waymo's `validation_scenario_ids.txt`)."""
     try:
@@ -173,15 +113,12 @@ def scene_batches(
     keep_scenes: bool = False,
     rank: int = 0,
     world_size: int = 1,
-) -> Iterator[SceneBatchItems]:
+) -> Iterator[Batch]:
     """Batches of every scene of `data` (record paths or globs) in file order, built at `config` in
     `num_workers` DataLoader workers; only the scenes in `scenario_ids` when given; with `world_size` > 1,
     this rank's share (`SceneShards`' split). Corrupt records are skipped and counted (logged by
     `SceneShards`)."""
-    transform = _EvaluationSample(config, with_targets, keep_scenes, scenario_ids)
-    dataset = SceneShards(data, transform, rank=rank, world_size=world_size)
+    builder = SampleBuilder(config, with_targets=with_targets, keep_scenes=keep_scenes)
+    dataset = SceneShards(data, builder, rank=rank, world_size=world_size, scenario_ids=scenario_ids)
     dataset.prepare_for_workers(num_workers)
-    loader = DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=_collate)
-    for batch in loader:
-        if batch is not None:
-            yield batch
+    yield from DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)

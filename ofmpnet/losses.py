@@ -38,60 +38,10 @@ import torch
 import torch.nn.functional as F
 
 from ofmpnet.errors import ConfigError
-from ofmpnet.grids import Grids
+from ofmpnet.samples import Targets
 
-WAYPOINT_KEYS = {
-    "observed": "waypoint/vehicles/observed_occupancy",
-    "occluded": "waypoint/vehicles/occluded_occupancy",
-    "flow_origin": "waypoint/vehicles/flow_origin_occupancy",
-    "flow": "waypoint/vehicles/flow",
-}
 _EPS = 1e-6  # probability clamp of the trace cross-entropy
 TRACE_MODES = ("per_waypoint", "recursive")
-
-
-@dataclasses.dataclass
-class Targets:
-    """Training targets of a batch, float32, on the output grid, waypoint-major like the model output.
-
-    - observed, occluded [B, K, H, W]: occupancy of currently observed / occluded vehicles (0 or 1);
-    - flow_origin [B, K, H, W]: occupancy of all vehicles one waypoint earlier (what the flow warps);
-    - flow [B, K, 2, H, W]: backward flow (dx, dy) in grid cells, zero where no vehicle is.
-    """
-
-    observed: torch.Tensor
-    occluded: torch.Tensor
-    flow_origin: torch.Tensor
-    flow: torch.Tensor
-
-    @classmethod
-    def from_grids(cls, grids: Grids, device: torch.device | str | None = None) -> Targets:
-        """From `build_grids(..., keys=WAYPOINT_KEYS.values())`: [B, K, H, W, C] grids -> Targets."""
-        def get(name: str) -> torch.Tensor:
-            return grids[WAYPOINT_KEYS[name]].to(device=device, dtype=torch.float32)
-
-        return cls(
-            observed=get("observed")[..., 0],
-            occluded=get("occluded")[..., 0],
-            flow_origin=get("flow_origin")[..., 0],
-            flow=get("flow").movedim(-1, 2).contiguous(),
-        )
-
-    def truth_grids(self) -> dict[str, torch.Tensor]:
-        """The metrics' truth layout: observed, occluded and flow-origin occupancy [B, K, H, W, 1], flow
-        [B, K, H, W, 2] (`metrics.TRUE_KEYS`)."""
-        return {
-            "observed_occupancy": self.observed[..., None],
-            "occluded_occupancy": self.occluded[..., None],
-            "flow_origin_occupancy": self.flow_origin[..., None],
-            "flow": self.flow.movedim(2, -1),
-        }
-
-    def to(self, device: torch.device | str, non_blocking: bool = False) -> Targets:
-        return Targets(**{
-            field.name: getattr(self, field.name).to(device, non_blocking=non_blocking)
-            for field in dataclasses.fields(self)
-        })
 
 
 @dataclasses.dataclass(frozen=True)

@@ -52,6 +52,29 @@ WAYPOINT_COUNT_NAMES = (
     "num_scenes_with_occluded_occupancy",
     "num_scenes_with_flow",
 )
+
+class Metric(NamedTuple):
+    """What a table needs to know of a challenge metric: its key in results, its label, which way is
+    better, and which per-waypoint count (`WAYPOINT_COUNT_NAMES`) says over how many scenes its mean is."""
+
+    key: str
+    label: str
+    higher_is_better: bool
+    counted_by: str
+
+
+_OBSERVED, _OCCLUDED, _FLOW = WAYPOINT_COUNT_NAMES
+# The seven metrics in the paper's table order (METRIC_NAMES is the proto's).
+METRICS = (
+    Metric("vehicles_observed_auc", "observed AUC", True, _OBSERVED),
+    Metric("vehicles_observed_iou", "observed soft IoU", True, _OBSERVED),
+    Metric("vehicles_occluded_auc", "occluded AUC", True, _OCCLUDED),
+    Metric("vehicles_occluded_iou", "occluded soft IoU", True, _OCCLUDED),
+    Metric("vehicles_flow_epe", "EPE", False, _FLOW),
+    Metric("vehicles_flow_warped_occupancy_auc", "flow-grounded AUC", True, _FLOW),
+    Metric("vehicles_flow_warped_occupancy_iou", "flow-grounded soft IoU", True, _FLOW),
+)
+METRIC_BY_KEY = {metric.key: metric for metric in METRICS}
 # Channels of each input; the truth also holds the flow-origin occupancy that the predicted flow warps.
 PRED_KEYS = {"observed_occupancy": 1, "occluded_occupancy": 1, "flow": 2}
 TRUE_KEYS = {**PRED_KEYS, "flow_origin_occupancy": 1}

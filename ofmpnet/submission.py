@@ -18,14 +18,11 @@ config, the challenge's unless told otherwise; `predict` refuses models of any o
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
-import json
 import logging
 import os
 import re
-import sys
 import tarfile
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -33,7 +30,6 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
-import torch
 import yaml
 from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError
@@ -42,18 +38,13 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import expand_paths
-from ofmpnet.errors import SubmissionError, UsageError
+from ofmpnet.errors import SubmissionError
 from ofmpnet.inference import (
-    checkpoint_path,
-    load_model,
     predict,
-    read_scenario_ids,
-    registered_model,
     scene_batches,
 )
 from ofmpnet.metrics import PRED_KEYS
 from ofmpnet.models.base import OccupancyFlowModel
-from ofmpnet.models.registry import PRESETS, count_parameters
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
 
 logger = logging.getLogger(__name__)
@@ -438,90 +429,3 @@ def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | N
         report.missing = sorted(scenario_ids - seen.keys())
         report.extra = sorted(seen.keys() - scenario_ids)
     return report
-
-
-# The command line.
-
-def _boolean(text: str) -> bool:
-    """argparse type of a true/false flag value."""
-    value = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}.get(text.lower())
-    if value is None:
-        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-    return value
-
-
-def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
-    """The `predict` subcommand's options; one metadata flag per ChallengeSubmission field."""
-    source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", type=checkpoint_path, help="a checkpoint written by `ofmpnet train`")
-    source.add_argument("--model", type=registered_model, help="a registered model name (fresh weights; `cv` has none)")
-    parser.add_argument("--preset", choices=PRESETS, default="paper",
-                        help="size of a --model (default: paper, the challenge's 256x256 grid)")
-    parser.add_argument("--data", nargs="+", required=True,
-                        help="the split's TFRecord shards or globs (validation or testing); one output shard each")
-    parser.add_argument("--out", required=True, help="folder for the binproto shards")
-    parser.add_argument("--ids", help="scenario-id list (e.g. testing_scenario_ids.txt): predict only these")
-    parser.add_argument("--archive", help="also pack the shards into this .tar.gz")
-    parser.add_argument("--metadata", help="YAML of submission metadata (see configs/submission.example.yaml)")
-    metadata = parser.add_argument_group("submission metadata (override --metadata)")
-    for name, (kind, repeated) in METADATA_FIELDS.items():
-        flag = "--" + name.replace("_", "-")
-        if kind is bool:
-            metadata.add_argument(flag, type=_boolean, metavar="{true,false}")
-        else:
-            metadata.add_argument(flag, nargs="+" if repeated else None)
-    parser.add_argument("--allow-any-task", action="store_true",
-                        help="write models of grids other than the challenge's (for tests; the server rejects them)")
-    parser.add_argument("--batch-size", type=int, default=4, help="scenes per forward pass (default: 4)")
-    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers building inputs (default: 0)")
-    parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def run_predict(args: argparse.Namespace) -> int:
-    """`ofmpnet predict`: writes the shards (and the archive), prints a JSON summary."""
-    values = read_metadata_file(args.metadata) if args.metadata else {}
-    values.update({name: getattr(args, name) for name in METADATA_FIELDS if getattr(args, name) is not None})
-    ids = read_scenario_ids(args.ids) if args.ids else None  # the inputs' errors before the model loads
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    model = load_model(args.checkpoint or args.model, preset=args.preset, device=device)
-    if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
-        values["num_model_parameters"] = format_parameter_count(count_parameters(model))
-    metadata = build_metadata(values)
-    summary = write_submission(model, args.data, args.out, metadata, scenario_ids=ids, batch_size=args.batch_size,
-                               num_workers=args.workers, allow_any_task=args.allow_any_task, progress=not args.quiet)
-    if args.archive:
-        pack_submission(args.out, args.archive)
-    print(json.dumps({**summary, "archive": args.archive}))
-    return 0
-
-
-def add_submit_arguments(parser: argparse.ArgumentParser) -> None:
-    """The `submit` subcommand's options: pack a shard folder, or --check an archive."""
-    parser.add_argument("folder", nargs="?", help="folder of binproto shards (from `ofmpnet predict`) to pack")
-    parser.add_argument("--out", help="the .tar.gz to write")
-    parser.add_argument("--check", metavar="ARCHIVE",
-                        help="instead: decode ARCHIVE (or a shard folder) and report problems")
-    parser.add_argument("--ids", help="with --check: the split's scenario-id list; without it missing and extra "
-                                      "scenarios are not checked")
-    parser.add_argument("--config", help="with --check: task config of the grids (default: the challenge's)")
-
-
-def run_submit(args: argparse.Namespace) -> int:
-    """`ofmpnet submit`: packs (prints the archive and shard count) or checks (prints the report as JSON;
-    exit code 1 when it finds problems)."""
-    if args.check:
-        if args.folder or args.out:
-            raise UsageError("submit --check takes no folder or --out")
-        ids = read_scenario_ids(args.ids) if args.ids else None
-        task = TaskConfig.load(args.config) if args.config else CHALLENGE_TASK
-        report = check_submission(args.check, ids, task)
-        print(json.dumps(report.to_dict(), indent=2))
-        if not report.ok:
-            print(f"ofmpnet submit: {args.check} is not a valid submission", file=sys.stderr)
-        return 0 if report.ok else 1
-    if not (args.folder and args.out):
-        raise UsageError("submit needs a shard folder and --out ARCHIVE, or --check ARCHIVE")
-    names = pack_submission(args.folder, args.out)
-    print(json.dumps({"archive": args.out, "shards": len(names)}))
-    return 0

@@ -16,9 +16,7 @@ resume). Checkpoints:
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import json
 import logging
 import math
 import os
@@ -26,7 +24,7 @@ import random
 import time
 import warnings
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -42,12 +40,19 @@ from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint, write_checkpoint
 from ofmpnet.config import ConfigError
-from ofmpnet.data.dataset import Batch, SampleBuilder, SampleCache, SceneShards, Tagged, merge_fields
+from ofmpnet.data.shards import SceneShards
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
-from ofmpnet.losses import OccupancyFlowLoss, Targets, flow_cell_counts
-from ofmpnet.metrics import METRIC_NAMES, MetricsAccumulator
-from ofmpnet.training_config import RunConfig, TrainerSection, load_run_config, max_time_delta, run_config_from_dict
+from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
+from ofmpnet.metrics import METRIC_BY_KEY, METRIC_NAMES, MetricsAccumulator
+from ofmpnet.samples import Batch, SampleBuilder, SampleCache, collate
+from ofmpnet.training_config import (
+    OPTIMIZERS,
+    RunConfig,
+    TrainerSection,
+    max_time_delta,
+    run_config_from_dict,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -59,36 +64,12 @@ warnings.filterwarnings("ignore", message="Your `IterableDataset` has `__len__` 
 warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch ended")
 
 
-class TrainBatch(NamedTuple):
-    """A training batch with where its samples came from: data consumers (for exact resume) and scenario
-    ids (for error messages)."""
-
-    inputs: ModelInputs
-    targets: Targets
-    consumers: torch.Tensor  # int64 [B]
-    scenario_ids: list[str]
-
-    def pin_memory(self) -> TrainBatch:
-        pinned = Batch(self.inputs, self.targets).pin_memory()
-        return TrainBatch(pinned.inputs, pinned.targets, self.consumers, self.scenario_ids)
-
-
-def collate_tagged(items: list[Tagged]) -> TrainBatch:
-    """Stacks the tagged samples of a `SceneShards(..., tagged=True)` into a TrainBatch."""
-    return TrainBatch(
-        inputs=merge_fields([item.item.inputs for item in items], batched=False),
-        targets=merge_fields([item.item.targets for item in items], batched=False),
-        consumers=torch.tensor([item.consumer for item in items], dtype=torch.int64),
-        scenario_ids=[item.scenario_id for item in items],
-    )
-
-
 class ShardLoader(DataLoader):
     """A DataLoader over a tagged `SceneShards` that knows its number of batches (planned from the record
     counts), so that progress bars show an ETA and DDP ranks run equal epochs."""
 
     def __init__(self, dataset: SceneShards, batch_size: int, num_workers: int, pin_memory: bool) -> None:
-        super().__init__(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate_tagged,
+        super().__init__(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate,
                          pin_memory=pin_memory)
         self.batches = dataset.plan(batch_size, num_workers)
 
@@ -136,7 +117,7 @@ class DataPosition(Callback):
         self.dataset.set_epoch(epoch)
         self.delivered.zero_()
 
-    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: TrainBatch,
+    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Batch,
                            batch_idx: int) -> None:
         self.delivered += torch.bincount(batch.consumers.cpu(), minlength=self.delivered.numel())
 
@@ -166,7 +147,7 @@ class Throughput(Callback):
     def on_train_epoch_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         self._start, self._samples = None, 0
 
-    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: TrainBatch,
+    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Batch,
                            batch_idx: int) -> None:
         now = time.perf_counter()
         if self._start is None:  # the first batch includes worker start-up
@@ -238,7 +219,7 @@ class OccupancyFlowModule(L.LightningModule):
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         return self.model(inputs)
 
-    def training_step(self, batch: TrainBatch, batch_idx: int) -> torch.Tensor | None:
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor | None:
         output = self.model(batch.inputs)
         flow_cells = None
         if self.trainer.world_size > 1:  # the global batch's flow cells, so DDP matches one big process
@@ -267,7 +248,7 @@ class OccupancyFlowModule(L.LightningModule):
                       batch_size=batch_size)
         return terms["total"]
 
-    def on_train_batch_start(self, batch: TrainBatch, batch_idx: int) -> None:
+    def on_train_batch_start(self, batch: Batch, batch_idx: int) -> None:
         # Random numbers (dropout, drop-path) drawn from (seed, step, rank) alone: a resumed run draws what an
         # uninterrupted one would, whatever validation or new DataLoaders drew in between.
         step_seed = (self.run.seed * 1_000_003 + self.global_step) * 4099 + self.global_rank
@@ -279,7 +260,7 @@ class OccupancyFlowModule(L.LightningModule):
         self.val_metrics = MetricsAccumulator(self.task, device=self.device)
         self._images = []
 
-    def validation_step(self, batch: TrainBatch, batch_idx: int) -> None:
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
         output = self.model(batch.inputs)
         terms = self.criterion(output, batch.targets)
         self.log("val/loss", terms["total"], sync_dist=True, batch_size=len(batch.scenario_ids))
@@ -290,7 +271,7 @@ class OccupancyFlowModule(L.LightningModule):
         if wanted > 0 and self.global_rank == 0:
             self._images += self._frames(batch, truth, predictions, wanted)
 
-    def _frames(self, batch: TrainBatch, truth: dict[str, torch.Tensor], predictions: dict[str, torch.Tensor],
+    def _frames(self, batch: Batch, truth: dict[str, torch.Tensor], predictions: dict[str, torch.Tensor],
                 count: int) -> list[tuple[str, np.ndarray]]:
         """`viz` frames (truth beside prediction, at the middle waypoint) of a batch's first `count` scenes."""
         from ofmpnet.viz import default_scale, render_frame, scene_views
@@ -313,9 +294,7 @@ class OccupancyFlowModule(L.LightningModule):
 
     def configure_optimizers(self) -> dict[str, Any]:
         section = self.run.optimizer
-        optimizer_classes = {"nadam": torch.optim.NAdam, "adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
-        optimizer_class = optimizer_classes[section.name]
-        optimizer = optimizer_class(self.parameters(), lr=section.lr, weight_decay=section.weight_decay)
+        optimizer = OPTIMIZERS[section.name](self.parameters(), lr=section.lr, weight_decay=section.weight_decay)
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=section.lr_step_epochs, gamma=section.lr_gamma)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
 
@@ -352,7 +331,7 @@ class ShardDataModule(L.LightningDataModule):
         workers = min(section.num_workers, len(dataset.files))
         dataset.prepare_for_workers(workers)
         return DataLoader(dataset, batch_size=section.val_batch_size or section.batch_size,
-                          num_workers=workers, collate_fn=collate_tagged,
+                          num_workers=workers, collate_fn=collate,
                           pin_memory=section.pin_memory and torch.cuda.is_available())
 
 
@@ -380,7 +359,7 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
     checkpoints = run_dir / "checkpoints"
     last = LastCheckpoint(checkpoints, section.checkpoint_every_n_steps)
     best = ModelCheckpoint(dirpath=checkpoints, filename=BEST, monitor=f"val/{section.monitor}",
-                           mode="min" if section.monitor.endswith("epe") else "max", save_top_k=1,
+                           mode="max" if METRIC_BY_KEY[section.monitor].higher_is_better else "min", save_top_k=1,
                            enable_version_counter=False)
     distributed = _world_size(section) > 1
     callbacks: list[Callback] = [
@@ -470,14 +449,3 @@ def _plain(value: Any) -> Any:
 
 def _collective_device() -> torch.device:
     return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
-
-
-def run_command(args: argparse.Namespace) -> int:
-    """Runs `ofmpnet train` and prints where its outputs are."""
-    run = load_run_config(args.config, args.overrides)
-    devices = None if args.devices is None else int(args.devices) if args.devices.isdigit() else args.devices
-    run_dir = train(run, resume=args.resume, max_time=args.max_time, max_steps=args.max_steps, devices=devices)
-    if int(os.environ.get("LOCAL_RANK", 0)) == 0 and int(os.environ.get("NODE_RANK", 0)) == 0:
-        print(json.dumps({"run": str(run_dir), "checkpoints": str(run_dir / "checkpoints"),
-                          "tensorboard": str(run_dir / "tensorboard")}))
-    return 0

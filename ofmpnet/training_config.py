@@ -10,7 +10,6 @@ by section. Data paths are record files or globs; `data.root` names a folder in 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import datetime
 import os
@@ -20,6 +19,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 
 from ofmpnet.config import ConfigError
@@ -70,12 +70,15 @@ class DataSection:
         return [os.path.join(self.root, "tf_example", split, "*")]
 
 
+OPTIMIZERS = {"nadam": torch.optim.NAdam, "adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
+
+
 @dataclasses.dataclass
 class OptimizerSection:
     """The original code's recipe by default (OFMPNet tools/train.py:138-139): NAdam at 1e-4, halved every
     3 epochs. The paper states Adam."""
 
-    name: str = "nadam"  # nadam, adam or adamw
+    name: str = "nadam"  # a key of OPTIMIZERS
     lr: float = 1e-4
     weight_decay: float = 0.0
     lr_step_epochs: int = 3
@@ -136,8 +139,8 @@ class RunConfig:
             self.loss_config()
         except TypeError as error:
             raise ConfigError(f"loss: {error}") from error
-        if self.optimizer.name not in ("nadam", "adam", "adamw"):
-            raise ConfigError(f"optimizer.name must be nadam, adam or adamw, not {self.optimizer.name!r}")
+        if self.optimizer.name not in OPTIMIZERS:
+            raise ConfigError(f"optimizer.name must be one of {', '.join(OPTIMIZERS)}, not {self.optimizer.name!r}")
         if self.trainer.on_nonfinite_loss not in ("raise", "skip"):
             raise ConfigError(
                 f"trainer.on_nonfinite_loss must be raise or skip, not {self.trainer.on_nonfinite_loss!r}"
@@ -162,19 +165,6 @@ class RunConfig:
                 expand_paths(paths)
             except OfmpnetDataError as error:
                 raise ConfigError(f"data.{split}: {error}") from error
-
-
-def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """`ofmpnet train`'s flags."""
-    parser.add_argument("--config", required=True, help="experiment YAML, e.g. configs/small/ofmpnet_swin_t.yaml")
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
-                        help="config overrides with dotted keys, e.g. data.batch_size=8 trainer.max_epochs=3")
-    parser.add_argument("--resume", nargs="?", const=True, default=False, metavar="CKPT",
-                        help="continue from RUN/checkpoints/last.ckpt, or from CKPT")
-    parser.add_argument("--max-time", default=None, help="stop after this long: 90s, 30m, 2h, DD:HH:MM:SS")
-    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
-    parser.add_argument("--devices", default=None, help="devices per node: a count, 'auto', or ids like '0,1'")
-
 
 
 def load_run_config(path: str | os.PathLike, overrides: typing.Sequence[str] = ()) -> RunConfig:

@@ -25,12 +25,10 @@ s x s block of pixels, drawn bottom-up so that the map sits under the agents:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import html
 import itertools
-import json
 import math
 import os
 import re
@@ -45,23 +43,19 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
+from ofmpnet.data.scene import STEP_SECONDS
 from ofmpnet.errors import UsageError
-from ofmpnet.evaluate import COLUMNS
 from ofmpnet.features import ROAD_MAP_CHANNELS, FeatureConfig
 from ofmpnet.inference import (
-    SceneBatchItems,
-    checkpoint_path,
     is_model_name,
     load_model,
     predict,
-    read_scenario_ids,
-    registered_model,
     scene_batches,
 )
 from ofmpnet.losses import grounded_occupancy
-from ofmpnet.metrics import compute_metrics
+from ofmpnet.metrics import METRICS, compute_metrics
 from ofmpnet.models.base import crop_to_output
-from ofmpnet.models.registry import PRESETS
+from ofmpnet.samples import Batch
 
 # Panel rows: (key of SceneView.truth / .pred, title, what the prediction panel shows when not obvious).
 ROWS = (
@@ -316,7 +310,7 @@ def _legend(draw: ImageDraw.ImageDraw, frame: Image.Image, top: int, flow_scale:
     centre = (wheel_x + radius, top + 12 + radius)
     draw.text((centre[0] + radius + 4, centre[1]), "+x", font=small, fill=text, anchor="lm")
     draw.text((centre[0], centre[1] + radius + 2), "+y", font=small, fill=text, anchor="ma")
-    seconds = task.waypoint_size * 0.1
+    seconds = task.waypoint_size * STEP_SECONDS
     speed = flow_scale / task.pixels_per_meter / seconds
     lines = ("flow (backward, dx, dy): hue = direction,",
              f"full colour = {flow_scale:.1f} cells per {seconds:g} s ({speed:.1f} m/s);",
@@ -333,7 +327,7 @@ def render_frame(view: SceneView, waypoint: int, task: TaskConfig, scale: int, l
     frame = Image.new("RGB", layout.size, BACKGROUND)
     draw = ImageDraw.Draw(frame)
     title, text, dim = _font(18), (235, 235, 240), (150, 152, 160)
-    seconds = (waypoint + 1) * task.waypoint_size * 0.1
+    seconds = (waypoint + 1) * task.waypoint_size * STEP_SECONDS
     draw.text((MARGIN, 12), f"scenario {view.scenario_id}", font=title, fill=text)
     draw.text((MARGIN, 36), f"waypoint {waypoint + 1}/{view.num_waypoints}: {seconds:g} s ahead",
               font=_font(15), fill=text)
@@ -381,12 +375,12 @@ th:first-child,td:first-child{text-align:left}a{color:#8ab4f8}img{display:block;
 def index_page(rows: Sequence[tuple[str, Mapping[str, float]]], num_waypoints: int, label: str, data: str) -> str:
     """The static index: one table row per (scenario id, metrics) with its GIF, frame links and the
     seven challenge metrics in `evaluate`'s columns (the scene's own values, as `compute_metrics` gives them)."""
-    head = "".join(f'<th title="{column.key}">{column.header}</th>' for column in COLUMNS)
+    head = "".join(f'<th title="{column.key}">{column.label}</th>' for column in METRICS)
     body = []
     for scenario_id, metrics in rows:
         name = html.escape(_file_name(scenario_id))
         frames = " ".join(f'<a href="{name}/waypoint_{k}.png">{k}</a>' for k in range(1, num_waypoints + 1))
-        cells = "".join(f'<td data-metric="{column.key}">{metrics[column.key]:.4f}</td>' for column in COLUMNS)
+        cells = "".join(f'<td data-metric="{column.key}">{metrics[column.key]:.4f}</td>' for column in METRICS)
         body.append(f'<tr><td>{html.escape(scenario_id)}<a href="{name}.gif"><img src="{name}.gif" width="240" '
                     f'alt="{html.escape(scenario_id)}"></a>frames: {frames}</td>{cells}</tr>')
     return (f'<!doctype html>\n<html><head><meta charset="utf-8"><title>ofmpnet visualize: {html.escape(label)}</title>'
@@ -397,27 +391,7 @@ def index_page(rows: Sequence[tuple[str, Mapping[str, float]]], num_waypoints: i
             + "\n</tbody></table>\n</body></html>\n")
 
 
-# --- The command -------------------------------------------------------------------------------------
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The `visualize` subcommand's options."""
-    source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", type=checkpoint_path, help="a checkpoint written by `ofmpnet train`")
-    source.add_argument("--model", type=registered_model,
-                        help="a registered model instead, e.g. cv (built at --preset)")
-    parser.add_argument("--data", required=True, nargs="+",
-                        help="TFRecord files or globs (motion tf.Examples or Scenarios)")
-    parser.add_argument("--out", required=True,
-                        help="output folder: OUT/index.html, OUT/<id>.gif, OUT/<id>/waypoint_<k>.png")
-    parser.add_argument("--scenes", type=int, default=8, help="at most this many scenes, in file order (default: 8)")
-    parser.add_argument("--scenario-ids", help="only the scenes listed in this file, one id per line")
-    parser.add_argument("--preset", choices=PRESETS, default="paper", help="size of a --model (default: paper)")
-    parser.add_argument("--scale", type=int, help="pixels per grid cell (default: panels about 384 pixels wide)")
-    parser.add_argument("--device", default="cpu", help="torch device of the model (default: cpu)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def scene_views(items: SceneBatchItems, truth: Mapping[str, torch.Tensor], pred: Mapping[str, torch.Tensor],
+def scene_views(items: Batch, truth: Mapping[str, torch.Tensor], pred: Mapping[str, torch.Tensor],
                 config: FeatureConfig) -> Iterator[SceneView]:
     """The `SceneView` of every scene of a batch, from its truth (`Targets.truth_grids`) and predictions."""
     truth = {key: value.cpu().numpy() for key, value in truth.items()}
@@ -465,12 +439,3 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     with atomic_path(out / "index.html") as temp:
         temp.write_text(index_page(rows, config.task.num_waypoints, label, described), encoding="utf-8")
     return out / "index.html", [scenario_id for scenario_id, _ in rows]
-
-
-def run(args: argparse.Namespace) -> int:
-    """`ofmpnet visualize`: renders the scenes and prints where they are."""
-    index, shown = visualize(args.checkpoint or args.model, args.data, args.out, scenes=args.scenes, preset=args.preset,
-                      scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
-                      scale=args.scale, device=args.device, progress=not args.quiet)
-    print(json.dumps({"scenes": len(shown), "out": str(index.parent), "index": str(index)}))
-    return 0

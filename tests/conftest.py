@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 from pathlib import Path
 
@@ -25,12 +24,10 @@ def womd_dir() -> Path:
 def sim_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small simulated data set in WOMD's layout: tf_example/{training,validation,testing}, 2 shards of
     6 scenes per split (seed 3)."""
-    from ofmpnet.sim import command
+    from ofmpnet.sim.writer import write_dataset
 
     out = tmp_path_factory.mktemp("sim") / "dataset"
-    parser = argparse.ArgumentParser()
-    command.add_arguments(parser)
-    command.run(parser.parse_args(["--out", str(out), "--scenes", "6", "--shards", "2", "--seed", "3", "--quiet"]))
+    write_dataset(out, seed=3, num_scenes=6, shards=2)
     return out
 
 

@@ -22,7 +22,7 @@ def test_grids_command_writes_one_npz_per_scenario(tmp_path, capsys):
         "task:\n  grid_height_cells: 128\n  grid_width_cells: 128\n  sdc_y_in_grid: 96\n  sdc_x_in_grid: 64\n"
     )
     code = main([
-        "grids", str(tmp_path / "*.tfrecord"), "--config", str(tmp_path / "task.yaml"),
+        "grids", str(tmp_path / "*.tfrecord"), "--task", str(tmp_path / "task.yaml"),
         "--out", str(tmp_path / "out"), "--keys", "training", "--quiet",
     ])
     assert code == 0
@@ -40,7 +40,7 @@ def test_grids_command_writes_one_npz_per_scenario(tmp_path, capsys):
 def test_grids_command_reports_bad_input(tmp_path, capsys, womd_dir):
     (tmp_path / "broken.tfrecord").write_bytes(b"\x05\x00\x00\x00\x00\x00\x00\x00garbage")
     code = main([
-        "grids", str(tmp_path / "broken.tfrecord"), "--config", str(womd_dir / "challenge_config.textproto"),
+        "grids", str(tmp_path / "broken.tfrecord"), "--task", str(womd_dir / "challenge_config.textproto"),
         "--out", str(tmp_path / "out"), "--quiet",
     ])
     assert code == 2
@@ -61,7 +61,7 @@ def test_metrics_command_prints_the_golden_perfect_scores(tmp_path, capsys, womd
     )
     code = main([
         "metrics", "--truth", str(tmp_path / "truth.npz"), "--pred", str(tmp_path / "pred.npz"),
-        "--config", str(womd_dir / "challenge_config.textproto"),
+        "--task", str(womd_dir / "challenge_config.textproto"),
     ])
     assert code == 0
     metrics = json.loads(capsys.readouterr().out)
@@ -74,7 +74,7 @@ def test_errors_are_one_line_unless_debug(tmp_path, capsys):
     from ofmpnet.metrics import MetricsError
 
     config = Path(__file__).resolve().parents[1] / "configs" / "challenge.yaml"
-    args = ["metrics", "--truth", str(tmp_path / "none.npz"), "--pred", str(tmp_path / "none.npz"), "--config",
+    args = ["metrics", "--truth", str(tmp_path / "none.npz"), "--pred", str(tmp_path / "none.npz"), "--task",
             str(config)]
     assert main(args) == 2
     assert "none.npz: not a readable npz file" in capsys.readouterr().err
@@ -89,7 +89,7 @@ def test_a_bug_shows_its_traceback_not_one_line(tmp_path, monkeypatch):
 
     monkeypatch.setattr(TaskConfig, "load", classmethod(bug))
     with pytest.raises(ValueError, match="an internal mistake"):
-        main(["grids", str(tmp_path / "none.tfrecord"), "--config", "x.yaml", "--out", str(tmp_path)])
+        main(["grids", str(tmp_path / "none.tfrecord"), "--task", "x.yaml", "--out", str(tmp_path)])
 
 
 @pytest.mark.parametrize("command", ["evaluate", "predict", "visualize"])

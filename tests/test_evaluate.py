@@ -19,10 +19,10 @@ import pytest
 from ofmpnet.cli import main
 from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
-from ofmpnet.data.dataset import SampleBuilder
 from ofmpnet.evaluate import evaluate_models, format_table
 from ofmpnet.inference import load_model, predict
 from ofmpnet.metrics import COUNT_NAMES, METRIC_NAMES, WAYPOINT_COUNT_NAMES, compute_metrics
+from ofmpnet.samples import SampleBuilder
 
 OFFICIAL_KEYS = (
     "vehicles_observed_auc", "vehicles_occluded_auc", "vehicles_observed_iou", "vehicles_occluded_iou",
@@ -37,10 +37,11 @@ def predictions(source: str | Path, records: list[Path], preset: str,
     """The task of `source`'s model and its (truth, prediction) grids of each scene of `records` (in
     `scenario_ids`, when given)."""
     model = load_model(source, preset=preset)
-    builder = SampleBuilder(model.feature_config, keep_batch_axis=True)
-    scenes = [builder(scene) for scene in read_scenes(records)
-              if scenario_ids is None or scene.scenario_id in scenario_ids]
-    return model.feature_config.task, [(targets.truth_grids(), predict(model, inputs)) for inputs, targets in scenes]
+    builder = SampleBuilder(model.feature_config)
+    samples = [builder(scene) for scene in read_scenes(records)
+               if scenario_ids is None or scene.scenario_id in scenario_ids]
+    return model.feature_config.task, [(sample.targets.truth_grids(), predict(model, sample.inputs))
+                                       for sample in samples]
 
 
 def waypoint_slice(grids: dict, waypoint: int) -> dict:
@@ -55,7 +56,7 @@ def assert_row_is_the_mean(row: dict, singles: list[dict]) -> None:
 
 def test_cv_on_the_real_womd_sample_is_the_mean_of_per_scene_metrics(womd_dir: Path, tmp_path: Path, capsys) -> None:
     records = [womd_dir / name for name in WOMD_RECORDS]
-    code = main(["evaluate", "--model", "cv", "--config", str(womd_dir / "challenge_config.textproto"),
+    code = main(["evaluate", "--model", "cv", "--task", str(womd_dir / "challenge_config.textproto"),
                  "--data", *map(str, records), "--out", str(tmp_path / "out"), "--device", "cpu", "--quiet"])
     assert code == 0
     rows = json.loads((tmp_path / "out" / "metrics.json").read_text())
@@ -160,7 +161,7 @@ def test_bad_input_is_a_clear_error(case: str, message: str, womd_dir: Path, sma
         "empty data": ["--model", "cv", "--data", str(tmp_path / "empty.tfrecord")],
         "missing checkpoint": ["--checkpoint", str(tmp_path / "missing.ckpt"), "--data", record],
         "corrupt checkpoint": ["--checkpoint", str(tmp_path / "corrupt.ckpt"), "--data", record],
-        "config mismatch": ["--model", "cv", "--config", str(womd_dir / "small_config.textproto"), "--data", record],
+        "config mismatch": ["--model", "cv", "--task", str(womd_dir / "small_config.textproto"), "--data", record],
         "no listed id found": ["--model", "cv", "--data", record, "--scenario-ids", str(tmp_path / "ids.txt")],
         "names per model": ["--model", "cv", "--name", "a", "--name", "b", "--data", record],
         "no model": ["--data", record],

@@ -14,20 +14,17 @@ from torchmetrics.functional.classification import binary_average_precision
 
 from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
-from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.errors import ConfigError
-from ofmpnet.grids import build_grids
 from ofmpnet.losses import (
-    WAYPOINT_KEYS,
     LossConfig,
     OccupancyFlowLoss,
-    Targets,
     focal_bce,
     masked_flow_l1,
     recursive_trace,
     soft_iou_loss,
     warp,
 )
+from ofmpnet.samples import Targets, build_targets
 from ofmpnet.training_config import load_run_config
 
 B, K, H, W = 2, 8, 16, 16
@@ -184,18 +181,6 @@ def test_loss_under_bf16_autocast_is_float32():
     assert terms["total"].dtype == torch.float32 and math.isfinite(terms["total"].item())
 
 
-def test_targets_from_grids():
-    config = TaskConfig(grid_height_cells=64, grid_width_cells=64, sdc_y_in_grid=48, sdc_x_in_grid=32)
-    scenes = [random_scene(seed, num_slots=32, num_roadgraph_points=100) for seed in (5, 6)]
-    grids = build_grids(scenes, config, keys=WAYPOINT_KEYS.values())
-    targets = Targets.from_grids(grids)
-    assert targets.observed.shape == targets.occluded.shape == targets.flow_origin.shape == (2, 8, 64, 64)
-    assert targets.flow.shape == (2, 8, 2, 64, 64) and targets.flow.dtype == torch.float32
-    flow = grids[WAYPOINT_KEYS["flow"]]
-    assert torch.equal(targets.flow[:, :, 0], flow[..., 0]) and torch.equal(targets.flow[:, :, 1], flow[..., 1])
-    assert torch.equal(targets.observed, grids[WAYPOINT_KEYS["observed"]][..., 0].float())
-
-
 def test_recursive_trace_equals_the_hand_unrolled_recursion():
     """W_1 = F_1 o O_0, W_2 = F_2 o W_1, ... with the per-waypoint flows; integer flows move whole cells."""
     start = torch.zeros(1, H, W)
@@ -309,7 +294,7 @@ def balance_batches(womd_dir) -> dict[str, tuple[torch.Tensor, Targets, dict[boo
     """Fixed tensors and a batch of the real WOMD sample (a random prediction), each with the original
     formula's terms with and without time weights."""
     scenes = list(read_scenes(str(womd_dir / "motion_data_one_example.tfrecord")))
-    real_targets = Targets.from_grids(build_grids(scenes, TaskConfig(), keys=WAYPOINT_KEYS.values()))
+    real_targets = build_targets(scenes, TaskConfig())
     real_output = torch.randn((1, K, 4, 256, 256), generator=torch.Generator().manual_seed(0)) * 4
     batches = {"fixed": _moving_boxes(0), "real": (real_output, real_targets)}
     return {

@@ -175,7 +175,7 @@ def testing_submission(sim_dataset, tmp_path_factory) -> dict[str, Path]:
     paths = {"shards": root / "shards", "archive": root / "submit_testing.tar.gz",
              "ids": sim_dataset / "occupancy_flow_challenge" / "testing_scenario_ids.txt"}
     code = main(["predict", "--model", "cv", "--data", str(sim_dataset / "tf_example" / "testing" / "*"),
-                 "--out", str(paths["shards"]), "--ids", str(paths["ids"]), "--metadata", str(EXAMPLE_METADATA),
+                 "--out", str(paths["shards"]), "--scenario-ids", str(paths["ids"]), "--metadata", str(EXAMPLE_METADATA),
                  "--unique-method-name", "cv-test", "--uses-camera-data", "false", "--archive", str(paths["archive"]),
                  "--quiet"])
     assert code == 0
@@ -184,7 +184,7 @@ def testing_submission(sim_dataset, tmp_path_factory) -> dict[str, Path]:
 
 def test_testing_archive_passes_the_check(testing_submission, sim_dataset, capsys):
     capsys.readouterr()
-    assert main(["submit", "--check", str(testing_submission["archive"]), "--ids", str(testing_submission["ids"])]) == 0
+    assert main(["submit", "--check", str(testing_submission["archive"]), "--scenario-ids", str(testing_submission["ids"])]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] and report["shards"] == 2 and report["scenarios"] == 6
     decoded = read_submission(testing_submission["archive"])
@@ -242,15 +242,15 @@ def test_round_trip_loses_only_the_quantisation(sim_dataset, small_checkpoint, t
     metadata = tmp_path / "metadata.yaml"  # the parameter count left empty: the model's own is filled in
     metadata.write_text(EXAMPLE_METADATA.read_text() + "\nnum_model_parameters:\n")
     code = main(["predict", "--checkpoint", str(small_checkpoint), "--data", *data, "--out", str(tmp_path / "shards"),
-                 "--ids", str(tmp_path / "ids.txt"), "--metadata", str(metadata), "--allow-any-task",
+                 "--scenario-ids", str(tmp_path / "ids.txt"), "--metadata", str(metadata), "--allow-any-task",
                  "--archive", str(archive), "--quiet"])
     assert code == 0
     model = load_model(small_checkpoint)
     task = model.feature_config.task
     shard = submission_pb2.ChallengeSubmission.FromString((tmp_path / "shards" / shard_name(0, 2)).read_bytes())
     assert shard.num_model_parameters == format_parameter_count(count_parameters(model))
-    assert main(["submit", "--check", str(archive), "--ids", str(tmp_path / "ids.txt"),
-                 "--config", str(task_yaml(tmp_path / "task.yaml", task))]) == 0
+    assert main(["submit", "--check", str(archive), "--scenario-ids", str(tmp_path / "ids.txt"),
+                 "--task", str(task_yaml(tmp_path / "task.yaml", task))]) == 0
     decoded = read_submission(archive, task)
     assert sorted(decoded) == ids == sorted(i for batch in batches for i in batch.scenario_ids)
 
@@ -292,8 +292,8 @@ def test_check_reports_missing_extra_duplicate_and_malformed_scenarios(tmp_path,
     ids = {"ok0", "ok1", "ok2", "ok3"} | {f"bad-{reason}" for reason in broken} | {"never-predicted"}
     (tmp_path / "ids.txt").write_text("\n".join(sorted(ids - {"ok3"})))
 
-    code = main(["submit", "--check", str(archive), "--ids", str(tmp_path / "ids.txt"),
-                 "--config", str(task_yaml(tmp_path / "task.yaml", TINY))])
+    code = main(["submit", "--check", str(archive), "--scenario-ids", str(tmp_path / "ids.txt"),
+                 "--task", str(task_yaml(tmp_path / "task.yaml", TINY))])
     assert code == 1
     captured = capsys.readouterr()
     assert "not a valid submission" in captured.err

@@ -18,10 +18,9 @@ import torch
 from ofmpnet import models
 from ofmpnet.data import read_scenes
 from ofmpnet.data.random_scenes import random_scene
-from ofmpnet.features import build_inputs
-from ofmpnet.grids import build_grids
-from ofmpnet.losses import WAYPOINT_KEYS, OccupancyFlowLoss, Targets
+from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.models.registry import count_parameters
+from ofmpnet.samples import build_sample
 
 
 def main() -> None:
@@ -45,8 +44,8 @@ def main() -> None:
         if count_parameters(model) == 0:
             continue
         config = model.feature_config
-        inputs = build_inputs(scenes, config)
-        targets = Targets.from_grids(build_grids(scenes, config.task, keys=WAYPOINT_KEYS.values()))
+        batch = build_sample(scenes, config)
+        inputs, targets = batch.inputs, batch.targets
         loss_fn = OccupancyFlowLoss()
         optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
         losses = []

@@ -91,7 +91,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=2024)
-    parser.add_argument("--preset", default="default")
+    parser.add_argument("--recipe", default="default")
     parser.add_argument("--parity", type=int, default=16, help="scenes to compare with the reference grids")
     parser.add_argument("--reference-python", default="/work/refvenv/bin/python")
     parser.add_argument("--config", type=Path, default=CHALLENGE_CONFIG)
@@ -99,7 +99,7 @@ def main() -> None:
     config = TaskConfig.load(args.config)
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
-        write_dataset(work, seed=args.seed, num_scenes=args.scenes, splits=["validation"], preset=args.preset)
+        write_dataset(work, seed=args.seed, num_scenes=args.scenes, splits=["validation"], recipe=args.recipe)
         records = shard_path(work, "tf_example", "validation", 0, 1)
         scenes = list(read_scenes(records))
         waymo = subprocess.run([args.reference_python, "-c", _WAYMO_PARSE, str(records)], check=True,

@@ -9,7 +9,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_CYCLIST, TYPE_OTHER, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.data.scene import (
+    CURRENT_STEP,
+    NUM_STEPS,
+    STEP_SECONDS,
+    TYPE_CYCLIST,
+    TYPE_OTHER,
+    TYPE_PEDESTRIAN,
+    TYPE_VEHICLE,
+    Scene,
+)
 from ofmpnet.protos import map_pb2, scenario_pb2
 
 # (length, width, height) in meters, and a typical speed in m/s, per type.
@@ -48,7 +57,8 @@ def random_scene(
     start = origin + rng.uniform(-extent_m, extent_m, size=(count, 2))
     start[sdc] = origin
     velocity = speed[:, None, None] * np.stack((np.cos(yaw), np.sin(yaw)), axis=-1)
-    position = start[:, None, :] + np.cumsum(velocity * 0.1, axis=1) - velocity[:, :1] * 0.1 * (CURRENT_STEP + 1)
+    step = velocity * STEP_SECONDS
+    position = start[:, None, :] + np.cumsum(step, axis=1) - step[:, :1] * (CURRENT_STEP + 1)
     position += rng.normal(0, 0.03, size=position.shape)
 
     valid = np.ones((count, NUM_STEPS), dtype=bool)
@@ -125,7 +135,7 @@ def random_scenario(seed: int, num_tracks: int = 160, num_lanes: int = 40) -> sc
     scene = random_scene(rng, num_slots=num_tracks, num_agents=num_tracks, num_roadgraph_points=8)
     scenario = scenario_pb2.Scenario(
         scenario_id=scene.scenario_id,
-        timestamps_seconds=[0.1 * step for step in range(NUM_STEPS)],
+        timestamps_seconds=[STEP_SECONDS * step for step in range(NUM_STEPS)],
         current_time_index=CURRENT_STEP,
         sdc_track_index=scene.sdc_index,
     )

@@ -14,9 +14,9 @@ import dataclasses
 
 import numpy as np
 
-from ofmpnet.data.scene import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE
+from ofmpnet.data.scene import STEP_SECONDS, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE
 from ofmpnet.sim import roads
-from ofmpnet.sim.roads import SPACING, STEP_SECONDS, RoadMap, Route
+from ofmpnet.sim.roads import SPACING, RoadMap, Route
 
 # Vehicle classes: share, (length, width, height) ranges in metres, desired-speed factor, acceleration.
 _VEHICLE_CLASSES = (

@@ -21,10 +21,9 @@ import math
 
 import numpy as np
 
-from ofmpnet.data.scene import TYPE_CYCLIST, TYPE_VEHICLE
+from ofmpnet.data.scene import STEP_SECONDS, TYPE_CYCLIST, TYPE_VEHICLE
 
 SPACING = 0.5  # metres between polyline samples, as in WOMD
-STEP_SECONDS = 0.1
 
 # Sub-types of map.proto.
 LANE_FREEWAY, LANE_SURFACE, LANE_BIKE = 1, 2, 3

@@ -15,7 +15,14 @@ from collections.abc import Iterable
 import numpy as np
 
 from ofmpnet.config import TaskConfig
-from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.data.scene import (
+    CURRENT_STEP,
+    STEP_SECONDS,
+    TYPE_CYCLIST,
+    TYPE_PEDESTRIAN,
+    TYPE_VEHICLE,
+    Scene,
+)
 from ofmpnet.grids import build_grids
 
 SPEED_BINS = np.arange(0.0, 32.0, 2.0)  # m/s, the last bin open-ended
@@ -84,7 +91,7 @@ def _scene_counts(scene: Scene, tally: _Tally) -> None:
     both = scene.valid[vehicle_rows, _ACCELERATION_STEPS:] & scene.valid[vehicle_rows, :-_ACCELERATION_STEPS]
     change = (
         speed[vehicle_rows, _ACCELERATION_STEPS:] - speed[vehicle_rows, :-_ACCELERATION_STEPS]
-    ) / (_ACCELERATION_STEPS * 0.1)
+    ) / (_ACCELERATION_STEPS * STEP_SECONDS)
     clipped = np.clip(change[both], ACCELERATION_BINS[0] + 1e-3, ACCELERATION_BINS[-1] - 1e-3)
     tally.acceleration += np.histogram(clipped, bins=ACCELERATION_BINS)[0]
 

@@ -24,10 +24,10 @@ import dataclasses
 
 import numpy as np
 
-from ofmpnet.data.scene import TYPE_PEDESTRIAN
+from ofmpnet.data.scene import STEP_SECONDS, TYPE_PEDESTRIAN
 from ofmpnet.sim import roads
 from ofmpnet.sim.agents import Population
-from ofmpnet.sim.roads import SPACING, STEP_SECONDS, RoadMap
+from ofmpnet.sim.roads import SPACING, RoadMap
 
 MAX_DECELERATION = 7.0  # m/s^2
 JERK = 4.0  # m/s^3, the most acceleration may rise per second

@@ -1,6 +1,6 @@
 """Synthetic WOMD scenes: a map, its traffic simulated for 9.1 s after a warm-up, seen from the SDC.
 
-Scene `index` of `split` under `seed` is a pure function of those three (and the preset): its random
+Scene `index` of `split` under `seed` is a pure function of those three (and the recipe): its random
 numbers come from `numpy.random.SeedSequence(seed, spawn_key=(split, index, attempt))`, and the
 simulation of a batch treats its scenes independently, so a scene is the same whichever batch, shard
 or process makes it. `attempt` moves on only when a draw has no vehicle fit to be the SDC.
@@ -16,10 +16,10 @@ import numpy as np
 
 from ofmpnet.data.example import NUM_AGENTS, NUM_ROADGRAPH_SAMPLES, NUM_TRAFFIC_LIGHTS
 from ofmpnet.data.scenario import sample_polygon
-from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_VEHICLE, Scene
+from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, TYPE_VEHICLE, Scene
 from ofmpnet.sim import roads
 from ofmpnet.sim.agents import Population, Traffic, parked_cars, populate
-from ofmpnet.sim.roads import STEP_SECONDS, RoadMap
+from ofmpnet.sim.roads import RoadMap
 from ofmpnet.sim.traffic import Trajectories, route_polyline, simulate
 from ofmpnet.sim.visibility import observed
 
@@ -31,18 +31,18 @@ _MAX_ATTEMPTS = 20
 
 
 @dataclasses.dataclass(frozen=True)
-class Preset:
+class Recipe:
     """A world recipe: how often each layout is drawn, and how busy the traffic is."""
 
     layouts: dict[str, float]
     traffic: Traffic = Traffic()
 
 
-PRESETS: dict[str, Preset] = {
-    "default": Preset({"four_way": 0.45, "t_junction": 0.3, "straight": 0.1, "curved": 0.15}),
-    "junctions": Preset({"four_way": 0.55, "t_junction": 0.45}),
-    "roads": Preset({"straight": 0.5, "curved": 0.5}),
-    "busy": Preset(
+RECIPES: dict[str, Recipe] = {
+    "default": Recipe({"four_way": 0.45, "t_junction": 0.3, "straight": 0.1, "curved": 0.15}),
+    "junctions": Recipe({"four_way": 0.55, "t_junction": 0.45}),
+    "roads": Recipe({"straight": 0.5, "curved": 0.5}),
+    "busy": Recipe(
         {"four_way": 0.45, "t_junction": 0.3, "straight": 0.1, "curved": 0.15},
         Traffic(vehicle_rate=(0.2, 0.4), pedestrian_rate=(0.3, 0.8), parked_share=(0.7, 1.0)),
     ),
@@ -72,17 +72,17 @@ class World:
     trajectories: Trajectories | None = None
 
 
-def draw_world(seed: int, split: str, index: int, preset: Preset, attempt: int = 0) -> World:
+def draw_world(seed: int, split: str, index: int, recipe: Recipe, attempt: int = 0) -> World:
     """The map and agents of a scene, not yet simulated."""
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; choose from {', '.join(SPLITS)}")
     rng = scene_rng(seed, split, index, attempt)
-    names = list(preset.layouts)
-    weights = np.array([preset.layouts[name] for name in names], dtype=np.float64)
+    names = list(recipe.layouts)
+    weights = np.array([recipe.layouts[name] for name in names], dtype=np.float64)
     layout = names[int(rng.choice(len(names), p=weights / weights.sum()))]
     road_map = roads.build_map(rng, layout)
-    population = populate(rng, road_map, preset.traffic, WARMUP_STEPS + NUM_STEPS)
-    poses, shapes = parked_cars(rng, road_map, preset.traffic)
+    population = populate(rng, road_map, recipe.traffic, WARMUP_STEPS + NUM_STEPS)
+    poses, shapes = parked_cars(rng, road_map, recipe.traffic)
     return World(scenario_id(seed, split, index), split, rng, road_map, population, poses, shapes)
 
 
@@ -371,7 +371,7 @@ def hide_future(scene: Scene) -> Scene:
 
 
 def generate_worlds(
-    seed: int, split: str, indices: Sequence[int], preset: Preset, batch_size: int = 16
+    seed: int, split: str, indices: Sequence[int], recipe: Recipe, batch_size: int = 16
 ) -> Iterator[tuple[Scene, World]]:
     """The scenes `indices` of `split` in that order, each with the world it was recorded from,
     simulated `batch_size` at a time."""
@@ -384,7 +384,7 @@ def generate_worlds(
         attempts = {index: 0 for index in chunk}
         while len(done) < len(chunk):
             pending = [index for index in chunk if index not in done]
-            worlds = [draw_world(seed, split, index, preset, attempts[index]) for index in pending]
+            worlds = [draw_world(seed, split, index, recipe, attempts[index]) for index in pending]
             simulate_worlds(worlds)
             for index, world in zip(pending, worlds):
                 scene = assemble(world)
@@ -397,6 +397,6 @@ def generate_worlds(
         yield from (done[index] for index in chunk)
 
 
-def generate(seed: int, split: str, indices: Sequence[int], preset: Preset, batch_size: int = 16) -> Iterator[Scene]:
+def generate(seed: int, split: str, indices: Sequence[int], recipe: Recipe, batch_size: int = 16) -> Iterator[Scene]:
     """The scenes `indices` of `split`, in that order."""
-    return (scene for scene, _ in generate_worlds(seed, split, indices, preset, batch_size))
+    return (scene for scene, _ in generate_worlds(seed, split, indices, recipe, batch_size))

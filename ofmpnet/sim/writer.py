@@ -21,7 +21,7 @@ from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
 from ofmpnet.errors import ConfigError
 from ofmpnet.protos import map_pb2, scenario_pb2
 from ofmpnet.sim.roads import Feature
-from ofmpnet.sim.world import PRESETS, SPLITS, World, generate_worlds, scenario_id
+from ofmpnet.sim.world import RECIPES, SPLITS, World, generate_worlds, scenario_id
 
 FORMATS = ("tf_example", "scenario")
 CHALLENGE_SPLITS = ("validation", "testing")
@@ -111,13 +111,13 @@ def _payload(scene: Scene, world: World, fmt: str) -> bytes:
 
 
 def write_shard(task: tuple[str, int, str, int, int, int, str, str, int]) -> tuple[str, int]:
-    """Writes one shard; `task` is (out, seed, split, num_scenes, shard, shards, preset, format, batch size)."""
-    out, seed, split, num_scenes, shard, shards, preset, fmt, batch_size = task
+    """Writes one shard; `task` is (out, seed, split, num_scenes, shard, shards, recipe, format, batch size)."""
+    out, seed, split, num_scenes, shard, shards, recipe, fmt, batch_size = task
     path = shard_path(out, fmt, split, shard, shards)
     path.parent.mkdir(parents=True, exist_ok=True)
     indices = shard_indices(num_scenes, shard, shards)
     with TFRecordWriter(path) as writer:
-        for scene, world in generate_worlds(seed, split, indices, PRESETS[preset], batch_size):
+        for scene, world in generate_worlds(seed, split, indices, RECIPES[recipe], batch_size):
             writer.write(_payload(scene, world, fmt))
     return str(path), writer.count
 
@@ -138,7 +138,7 @@ def write_dataset(
     num_scenes: int,
     shards: int = 1,
     splits: Sequence[str] = SPLITS,
-    preset: str = "default",
+    recipe: str = "default",
     fmt: str = "tf_example",
     workers: int = 1,
     batch_size: int = 16,
@@ -153,11 +153,11 @@ def write_dataset(
     unknown = [name for name in splits if name not in SPLITS]
     if unknown or not splits:
         raise ConfigError(f"unknown or no splits {unknown}; choose from {', '.join(SPLITS)}")
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    if recipe not in RECIPES:
+        raise ConfigError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
     if fmt not in FORMATS:
         raise ConfigError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
-    tasks = [(os.fspath(out), seed, split, num_scenes, shard, shards, preset, fmt, batch_size)
+    tasks = [(os.fspath(out), seed, split, num_scenes, shard, shards, recipe, fmt, batch_size)
              for split in splits for shard in range(shards)]
     counts = dict.fromkeys(splits, 0)
     for path, count in _run(tasks, workers):

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 
 from ofmpnet.data import TFRecordReader
-from ofmpnet.sim.world import PRESETS, generate
+from ofmpnet.sim.world import RECIPES, generate
 from ofmpnet.sim.writer import shard_path, write_dataset
 
 
@@ -21,17 +21,17 @@ def assert_same_scene(a, b) -> None:
 
 
 def test_a_scene_does_not_depend_on_its_batch():
-    preset = PRESETS["default"]
-    alone = next(generate(3, "validation", [4], preset))
-    batched = list(generate(3, "validation", range(6), preset, batch_size=6))[4]
+    recipe = RECIPES["default"]
+    alone = next(generate(3, "validation", [4], recipe))
+    batched = list(generate(3, "validation", range(6), recipe, batch_size=6))[4]
     assert_same_scene(alone, batched)
-    again = list(generate(3, "validation", [2, 4], preset, batch_size=1))[1]
+    again = list(generate(3, "validation", [2, 4], recipe, batch_size=1))[1]
     assert_same_scene(alone, again)
 
 
 def test_seeds_splits_and_indices_give_different_scenes():
-    preset = PRESETS["default"]
-    scenes = [next(generate(seed, split, [index], preset)) for seed, split, index in
+    recipe = RECIPES["default"]
+    scenes = [next(generate(seed, split, [index], recipe)) for seed, split, index in
               ((1, "training", 0), (2, "training", 0), (1, "validation", 0), (1, "training", 1))]
     assert len({scene.scenario_id for scene in scenes}) == 4
     assert len({float(scene.x[scene.sdc_index, 10]) for scene in scenes}) == 4

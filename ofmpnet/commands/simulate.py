@@ -1,4 +1,5 @@
-"""`ofmpnet simulate`: write a synthetic data set, or (`--stats`) describe one beside real WOMD samples."""
+"""`ofmpnet simulate`: write a synthetic WOMD-like data set, or (`--stats`) describe one beside real WOMD
+samples."""
 
 from __future__ import annotations
 
@@ -9,28 +10,31 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from ofmpnet.commands.options import add_task
 from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import UsageError
 from ofmpnet.sim.stats import scene_statistics
-from ofmpnet.sim.world import PRESETS, SPLITS
+from ofmpnet.sim.world import RECIPES, SPLITS
 from ofmpnet.sim.writer import FORMATS, write_dataset
+
+HELP = "write a synthetic WOMD-like data set; --stats PATH describes one"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The `simulate` subcommand's options."""
     parser.add_argument("--out", help="data set folder to write (WOMD layout)")
     parser.add_argument("--scenes", type=int, help="scenes per split")
     parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
     parser.add_argument("--shards", type=int, default=1, help="shards per split (default: 1)")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="default", help="world recipe (default: default)")
+    parser.add_argument("--recipe", choices=sorted(RECIPES), default="default",
+                        help="world recipe: which road layouts, how much traffic (default: default)")
     parser.add_argument("--format", choices=FORMATS, default="tf_example", help="record type (default: tf_example)")
     parser.add_argument("--splits", default=",".join(SPLITS), help="comma-separated splits to write (default: all)")
     parser.add_argument("--workers", type=int, default=1, help="processes, one shard at a time each (default: 1)")
     parser.add_argument("--stats", metavar="PATH",
                         help="instead of writing: figures of a data set folder (its validation split) or of TFRecords")
     parser.add_argument("--real", metavar="PATH", help="with --stats: real WOMD records to describe alongside")
-    parser.add_argument("--config", help="with --stats: task config for the grid figures (default: the challenge's)")
+    add_task(parser, "with --stats, the grid of the figures (default: the challenge's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -44,8 +48,9 @@ def _records(path: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Writes the data set (or its figures) and prints a JSON summary."""
     if args.stats:
-        config = TaskConfig.load(args.config) if args.config else TaskConfig()
+        config = TaskConfig.load(args.task) if args.task else TaskConfig()
         result = {"synthetic": scene_statistics(read_scenes(_records(args.stats)), config)}
         if args.real:
             result["real"] = scene_statistics(read_scenes(_records(args.real)), config)
@@ -58,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     with tqdm(total=total, desc="shards", unit="shard", disable=args.quiet) as progress:
         counts = write_dataset(
             args.out, seed=args.seed, num_scenes=args.scenes, shards=args.shards, splits=splits,
-            preset=args.preset, fmt=args.format, workers=args.workers, on_shard=lambda path, count: progress.update(1),
+            recipe=args.recipe, fmt=args.format, workers=args.workers, on_shard=lambda path, count: progress.update(1),
         )
     print(json.dumps({"written": counts, "out": os.fspath(args.out), "format": args.format}))
     return 0

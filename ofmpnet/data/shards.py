@@ -1,4 +1,4 @@
-"""Training data pipeline: WOMD record files -> a `torch.utils.data.IterableDataset` of samples.
+"""WOMD record files -> a `torch.utils.data.IterableDataset` of Scenes, or of what a transform makes of them.
 
 `SceneShards` streams the Scenes of record files (paths or globs, e.g. `tf_example/training/*`), split
 across DataLoader workers and DDP ranks so that each scene is seen exactly once per epoch. There are
@@ -9,169 +9,29 @@ N = world_size * num_workers consumers; consumer c = rank * num_workers + worker
 - Fewer files than consumers: every consumer reads every file's framing, but parses only its share:
   record i of the k-th file (in epoch order) goes to consumer (i + k) mod N.
 
-`SampleBuilder` turns a Scene into a training sample `(ModelInputs, Targets)` in the worker;
-`collate_samples` stacks samples into a batch (a `Batch`, which DataLoader's pin_memory understands).
-Importing this module pulls in features/grids/losses, which import `ofmpnet.data`, so it is not
-re-exported from `ofmpnet.data`: import `ofmpnet.data.dataset`.
+What becomes of each Scene is the transform handed down from above (`samples.SampleBuilder` for
+training and evaluation), applied in the worker: this module knows nothing of grids, features or models.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import hashlib
 import itertools
 import logging
-import zipfile
-import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from importlib.metadata import version
-from pathlib import Path
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from ofmpnet.atomic import atomic_path
 from ofmpnet.data.errors import ErrorPolicy, OfmpnetDataError, RecordError
 from ofmpnet.data.io import PathSpec, expand_paths, scenes_of_file
 from ofmpnet.data.scenario import ConversionConfig
 from ofmpnet.data.scene import Scene
 from ofmpnet.data.tfrecord import Compression, count_records
-from ofmpnet.features import FeatureConfig, ModelInputs, build_inputs
-from ofmpnet.grids import build_grids
-from ofmpnet.losses import WAYPOINT_KEYS, Targets
+from ofmpnet.errors import ConfigError
 
 logger = logging.getLogger(__name__)
-
-_Fields = TypeVar("_Fields", ModelInputs, Targets)
-
-
-class Batch(NamedTuple):
-    """A training batch (or one sample): unpacks as `inputs, targets`; `pin_memory` lets DataLoader pin it."""
-
-    inputs: ModelInputs
-    targets: Targets
-
-    def pin_memory(self) -> Batch:
-        return Batch(*(_map_tensors(part, torch.Tensor.pin_memory) for part in self))
-
-
-def _map_tensors(value: _Fields, function: Callable[[torch.Tensor], torch.Tensor]) -> _Fields:
-    """The same dataclass with `function` applied to each of its tensor fields."""
-    return type(value)(**{field.name: function(getattr(value, field.name)) for field in dataclasses.fields(value)})
-
-
-@dataclasses.dataclass(frozen=True)
-class SampleBuilder:
-    """Scene -> training sample `Batch(ModelInputs, Targets)` at `config` (picklable, for DataLoader workers).
-
-    With `keep_batch_axis` the tensors keep their leading batch axis of 1; without it they lose it.
-    """
-
-    config: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
-    keep_batch_axis: bool = False
-
-    def __call__(self, scene: Scene) -> Batch:
-        inputs = build_inputs([scene], self.config)
-        targets = Targets.from_grids(build_grids([scene], self.config.task, keys=WAYPOINT_KEYS.values()))
-        if self.keep_batch_axis:
-            return Batch(inputs, targets)
-        return Batch(*(_map_tensors(part, lambda tensor: tensor[0]) for part in (inputs, targets)))
-
-
-# Fields `SampleCache` bit-packs (0/1 values); the others stay float32. zlib then shrinks the mostly-zero
-# flows far below float16 or int8 (which would not be exact: flows have fractional cells): a challenge-config
-# sample is ~22 KB against 38 MB of float32, and reads back bit for bit in ~10 ms.
-_CACHE_FORMAT = 1
-_PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "agent_valid", "observed", "occluded",
-                            "flow_origin"})
-
-
-@dataclasses.dataclass(frozen=True)
-class SampleCache:
-    """A `SampleBuilder` with an on-disk cache of the samples it built, for CPUs that cannot keep up.
-
-    A sample is stored once, in `folder/<config digest>/<scenario id>.npz`, zlib-compressed with occupancy,
-    map and validity bit-packed (see `_PACKED_FIELDS`), and read back bit for bit. Entries are written
-    atomically; an unreadable entry is rebuilt with a warning. Scenario ids name the entries, so
-    one folder must not serve two data sets whose ids collide."""
-
-    builder: SampleBuilder
-    folder: str
-
-    def __call__(self, scene: Scene) -> Batch:
-        path = self.path(scene.scenario_id)
-        if path.is_file():
-            try:
-                return _decode_sample(path)
-            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as error:
-                logger.warning("rebuilding cached sample %s: %s", path, error)
-        sample = self.builder(scene)
-        with atomic_path(path) as temp:
-            with open(temp, "wb") as file:
-                np.savez_compressed(file, **_encode_sample(sample))
-        return sample
-
-    def path(self, scenario_id: str) -> Path:
-        """The entry of a scene, in `directory`."""
-        return self.directory / f"{scenario_id}.npz"
-
-    @functools.cached_property
-    def directory(self) -> Path:
-        """The folder of this builder's entries: a digest of its settings and the package version, so that a
-        new feature config or new feature code never reads old samples (computed once, not per sample)."""
-        digest = hashlib.sha1(f"{version('ofmpnet')} {_CACHE_FORMAT} {self.builder!r}".encode()).hexdigest()[:12]
-        return Path(self.folder) / digest
-
-
-def _encode_sample(sample: Batch) -> dict[str, np.ndarray]:
-    arrays = {}
-    for part in sample:
-        for field in dataclasses.fields(part):
-            array = getattr(part, field.name).numpy()
-            arrays[f"{field.name}.shape"] = np.array(array.shape, dtype=np.int64)
-            if field.name in _PACKED_FIELDS:
-                if not np.isin(array, (0, 1)).all():
-                    raise ValueError(f"cannot cache {field.name}: it holds values other than 0 and 1")
-                arrays[field.name] = np.packbits(array.astype(bool), axis=None)
-            else:
-                arrays[field.name] = array.astype(np.float32)
-    return arrays
-
-
-def _decode_sample(path: Path) -> Batch:
-    with np.load(path) as arrays:
-        def tensor(name: str, dtype: torch.dtype) -> torch.Tensor:
-            shape = tuple(arrays[f"{name}.shape"])
-            array = arrays[name]
-            if name in _PACKED_FIELDS:
-                array = np.unpackbits(array, count=int(np.prod(shape))).reshape(shape)
-            return torch.from_numpy(array.astype(np.float32).reshape(shape)).to(dtype)
-
-        def build(cls: type[_Fields]) -> _Fields:
-            return cls(**{field.name: tensor(field.name, torch.bool if field.name == "agent_valid" else torch.float32)
-                          for field in dataclasses.fields(cls)})
-
-        return Batch(build(ModelInputs), build(Targets))
-
-
-def merge_fields(parts: Sequence[_Fields], batched: bool) -> _Fields:
-    """ModelInputs or Targets of samples, stacked along a new batch axis, or concatenated along theirs if
-    they are `batched` (kept one)."""
-    join = torch.cat if batched else torch.stack
-    return type(parts[0])(**{
-        field.name: join([getattr(part, field.name) for part in parts]) for field in dataclasses.fields(parts[0])
-    })
-
-
-def collate_samples(samples: Sequence[tuple[ModelInputs, Targets]]) -> Batch:
-    """Stacks samples along a new batch axis, or concatenates them along theirs if they kept one."""
-    batched = samples[0][0].history_occupancy.dim() == 5
-    return Batch(merge_fields([inputs for inputs, _ in samples], batched),
-                 merge_fields([targets for _, targets in samples], batched))
-
 
 class _SharePolicy(ErrorPolicy):
     """Skip policy of one consumer in record mode: logs and counts only the errors of its own records,
@@ -189,7 +49,9 @@ class _SharePolicy(ErrorPolicy):
 class SceneShards(IterableDataset):
     """The Scenes of record files, each once per epoch over all DataLoader workers and DDP ranks.
 
-    - `transform`: applied to each Scene in the worker (e.g. `SampleBuilder()`); None yields raw Scenes.
+    - `transform`: applied to each Scene in the worker (e.g. `samples.SampleBuilder`); None yields raw Scenes.
+    - `scenario_ids`: only these scenes (the others are parsed and passed over), for evaluation and
+      prediction; `plan`, which counts records, refuses a selection.
       With `tagged`, items come as `Tagged(consumer, scenario_id, item)`, for `ShardLoader`'s resume.
     - `shuffle`: each consumer's file order (or, in record split, the file order) is shuffled per epoch
       from (seed, epoch, consumer); call `set_epoch` before each epoch.
@@ -221,6 +83,7 @@ class SceneShards(IterableDataset):
         conversion: ConversionConfig | None = None,
         compression: Compression = "auto",
         tagged: bool = False,
+        scenario_ids: frozenset[str] | None = None,
     ):
         super().__init__()
         self.files = expand_paths(paths)
@@ -238,6 +101,7 @@ class SceneShards(IterableDataset):
         self.conversion = conversion
         self.compression = compression
         self.tagged = tagged
+        self.scenario_ids = scenario_ids
         self.epoch = 0
         self.skipped = 0
         self.quotas: dict[int, int] | None = None  # scenes each consumer yields per epoch; None: all it has
@@ -313,6 +177,8 @@ class SceneShards(IterableDataset):
         largest that every rank can fill) and the scenes beyond it are left out that epoch (logged). A
         consumer that falls short of its quota (corrupt records) repeats its first scenes, with a warning.
         """
+        if self.scenario_ids is not None:
+            raise ValueError("plan counts every record: it cannot plan a scenario_ids selection")
         workers = max(num_workers, 1)
         sizes = self.consumer_sizes(num_workers)
         if self.world_size == 1:
@@ -323,7 +189,7 @@ class SceneShards(IterableDataset):
         ]
         batches = min(sum(rank) for rank in capacity)
         if batches == 0:
-            raise ValueError(f"{len(self.files)} file(s) with {sum(sizes)} scenes cannot give every one of "
+            raise ConfigError(f"{len(self.files)} file(s) with {sum(sizes)} scenes cannot give every one of "
                              f"{self.world_size} ranks a full batch of {batch_size}")
         self.quotas = {}
         for rank, rank_capacity in enumerate(capacity):
@@ -353,6 +219,8 @@ class SceneShards(IterableDataset):
 
         scenes = one_pass() if quota is None else itertools.islice(_endless(one_pass, consumer), quota)
         for scene in itertools.islice(scenes, done, None):
+            if self.scenario_ids is not None and scene.scenario_id not in self.scenario_ids:
+                continue
             item = scene if self.transform is None else self.transform(scene)
             yield Tagged(consumer, scene.scenario_id, item) if self.tagged else item
 

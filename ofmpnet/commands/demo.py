@@ -19,11 +19,11 @@ from ofmpnet.training_config import load_run_config
 from ofmpnet.viz import visualize
 
 # The repository's configs/ (the demo runs from a clone: `make demo`).
-DEFAULT_CONFIG = str(Path(__file__).resolve().parents[1] / "configs" / "small" / "ofmpnet_swin_t.yaml")
+DEFAULT_CONFIG = str(Path(__file__).resolve().parents[2] / "configs" / "small" / "ofmpnet_swin_t.yaml")
+HELP = "the whole pipeline in ~15 minutes on a CPU: simulate, train, evaluate beside constant velocity, render"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """`ofmpnet demo`'s flags."""
     parser.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     parser.add_argument("--config", default=DEFAULT_CONFIG,
                         help="training config (default: the repository's configs/small/ofmpnet_swin_t.yaml)")

@@ -1,5 +1,5 @@
 """SceneShards: each scene exactly once per epoch over workers and ranks, seeded shuffling, corrupt
-records skipped and counted; SampleBuilder / collate_samples shapes, on simulated and real records."""
+records skipped and counted, scenario-id selection, DDP plans, on simulated records."""
 
 from __future__ import annotations
 
@@ -7,18 +7,10 @@ import collections
 from pathlib import Path
 
 import pytest
-import torch
 from torch.utils.data import DataLoader
-from torch.utils.data._utils.pin_memory import pin_memory
 
-from ofmpnet.config import TaskConfig
-from ofmpnet.data import TFRecordReader, write_scenes
-from ofmpnet.data.dataset import Batch, SampleBuilder, SampleCache, SceneShards, collate_samples
+from ofmpnet.data import SceneShards, TFRecordReader, write_scenes
 from ofmpnet.data.random_scenes import random_scene
-from ofmpnet.features import FeatureConfig
-
-SMALL = FeatureConfig(TaskConfig(grid_height_cells=64, grid_width_cells=64, sdc_y_in_grid=48, sdc_x_in_grid=32),
-                      input_height_cells=96, input_width_cells=96)
 
 
 def _write(folder: Path, files: int, per_file: int) -> tuple[str, list[str]]:
@@ -93,79 +85,6 @@ def test_corrupt_record_is_skipped_and_counted_once(tmp_path: Path):
     assert [share.skipped for share in shares] == [0, 0, 1]
 
 
-def test_collate_shapes(one_file: tuple[str, list[str]]):
-    pattern, _ = one_file
-    loader = DataLoader(SceneShards(pattern, SampleBuilder(SMALL)), batch_size=3, collate_fn=collate_samples)
-    inputs, targets = batch = next(iter(loader))
-    assert isinstance(batch, Batch)
-    t, k, n = SMALL.num_history_steps, SMALL.task.num_waypoints, SMALL.num_agents
-    assert inputs.history_occupancy.shape == (3, 2, t, 96, 96)
-    assert inputs.history_flow.shape == (3, 2, 96, 96)
-    assert inputs.road_map.shape == (3, 9, 64, 64)
-    assert inputs.agents.shape == (3, n, t, 5)
-    assert inputs.agent_types.shape == (3, n, 3)
-    assert inputs.agent_valid.shape == (3, n, t) and inputs.agent_valid.dtype == torch.bool
-    assert targets.observed.shape == targets.occluded.shape == targets.flow_origin.shape == (3, k, 64, 64)
-    assert targets.flow.shape == (3, k, 2, 64, 64)
-    # Samples that kept their batch axis collate to the same batch.
-    scenes = list(SceneShards(pattern))[:3]
-    kept = collate_samples([SampleBuilder(SMALL, keep_batch_axis=True)(scene) for scene in scenes])
-    assert torch.equal(kept.inputs.history_occupancy, inputs.history_occupancy)
-    assert torch.equal(kept.targets.flow, targets.flow)
-
-
-def test_batch_pins_through_dataloader_hook(monkeypatch: pytest.MonkeyPatch, one_file: tuple[str, list[str]]):
-    pattern, _ = one_file
-    batch = collate_samples([SampleBuilder(SMALL)(next(iter(SceneShards(pattern))))])
-    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda tensor: tensor + 1)  # no CUDA here: a visible stand-in
-    pinned = pin_memory(batch)
-    assert isinstance(pinned, Batch)
-    assert torch.equal(pinned.targets.flow, batch.targets.flow + 1)
-    assert torch.equal(pinned.inputs.agents, batch.inputs.agents + 1)
-
-
-def test_real_womd_sample(womd_dir: Path):
-    samples = list(SceneShards(womd_dir / "motion_data_one_example.tfrecord", SampleBuilder()))
-    assert len(samples) == 1
-    inputs, targets = samples[0]
-    config = FeatureConfig()
-    assert inputs.history_occupancy.shape == (2, 11, 512, 512)
-    assert inputs.history_flow.shape == (2, 512, 512)
-    assert inputs.road_map.shape == (9, 256, 256)
-    assert inputs.agents.shape == (config.num_agents, 11, 5)
-    assert targets.observed.shape == (8, 256, 256) and targets.flow.shape == (8, 2, 256, 256)
-    assert targets.observed.sum() > 0 and inputs.agent_valid.any()
-
-
-def test_sample_cache_reads_back_bit_for_bit_and_rebuilds_bad_entries(
-        tmp_path: Path, one_file: tuple[str, list[str]], monkeypatch: pytest.MonkeyPatch,
-        caplog: pytest.LogCaptureFixture):
-    pattern, _ = one_file
-    scene = next(iter(SceneShards(pattern)))
-    cache = SampleCache(SampleBuilder(SMALL), str(tmp_path))
-    built = cache(scene)
-    entry = cache.path(scene.scenario_id)
-    raw_bytes = sum(value.numel() * value.element_size() for part in built for value in vars(part).values())
-    assert entry.is_file() and entry.stat().st_size < raw_bytes / 20
-
-    def no_build(self, scene):
-        raise AssertionError("a cached sample was built again")
-
-    with monkeypatch.context() as patch:
-        patch.setattr(SampleBuilder, "__call__", no_build)
-        read = cache(scene)
-    for original, copy in zip(built, read):
-        for name, value in vars(original).items():
-            assert torch.equal(value, getattr(copy, name)) and value.dtype == getattr(copy, name).dtype, name
-
-    entry.write_bytes(b"not an npz")
-    with caplog.at_level("WARNING"):
-        rebuilt = cache(scene)
-    assert "rebuilding cached sample" in caplog.text
-    assert torch.equal(rebuilt.targets.flow, built.targets.flow)
-    assert SampleCache(SampleBuilder(FeatureConfig()), str(tmp_path)).path(scene.scenario_id).parent != entry.parent
-
-
 def test_ddp_plan_gives_every_rank_the_same_full_batches(tmp_path: Path):
     folder = tmp_path / "uneven"
     folder.mkdir()
@@ -212,3 +131,12 @@ def test_plan_counts_the_records_before_broken_framing(tmp_path: Path, caplog: p
     with caplog.at_level("WARNING"):
         assert SceneShards(pattern).plan(batch_size=1, num_workers=0) == 3
     assert "truncated record" in caplog.text
+
+
+def test_a_scenario_id_selection_yields_only_those_scenes_and_cannot_be_planned(one_file: tuple[str, list[str]]):
+    pattern, ids = one_file
+    wanted = frozenset(ids[3:6])
+    dataset = SceneShards(pattern, scenario_ids=wanted)
+    assert _ids(dataset, 0) == ids[3:6]
+    with pytest.raises(ValueError, match="cannot plan a scenario_ids selection"):
+        dataset.plan(batch_size=2, num_workers=0)

@@ -1,0 +1,65 @@
+"""`ofmpnet evaluate`: the seven Waymo metrics of models over a data set, as one table (`ofmpnet.evaluate`)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import torch
+import torch.distributed as dist
+
+from ofmpnet.commands.options import (
+    add_data,
+    add_model_source,
+    add_runtime,
+    add_scenario_ids,
+    add_task,
+    device_of,
+)
+from ofmpnet.errors import UsageError
+from ofmpnet.evaluate import evaluate_models, format_report, write_results
+from ofmpnet.inference import read_scenario_ids
+
+HELP = "the seven Waymo metrics of models over a data set, as one table"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_model_source(parser, repeatable=True)
+    parser.add_argument("--name", dest="names", action="append", metavar="NAME",
+                        help="row names, one per model in order (default: model name, plus file stem for a checkpoint)")
+    add_data(parser)
+    add_task(parser, "must match the models' task (default: the models' task)")
+    add_scenario_ids(parser, "evaluate only the scenarios listed in FILE")
+    parser.add_argument("--out", metavar="DIR", help="also write DIR/metrics.json and DIR/metrics.md")
+    add_runtime(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Prints the report; with --out, writes it and the rows too. Launched by torchrun (WORLD_SIZE > 1),
+    every process scores its share of the scenes on its own GPU (or CPU, over gloo) and the first prints
+    and writes the whole result."""
+    if not args.sources:
+        raise UsageError("evaluate needs --checkpoint CKPT or --model NAME (each repeatable)")
+    device = device_of(args)
+    distributed = int(os.environ.get("WORLD_SIZE", 1)) > 1
+    if distributed:
+        cuda = torch.device(device).type == "cuda"
+        if cuda:
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if cuda else "gloo")
+    try:
+        rows = evaluate_models(
+            args.sources, args.data, names=args.names, config=args.task, preset=args.preset,
+            scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
+            batch_size=args.batch_size, num_workers=args.workers, device=device,
+            progress=not args.quiet and (not distributed or dist.get_rank() == 0),
+        )
+        if not distributed or dist.get_rank() == 0:
+            print(format_report(rows))
+            if args.out:
+                write_results(rows, args.out)
+    finally:
+        if distributed:
+            dist.destroy_process_group()
+    return 0

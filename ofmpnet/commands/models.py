@@ -1,0 +1,63 @@
+"""`ofmpnet models`: the model zoo as a table of parameters, multiply-adds and CPU latency."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from ofmpnet import models
+from ofmpnet.models.registry import PRESETS, count_macs, count_parameters
+
+HELP = "table of every model: parameters, multiply-adds, CPU latency"
+
+
+def model_card(name: str, preset: str, threads: int, repeat: int) -> dict[str, object]:
+    """Parameters, multiply-adds and CPU forward latency (batch 1, no gradients, best of `repeat`
+    after a warm-up; `repeat` 0 skips it) of model `name` at `preset`."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        model = models.create(name, preset).eval()
+        inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(0))
+        task = model.feature_config.task
+        card: dict[str, object] = {
+            "model": name, "params": count_parameters(model), "macs": count_macs(model, inputs),
+            "grid": f"{task.grid_height_cells}x{task.grid_width_cells}", "latency_ms": None,
+        }
+        if repeat:
+            best = float("inf")
+            with torch.no_grad():
+                for _ in range(repeat + 1):
+                    start = time.perf_counter()
+                    model(inputs)
+                    best = min(best, time.perf_counter() - start)
+            card["latency_ms"] = round(1000 * best, 1)
+        return card
+    finally:
+        torch.set_num_threads(previous)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("names", nargs="*", help="models to show (default: all registered)")
+    parser.add_argument("--preset", choices=PRESETS, default="paper",
+                        help="model size (default: paper, the 256x256 challenge grid)")
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads for the latency (default: 2)")
+    parser.add_argument("--repeat", type=int, default=3, help="timed forwards, best kept; 0: no latency (default: 3)")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def run(args: argparse.Namespace) -> int:
+    names = args.names or models.list_models()
+    cards = [model_card(name, args.preset, args.threads, args.repeat) for name in names]
+    if args.json:
+        print(json.dumps(cards, indent=2))
+        return 0
+    print(f"{'model':<22} {'grid':>8} {'params (M)':>11} {'GMACs':>8} {f'CPU ms ({args.threads} thr)':>15}")
+    for card in cards:
+        latency = "-" if card["latency_ms"] is None else f"{card['latency_ms']:.0f}"
+        print(f"{card['model']:<22} {card['grid']:>8} {card['params'] / 1e6:>11.2f} {card['macs'] / 1e9:>8.1f}"
+              f" {latency:>15}")
+    return 0

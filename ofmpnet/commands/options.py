@@ -1,0 +1,97 @@
+"""The options that several commands share, declared once: where a model comes from, which data, which
+scenes, which task file, and the runtime (device, workers, batch size, progress)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import torch
+
+from ofmpnet import models
+from ofmpnet.errors import UsageError
+from ofmpnet.inference import is_model_name
+from ofmpnet.models.registry import PRESETS
+
+AUTO_DEVICE = "auto"
+
+
+def registered_model(name: str) -> str:
+    """argparse type of a `--model NAME` flag: a registered model name, else a usage error listing them."""
+    known = models.list_models()
+    if name not in known:
+        raise argparse.ArgumentTypeError(f"unknown model {name!r}; known: {', '.join(known)}")
+    return name
+
+
+def checkpoint_path(path: str) -> str:
+    """argparse type of a `--checkpoint PATH` flag: the path, spelt so that `load_model` never reads it as a
+    registered model name (a checkpoint file called `cv`, say)."""
+    return os.path.join(".", path) if is_model_name(path) else path
+
+
+def boolean(text: str) -> bool:
+    """argparse type of a true/false flag value."""
+    value = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}.get(text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return value
+
+
+def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = False) -> None:
+    """`--checkpoint CKPT` or `--model NAME` (with `--preset`). One of them, into `args.checkpoint` and
+    `args.model`; `repeatable`: any number of both, in order, into `args.sources`."""
+    checkpoint_help = "a checkpoint written by `ofmpnet train`"
+    model_help = "a registered model (e.g. cv, the constant-velocity baseline; fresh weights)"
+    if repeatable:
+        parser.add_argument("--checkpoint", dest="sources", action="append", type=checkpoint_path, metavar="CKPT",
+                            help=f"{checkpoint_help}; repeatable, rows keep the order of --checkpoint and --model")
+        parser.add_argument("--model", dest="sources", action="append", type=registered_model, metavar="NAME",
+                            help=f"{model_help}; repeatable")
+    else:
+        source = parser.add_mutually_exclusive_group(required=True)
+        source.add_argument("--checkpoint", type=checkpoint_path, metavar="CKPT", help=checkpoint_help)
+        source.add_argument("--model", type=registered_model, metavar="NAME", help=model_help)
+    parser.add_argument("--preset", choices=PRESETS, default="paper",
+                        help="model size of a --model (default: paper, the challenge's 256x256 grid)")
+
+
+def add_data(parser: argparse.ArgumentParser, help: str = "TFRecord files or globs") -> None:
+    """`--data GLOB [GLOB ...]`, required."""
+    parser.add_argument("--data", nargs="+", required=True, metavar="GLOB", help=help)
+
+
+def add_scenario_ids(parser: argparse.ArgumentParser, help: str = "only the scenarios listed in FILE") -> None:
+    """`--scenario-ids FILE`: a list of scenario ids, one a line (as Waymo's `validation_scenario_ids.txt`)."""
+    parser.add_argument("--scenario-ids", metavar="FILE",
+                        help=f"{help} (one id a line, as validation_scenario_ids.txt)")
+
+
+def add_task(parser: argparse.ArgumentParser, help: str, required: bool = False) -> None:
+    """`--task FILE`: a task config, Waymo's textproto or our YAML."""
+    parser.add_argument("--task", metavar="FILE", required=required,
+                        help=f"task config, Waymo's textproto or our YAML: {help}")
+
+
+def add_runtime(parser: argparse.ArgumentParser, *, batches: bool = True) -> None:
+    """`--device`, and with `batches` `--batch-size` and `--workers`; `--quiet`."""
+    parser.add_argument("--device", default=AUTO_DEVICE,
+                        help="torch device: cpu, cuda, cuda:1, ... (default: auto, cuda if available, else cpu)")
+    if batches:
+        parser.add_argument("--batch-size", type=int, default=4, help="scenes per batch (default: 4)")
+        parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: 0)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def device_of(args: argparse.Namespace) -> str:
+    """The `--device` to use: `auto` is cuda where there is one, else cpu; a device this machine cannot
+    give is a usage error."""
+    if args.device == AUTO_DEVICE:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        raise UsageError(f"--device {args.device}: not a torch device (cpu, cuda, cuda:1, ... or auto)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"--device {args.device}: this machine (or this torch build) has no CUDA device")
+    return args.device

@@ -1,0 +1,64 @@
+"""`ofmpnet predict`: a model's predictions of a split as challenge submission shards (`ofmpnet.submission`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ofmpnet.commands.options import (
+    add_data,
+    add_model_source,
+    add_runtime,
+    add_scenario_ids,
+    boolean,
+    device_of,
+)
+from ofmpnet.inference import load_model, read_scenario_ids
+from ofmpnet.models.registry import count_parameters
+from ofmpnet.submission import (
+    METADATA_FIELDS,
+    build_metadata,
+    format_parameter_count,
+    pack_submission,
+    read_metadata_file,
+    write_submission,
+)
+
+HELP = "a model's predictions of a split as challenge submission shards"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """One metadata flag per ChallengeSubmission field."""
+    add_model_source(parser)
+    add_data(parser, "the split's TFRecord shards or globs (validation or testing); one output shard each")
+    parser.add_argument("--out", required=True, help="folder for the binproto shards")
+    add_scenario_ids(parser, "predict only the scenarios listed in FILE (e.g. testing_scenario_ids.txt)")
+    parser.add_argument("--archive", help="also pack the shards into this .tar.gz")
+    parser.add_argument("--metadata", help="YAML of submission metadata (see configs/submission.example.yaml)")
+    metadata = parser.add_argument_group("submission metadata (override --metadata)")
+    for name, (kind, repeated) in METADATA_FIELDS.items():
+        flag = "--" + name.replace("_", "-")
+        if kind is bool:
+            metadata.add_argument(flag, type=boolean, metavar="{true,false}")
+        else:
+            metadata.add_argument(flag, nargs="+" if repeated else None)
+    parser.add_argument("--allow-any-task", action="store_true",
+                        help="write models of grids other than the challenge's (for tests; the server rejects them)")
+    add_runtime(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Writes the shards (and the archive), prints a JSON summary."""
+    values = read_metadata_file(args.metadata) if args.metadata else {}
+    values.update({name: getattr(args, name) for name in METADATA_FIELDS if getattr(args, name) is not None})
+    ids = read_scenario_ids(args.scenario_ids) if args.scenario_ids else None  # input errors before the model loads
+    model = load_model(args.checkpoint or args.model, preset=args.preset, device=device_of(args))
+    if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
+        values["num_model_parameters"] = format_parameter_count(count_parameters(model))
+    metadata = build_metadata(values)
+    summary = write_submission(model, args.data, args.out, metadata, scenario_ids=ids, batch_size=args.batch_size,
+                               num_workers=args.workers, allow_any_task=args.allow_any_task, progress=not args.quiet)
+    if args.archive:
+        pack_submission(args.out, args.archive)
+    print(json.dumps({**summary, "archive": args.archive}))
+    return 0

@@ -1,0 +1,245 @@
+"""Samples: a Scene's model inputs and training targets, and the one `Batch` type that every consumer
+of data (training, evaluation, prediction, pictures) steps on.
+
+As QCNet's `TargetBuilder`, the sample is built by a transform handed down to the data layer:
+`SceneShards(paths, SampleBuilder(config))` reads Scenes, the builder turns each into a `Batch` of one in
+the DataLoader worker, and `collate` joins them. The data layer knows nothing of grids, features or
+models.
+
+    batch = build_sample(scenes, model.feature_config)    # Batch: inputs, targets, scenario ids
+    loss = OccupancyFlowLoss()(model(batch.inputs), batch.targets)
+
+Layouts: Waymo's grids are channel-last ([B, K, H, W, C], `grids.build_grids`); `Targets` are
+waypoint-major and channel-first like the model output ([B, K, 2, H, W] for flow);
+`Targets.truth_grids` goes back to the metrics' channel-last layout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import logging
+import zipfile
+import zlib
+from collections.abc import Sequence
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ofmpnet.atomic import atomic_path
+from ofmpnet.config import TaskConfig
+from ofmpnet.data.scene import Scene
+from ofmpnet.data.shards import Tagged
+from ofmpnet.features import FeatureConfig, ModelInputs, TensorFields, build_inputs
+from ofmpnet.grids import Grids, build_grids
+
+logger = logging.getLogger(__name__)
+
+# The grids `Targets` are made of: Waymo's waypoint grids of vehicles.
+WAYPOINT_KEYS = {
+    "observed": "waypoint/vehicles/observed_occupancy",
+    "occluded": "waypoint/vehicles/occluded_occupancy",
+    "flow_origin": "waypoint/vehicles/flow_origin_occupancy",
+    "flow": "waypoint/vehicles/flow",
+}
+
+
+@dataclasses.dataclass
+class Targets(TensorFields):
+    """Training targets of a batch, float32, on the output grid, waypoint-major like the model output.
+
+    - observed, occluded [B, K, H, W]: occupancy of currently observed / occluded vehicles (0 or 1);
+    - flow_origin [B, K, H, W]: occupancy of all vehicles one waypoint earlier (what the flow warps);
+    - flow [B, K, 2, H, W]: backward flow (dx, dy) in grid cells, zero where no vehicle is.
+    """
+
+    observed: torch.Tensor
+    occluded: torch.Tensor
+    flow_origin: torch.Tensor
+    flow: torch.Tensor
+
+    @classmethod
+    def from_grids(cls, grids: Grids, device: torch.device | str | None = None) -> Targets:
+        """From grids holding the `WAYPOINT_KEYS`: [B, K, H, W, C] grids -> Targets."""
+        def get(name: str) -> torch.Tensor:
+            return grids[WAYPOINT_KEYS[name]].to(device=device, dtype=torch.float32)
+
+        return cls(
+            observed=get("observed")[..., 0],
+            occluded=get("occluded")[..., 0],
+            flow_origin=get("flow_origin")[..., 0],
+            flow=get("flow").movedim(-1, 2).contiguous(),
+        )
+
+    def truth_grids(self) -> dict[str, torch.Tensor]:
+        """The metrics' truth layout: observed, occluded and flow-origin occupancy [B, K, H, W, 1], flow
+        [B, K, H, W, 2] (`metrics.TRUE_KEYS`)."""
+        return {
+            "observed_occupancy": self.observed[..., None],
+            "occluded_occupancy": self.occluded[..., None],
+            "flow_origin_occupancy": self.flow_origin[..., None],
+            "flow": self.flow.movedim(2, -1),
+        }
+
+
+def build_targets(scenes: Scene | Sequence[Scene], task: TaskConfig) -> Targets:
+    """The Targets of a batch of scenes at `task`: Waymo's waypoint grids, rendered once."""
+    return Targets.from_grids(build_grids(scenes, task, keys=WAYPOINT_KEYS.values()))
+
+
+@dataclasses.dataclass
+class Batch:
+    """Samples of B scenes, joined along the batch axis: what the DataLoaders yield (one scene per
+    `SampleBuilder` call, B after `collate`), the trainer steps on, and evaluation scores.
+
+    - targets: None where they were not asked for (prediction);
+    - consumers: int64 [B], the `SceneShards` consumer that delivered each sample (training, for exact
+      resume); None elsewhere;
+    - scenes: the Scenes themselves, where kept (pictures).
+    """
+
+    scenario_ids: list[str]
+    inputs: ModelInputs
+    targets: Targets | None = None
+    consumers: torch.Tensor | None = None
+    scenes: list[Scene] | None = None
+
+    def __len__(self) -> int:
+        return len(self.scenario_ids)
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
+        return self._map_tensors(lambda part: part.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> Batch:
+        """DataLoader's `pin_memory=True` calls this."""
+        return self._map_tensors(lambda part: part.map(torch.Tensor.pin_memory))
+
+    def _map_tensors(self, function) -> Batch:
+        return dataclasses.replace(self, inputs=function(self.inputs),
+                                   targets=None if self.targets is None else function(self.targets))
+
+
+def build_sample(scenes: Scene | Sequence[Scene], config: FeatureConfig, with_targets: bool = True) -> Batch:
+    """The Batch of some scenes at `config`: the model inputs and, `with_targets`, the training targets."""
+    scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
+    return Batch(
+        scenario_ids=[scene.scenario_id for scene in scenes],
+        inputs=build_inputs(scenes, config),
+        targets=build_targets(scenes, config.task) if with_targets else None,
+    )
+
+
+def collate(items: Sequence[Batch | Tagged]) -> Batch:
+    """DataLoader's `collate_fn`: Batches (or the `Tagged` Batches of a tagged SceneShards, whose
+    consumers are kept) joined into one."""
+    consumers = None
+    if isinstance(items[0], Tagged):
+        consumers = torch.tensor([item.consumer for item in items], dtype=torch.int64)
+        items = [item.item for item in items]
+    targets = [batch.targets for batch in items]
+    scenes = [batch.scenes for batch in items]
+    return Batch(
+        scenario_ids=[scenario_id for batch in items for scenario_id in batch.scenario_ids],
+        inputs=ModelInputs.cat([batch.inputs for batch in items]),
+        targets=None if targets[0] is None else Targets.cat(targets),
+        consumers=consumers,
+        scenes=None if scenes[0] is None else [scene for part in scenes for scene in part],
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleBuilder:
+    """Scene -> its `Batch` of one at `config` (picklable: it runs in DataLoader workers), the transform
+    that `SceneShards` is handed. `with_targets=False` skips the targets (prediction); `keep_scenes`
+    keeps the Scene in the Batch (pictures)."""
+
+    config: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
+    with_targets: bool = True
+    keep_scenes: bool = False
+
+    def __call__(self, scene: Scene) -> Batch:
+        sample = build_sample(scene, self.config, self.with_targets)
+        return dataclasses.replace(sample, scenes=[scene]) if self.keep_scenes else sample
+
+
+# Fields `SampleCache` bit-packs (0/1 values); the others stay float32. zlib then shrinks the mostly-zero
+# flows far below float16 or int8 (which would not be exact: flows have fractional cells): a challenge-config
+# sample is ~22 KB against 38 MB of float32, and reads back bit for bit in ~10 ms.
+_CACHE_FORMAT = 2
+_PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "agent_valid", "observed", "occluded",
+                            "flow_origin"})
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleCache:
+    """A `SampleBuilder` with an on-disk cache of the samples it built, for CPUs that cannot keep up.
+
+    A sample is stored once, in `folder/<config digest>/<scenario id>.npz`, zlib-compressed with occupancy,
+    map and validity bit-packed (see `_PACKED_FIELDS`), and read back bit for bit. Entries are written
+    atomically; an unreadable entry is rebuilt with a warning. Scenario ids name the entries, so
+    one folder must not serve two data sets whose ids collide."""
+
+    builder: SampleBuilder
+    folder: str
+
+    def __post_init__(self) -> None:
+        if not self.builder.with_targets or self.builder.keep_scenes:
+            raise ValueError("SampleCache stores training samples: inputs and targets, no scenes")
+
+    def __call__(self, scene: Scene) -> Batch:
+        path = self.path(scene.scenario_id)
+        if path.is_file():
+            try:
+                return _decode_sample(path, scene.scenario_id)
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+                logger.warning("rebuilding cached sample %s: %s", path, error)
+        sample = self.builder(scene)
+        with atomic_path(path) as temp:
+            with open(temp, "wb") as file:
+                np.savez_compressed(file, **_encode_sample(sample))
+        return sample
+
+    def path(self, scenario_id: str) -> Path:
+        """The entry of a scene, in `directory`."""
+        return self.directory / f"{scenario_id}.npz"
+
+    @functools.cached_property
+    def directory(self) -> Path:
+        """The folder of this builder's entries: a digest of its settings and the package version, so that a
+        new feature config or new feature code never reads old samples (computed once, not per sample)."""
+        digest = hashlib.sha1(f"{version('ofmpnet')} {_CACHE_FORMAT} {self.builder!r}".encode()).hexdigest()[:12]
+        return Path(self.folder) / digest
+
+
+def _encode_sample(sample: Batch) -> dict[str, np.ndarray]:
+    arrays = {}
+    for part in (sample.inputs, sample.targets):
+        for field in dataclasses.fields(part):
+            array = getattr(part, field.name).numpy()
+            arrays[f"{field.name}.shape"] = np.array(array.shape, dtype=np.int64)
+            if field.name in _PACKED_FIELDS:
+                if not np.isin(array, (0, 1)).all():
+                    raise ValueError(f"cannot cache {field.name}: it holds values other than 0 and 1")
+                arrays[field.name] = np.packbits(array.astype(bool), axis=None)
+            else:
+                arrays[field.name] = array.astype(np.float32)
+    return arrays
+
+
+def _decode_sample(path: Path, scenario_id: str) -> Batch:
+    with np.load(path) as arrays:
+        def tensor(name: str) -> torch.Tensor:
+            shape = tuple(arrays[f"{name}.shape"])
+            array = arrays[name]
+            if name in _PACKED_FIELDS:
+                array = np.unpackbits(array, count=int(np.prod(shape))).reshape(shape)
+            dtype = torch.bool if name == "agent_valid" else torch.float32
+            return torch.from_numpy(array.astype(np.float32).reshape(shape)).to(dtype)
+
+        def build(cls: type[TensorFields]) -> TensorFields:
+            return cls(**{field.name: tensor(field.name) for field in dataclasses.fields(cls)})
+
+        return Batch([scenario_id], build(ModelInputs), build(Targets))
