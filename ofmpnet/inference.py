@@ -22,9 +22,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from ofmpnet import models
-from ofmpnet.checkpoint import CheckpointError, read_checkpoint
+from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec
 from ofmpnet.data.shards import SceneShards
+from ofmpnet.errors import CheckpointError
 from ofmpnet.features import FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.samples import Batch, SampleBuilder, collate

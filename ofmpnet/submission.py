@@ -52,8 +52,8 @@ logger = logging.getLogger(__name__)
 CHALLENGE_TASK = TaskConfig()  # the grid and waypoints the server scores
 SHARD_PREFIX = "occupancy_flow_submission.binproto"
 _SHARD_NAME = re.compile(rf"{re.escape(SHARD_PREFIX)}-(\d{{5}})-of-(\d{{5}})")
-# Prediction grid -> its Waypoint field and stored dtype.
-WAYPOINT_FIELDS = {
+# Prediction grid -> its field of the submission proto's Waypoint, and its stored dtype.
+SUBMISSION_FIELDS = {
     "observed_occupancy": "observed_vehicles_occupancy",
     "occluded_occupancy": "occluded_vehicles_occupancy",
     "flow": "all_vehicles_flow",
@@ -186,7 +186,7 @@ def encode_scenario(scenario_id: str, grids: Mapping[str, np.ndarray]) -> submis
     prediction = submission_pb2.ScenarioPrediction(scenario_id=scenario_id)
     for k in range(quantized["flow"].shape[0]):
         prediction.waypoints.add(**{field: zlib.compress(quantized[key][k].tobytes())
-                                    for key, field in WAYPOINT_FIELDS.items()})
+                                    for key, field in SUBMISSION_FIELDS.items()})
     return prediction
 
 
@@ -202,7 +202,7 @@ def decode_scenario(prediction: submission_pb2.ScenarioPrediction,
     h, w = task.grid_height_cells, task.grid_width_cells
     quantized = {key: np.empty((task.num_waypoints, h, w, PRED_KEYS[key]), _DTYPES[key]) for key in _DTYPES}
     for k, waypoint in enumerate(prediction.waypoints):
-        for key, field in WAYPOINT_FIELDS.items():
+        for key, field in SUBMISSION_FIELDS.items():
             size = quantized[key][k].nbytes
             where = f"waypoint {k} {field}"
             if not waypoint.HasField(field):

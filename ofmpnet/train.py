@@ -39,8 +39,8 @@ from torch.utils.data import DataLoader
 from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint, write_checkpoint
-from ofmpnet.config import ConfigError
 from ofmpnet.data.shards import SceneShards
+from ofmpnet.errors import ConfigError
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
 from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts

@@ -22,9 +22,9 @@ from typing import Any
 import torch
 import yaml
 
-from ofmpnet.config import ConfigError
 from ofmpnet.data.errors import OfmpnetDataError
 from ofmpnet.data.io import expand_paths
+from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
 from ofmpnet.metrics import METRIC_NAMES
 

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from ofmpnet.checkpoint import CheckpointError, check_plain, read_checkpoint, write_checkpoint
+from ofmpnet.checkpoint import check_plain, read_checkpoint, write_checkpoint
+from ofmpnet.errors import CheckpointError
 
 
 def test_round_trip_and_failed_write_keeps_the_previous_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):

@@ -71,7 +71,7 @@ def test_metrics_command_prints_the_golden_perfect_scores(tmp_path, capsys, womd
 
 
 def test_errors_are_one_line_unless_debug(tmp_path, capsys):
-    from ofmpnet.metrics import MetricsError
+    from ofmpnet.errors import MetricsError
 
     config = Path(__file__).resolve().parents[1] / "configs" / "challenge.yaml"
     args = ["metrics", "--truth", str(tmp_path / "none.npz"), "--pred", str(tmp_path / "none.npz"), "--task",

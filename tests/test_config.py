@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ofmpnet.config import ConfigError, TaskConfig
+from ofmpnet.config import TaskConfig
+from ofmpnet.errors import ConfigError
 from ofmpnet.protos import occupancy_flow_metrics_pb2
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

@@ -175,7 +175,8 @@ def testing_submission(sim_dataset, tmp_path_factory) -> dict[str, Path]:
     paths = {"shards": root / "shards", "archive": root / "submit_testing.tar.gz",
              "ids": sim_dataset / "occupancy_flow_challenge" / "testing_scenario_ids.txt"}
     code = main(["predict", "--model", "cv", "--data", str(sim_dataset / "tf_example" / "testing" / "*"),
-                 "--out", str(paths["shards"]), "--scenario-ids", str(paths["ids"]), "--metadata", str(EXAMPLE_METADATA),
+                 "--out", str(paths["shards"]), "--scenario-ids", str(paths["ids"]),
+                 "--metadata", str(EXAMPLE_METADATA),
                  "--unique-method-name", "cv-test", "--uses-camera-data", "false", "--archive", str(paths["archive"]),
                  "--quiet"])
     assert code == 0
@@ -184,7 +185,8 @@ def testing_submission(sim_dataset, tmp_path_factory) -> dict[str, Path]:
 
 def test_testing_archive_passes_the_check(testing_submission, sim_dataset, capsys):
     capsys.readouterr()
-    assert main(["submit", "--check", str(testing_submission["archive"]), "--scenario-ids", str(testing_submission["ids"])]) == 0
+    archive, ids = str(testing_submission["archive"]), str(testing_submission["ids"])
+    assert main(["submit", "--check", archive, "--scenario-ids", ids]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] and report["shards"] == 2 and report["scenarios"] == 6
     decoded = read_submission(testing_submission["archive"])

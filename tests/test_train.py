@@ -16,8 +16,8 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from ofmpnet import models
-from ofmpnet.checkpoint import CheckpointError, read_checkpoint
-from ofmpnet.config import ConfigError
+from ofmpnet.checkpoint import read_checkpoint
+from ofmpnet.errors import CheckpointError, ConfigError
 from ofmpnet.inference import load_model
 from ofmpnet.train import OccupancyFlowModule, train
 from ofmpnet.training_config import load_run_config, max_time_delta
