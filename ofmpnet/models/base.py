@@ -1,6 +1,6 @@
-"""What the grid models share: the `OccupancyFlowModel` base (feature config, example inputs), the
-conversion of `ModelInputs` to image tensors on the output grid, U-Net encoder/decoder stages and the
-output heads.
+"""What every model shares: the `OccupancyFlowModel` base (feature config, example inputs), the input
+adapters that bring `ModelInputs` onto the output grid as image tensors, and the preset machinery of the
+registered builders (`feature_config_for`, `build`). Reusable blocks live in `ofmpnet.models.layers`.
 
 Input design (every conv model here): the history input grid is wider than the output grid, centred on
 the same point at the same resolution, so the output grid is its centre crop (`output_window`). The
@@ -11,16 +11,14 @@ grid are left to the agent encoder of the models that have one.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from ofmpnet.config import TaskConfig
 from ofmpnet.features import (
     HISTORY_OCCUPANCY_CHANNELS,
-    OUTPUT_CHANNELS,
     ROAD_MAP_CHANNELS,
     FeatureConfig,
     ModelInputs,
@@ -28,8 +26,6 @@ from ofmpnet.features import (
 
 # Channels of one frame of `grid_sequence`: occupancy, history flow (dx, dy), road map.
 FRAME_CHANNELS = len(HISTORY_OCCUPANCY_CHANNELS) + 2 + len(ROAD_MAP_CHANNELS)
-
-Block = Callable[[int, int], nn.Module]
 
 
 class OccupancyFlowModel(nn.Module):
@@ -91,131 +87,6 @@ def grid_stack(inputs: ModelInputs, config: FeatureConfig) -> torch.Tensor:
 def stacked_channels(config: FeatureConfig) -> int:
     """Channels of `grid_stack`."""
     return len(HISTORY_OCCUPANCY_CHANNELS) * config.num_history_steps + 2 + len(ROAD_MAP_CHANNELS)
-
-
-def conv_bn_relu(in_channels: int, out_channels: int, kernel_size: int = 3) -> nn.Sequential:
-    """Conv (no bias: batch norm follows), batch norm, ReLU; spatial size kept."""
-    return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, kernel_size, padding=kernel_size // 2, bias=False),
-        nn.BatchNorm2d(out_channels),
-        nn.ReLU(inplace=True),
-    )
-
-
-class DoubleConv(nn.Sequential):
-    """The plain U-Net block: two 3x3 conv-BN-ReLU."""
-
-    def __init__(self, in_channels: int, out_channels: int) -> None:
-        super().__init__(conv_bn_relu(in_channels, out_channels), conv_bn_relu(out_channels, out_channels))
-
-
-class UNetEncoder(nn.Module):
-    """Levels of `block`s, each after a 2x max-pool but the first: features at scales 1, 1/2, 1/4, ..."""
-
-    def __init__(self, in_channels: int, widths: Sequence[int], block: Block = DoubleConv) -> None:
-        super().__init__()
-        ins = [in_channels, *widths[:-1]]
-        self.levels = nn.ModuleList(block(i, o) for i, o in zip(ins, widths))
-
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        features = []
-        for index, level in enumerate(self.levels):
-            x = level(x if index == 0 else F.max_pool2d(x, 2))
-            features.append(x)
-        return features
-
-
-class AttentionGate(nn.Module):
-    """Attention U-Net's additive gate: weighs a skip connection by a map computed from it and the
-    decoder's upsampled features (the gating signal)."""
-
-    def __init__(self, gate_channels: int, skip_channels: int, inner_channels: int) -> None:
-        super().__init__()
-        self.gate = nn.Sequential(nn.Conv2d(gate_channels, inner_channels, 1), nn.BatchNorm2d(inner_channels))
-        self.skip = nn.Sequential(nn.Conv2d(skip_channels, inner_channels, 1), nn.BatchNorm2d(inner_channels))
-        self.weight = nn.Sequential(
-            nn.ReLU(inplace=True), nn.Conv2d(inner_channels, 1, 1), nn.BatchNorm2d(1), nn.Sigmoid()
-        )
-
-    def forward(self, gate: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        return skip * self.weight(self.gate(gate) + self.skip(skip))
-
-
-class DecoderStage(nn.Module):
-    """2x bilinear upsampling and a conv to `out_channels`, the skip (attention-gated if `gated`)
-    concatenated, then `block`."""
-
-    def __init__(self, in_channels: int, skip_channels: int, out_channels: int, block: Block, gated: bool) -> None:
-        super().__init__()
-        self.up = conv_bn_relu(in_channels, out_channels)
-        self.gate = AttentionGate(out_channels, skip_channels, max(out_channels // 2, 1)) if gated else None
-        self.block = block(skip_channels + out_channels, out_channels)
-
-    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        x = self.up(F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False))
-        if self.gate is not None:
-            skip = self.gate(x, skip)
-        return self.block(torch.cat([skip, x], dim=1))
-
-
-class UNetDecoder(nn.Module):
-    """Decoder of a `UNetEncoder` of the same `widths`: from the deepest level up to scale 1."""
-
-    def __init__(self, widths: Sequence[int], block: Block = DoubleConv, gated: bool = False) -> None:
-        super().__init__()
-        self.stages = nn.ModuleList(
-            DecoderStage(widths[i + 1], widths[i], widths[i], block, gated) for i in reversed(range(len(widths) - 1))
-        )
-
-    def forward(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
-        x = features[-1]
-        for stage, skip in zip(self.stages, reversed(features[:-1])):
-            x = stage(x, skip)
-        return x
-
-
-def to_waypoints(x: torch.Tensor, num_waypoints: int) -> torch.Tensor:
-    """[B, K * C, H, W] (waypoint-major) -> [B, K, C, H, W]."""
-    return x.unflatten(1, (num_waypoints, -1))
-
-
-class JointHead(nn.Module):
-    """One 1x1 conv to all K x 4 output channels."""
-
-    def __init__(self, in_channels: int, num_waypoints: int) -> None:
-        super().__init__()
-        self.num_waypoints = num_waypoints
-        self.conv = nn.Conv2d(in_channels, num_waypoints * len(OUTPUT_CHANNELS), 1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return to_waypoints(self.conv(x), self.num_waypoints)
-
-
-class SeparateHeads(nn.Module):
-    """Two conv heads, one for the occupancy logits and one for the flow, so that neither's features are
-    shaped by the other's loss (BCE and L1 differ in scale by orders of magnitude)."""
-
-    def __init__(self, in_channels: int, num_waypoints: int, hidden_channels: int) -> None:
-        super().__init__()
-        self.num_waypoints = num_waypoints
-
-        def head() -> nn.Sequential:
-            return nn.Sequential(
-                conv_bn_relu(in_channels, hidden_channels), nn.Conv2d(hidden_channels, 2 * num_waypoints, 1)
-            )
-
-        self.occupancy = head()
-        self.flow = head()
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        occupancy = to_waypoints(self.occupancy(x), self.num_waypoints)
-        flow = to_waypoints(self.flow(x), self.num_waypoints)
-        return torch.cat([occupancy, flow], dim=2)
-
-
-def make_head(separate: bool, in_channels: int, num_waypoints: int) -> nn.Module:
-    """`SeparateHeads` (hidden width = `in_channels`) or a `JointHead`."""
-    return SeparateHeads(in_channels, num_waypoints, in_channels) if separate else JointHead(in_channels, num_waypoints)
 
 
 def small_feature_config() -> FeatureConfig:

@@ -28,6 +28,11 @@ logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to tha
 vehicles moved on at constant velocity by the history flow to each waypoint, and their flow to the
 output flow, so that the network starts as the constant-velocity prediction and learns its residual
 (`layers.present.PresentSkip`).
+
+This file holds the architecture and its registered builders. The generic blocks (Swin stages, attention,
+deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers`; `SwinEncoder` (wired to
+`ModelInputs` and the output window) and `PyramidDecoder` with its per-waypoint parts (`WaypointConv`,
+`TemporalMix`, `SkipProjection`, `OutputBranch`) are this model's own and stay here.
 """
 
 from __future__ import annotations

@@ -1,16 +1,17 @@
 """U-Net family on the output grid: U-Net-LSTM (ULSTM), recurrent residual attention U-Net (R2AttU), UNeXt.
 
-Inputs are brought to the output grid by a centre crop (`base.grid_sequence` / `base.grid_stack`). Fixes
-over OFPNet:
+Inputs are brought to the output grid by a centre crop (`base.grid_sequence` / `base.grid_stack`). This
+file holds the three architectures and their registered builders; their blocks are in `layers` (`unet`,
+`heads`, `recurrent_conv`, `shifted_mlp`). Fixes over OFPNet:
 
 - ULSTM: the ConvLSTMs at 1/2 and 1/8 scale run over all 11 history frames (every frame through the
   shared encoder), and their last state is decoded to all waypoints at once. OFPNet's unet_lstm.py has
   two modes: `sequence=True` (its default) runs them over the first 8 of the 11 frames and decodes each
   of the 8 states as one waypoint; `sequence=False` feeds them the stacked frames as one step, so the
   hidden-to-gate half of their weights never gets a gradient. Ours is a reconstruction between the two.
-- R2AttU: the recurrent conv really recurs, h = f(x), then `steps` times h = f(x + h); OFPNet's
-  unet_nest.py version (the `R2AttU_Net` its scripts import) computed f(x + x) after overwriting x, the
-  same output for any t. Its unet_head.py and wnet.py copies recur as here.
+- R2AttU: the recurrent conv (`layers.recurrent_conv`) really recurs, h = f(x), then `steps` times
+  h = f(x + h); OFPNet's unet_nest.py version (the `R2AttU_Net` its scripts import) computed f(x + x)
+  after overwriting x, the same output for any t. Its unet_head.py and wnet.py copies recur as here.
 
 Of OFPNet's U-Net models only unext.py has dropout and drop path (in the shifted-MLP blocks, rate 0 by
 default and in every script); UNeXt takes both here at the same places, default 0.
@@ -25,21 +26,13 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ofmpnet.features import OUTPUT_CHANNELS, FeatureConfig, ModelInputs
-from ofmpnet.models.base import (
-    FRAME_CHANNELS,
-    OccupancyFlowModel,
-    UNetDecoder,
-    UNetEncoder,
-    build,
-    conv_bn_relu,
-    grid_sequence,
-    grid_stack,
-    make_head,
-    stacked_channels,
-)
+from ofmpnet.features import FeatureConfig, ModelInputs
+from ofmpnet.models.base import FRAME_CHANNELS, OccupancyFlowModel, build, grid_sequence, grid_stack, stacked_channels
 from ofmpnet.models.layers.convlstm import ConvLSTM
-from ofmpnet.models.layers.swin import DropPath
+from ofmpnet.models.layers.heads import ChannelHeads, make_head
+from ofmpnet.models.layers.recurrent_conv import RRCNNBlock
+from ofmpnet.models.layers.shifted_mlp import TokenStage, UpAdd
+from ofmpnet.models.layers.unet import UNetDecoder, UNetEncoder, conv_bn_relu
 from ofmpnet.models.registry import register_model
 
 
@@ -72,59 +65,6 @@ class UNetLSTM(OccupancyFlowModel):
         return self.head(self.decoder(features))
 
 
-class RecurrentConv(nn.Module):
-    """Alom et al.'s recurrent conv layer: h = f(x), then `steps` times h = f(x + h), one shared f."""
-
-    def __init__(self, channels: int, steps: int) -> None:
-        super().__init__()
-        if steps < 1:
-            raise ValueError(f"recurrent steps must be >= 1, got {steps}")
-        self.steps = steps
-        self.conv = conv_bn_relu(channels, channels)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.conv(x)
-        for _ in range(self.steps):
-            h = self.conv(x + h)
-        return h
-
-
-class RRCNNBlock(nn.Module):
-    """Recurrent residual block: a 1x1 conv to `out_channels`, then two recurrent convs added back."""
-
-    def __init__(self, in_channels: int, out_channels: int, steps: int = 2) -> None:
-        super().__init__()
-        self.project = nn.Conv2d(in_channels, out_channels, 1)
-        self.recurrent = nn.Sequential(RecurrentConv(out_channels, steps), RecurrentConv(out_channels, steps))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.project(x)
-        return x + self.recurrent(x)
-
-
-class ChannelHeads(nn.Module):
-    """OFPNet's `sepHead` layout (unet_head.py `R2AttU_sepHead`): a shared 3x3 conv-BN-ReLU to 4 K channels,
-    then one head per output channel (observed, occluded, flow dx, flow dy), each a 1x1 conv-BN-ReLU and a
-    1x1 conv to the K waypoints. `sliced`: head c sees only its own K of the shared channels (OFPNet's
-    `sliced_head=True`, the setting its submit.py ran), else all 4 K (its class default)."""
-
-    def __init__(self, in_channels: int, num_waypoints: int, sliced: bool = True) -> None:
-        super().__init__()
-        self.sliced = sliced
-        shared = len(OUTPUT_CHANNELS) * num_waypoints
-        self.shared = conv_bn_relu(in_channels, shared)
-        head_in = num_waypoints if sliced else shared
-        self.heads = nn.ModuleDict({
-            name: nn.Sequential(conv_bn_relu(head_in, num_waypoints, 1), nn.Conv2d(num_waypoints, num_waypoints, 1))
-            for name in OUTPUT_CHANNELS
-        })
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.shared(x)
-        parts = x.chunk(len(self.heads), dim=1) if self.sliced else [x] * len(self.heads)
-        return torch.stack([head(part) for head, part in zip(self.heads.values(), parts)], dim=2)
-
-
 class R2AttUNet(OccupancyFlowModel):
     """R2AttU-Net (recurrent residual blocks, attention-gated skips) over the stacked history frames; one
     joint head, or OFPNet's per-channel `ChannelHeads` (`separate_heads`, `sliced_heads`)."""
@@ -144,84 +84,6 @@ class R2AttUNet(OccupancyFlowModel):
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         return self.head(self.decoder(self.encoder(grid_stack(inputs, self.feature_config))))
-
-
-class ChannelLayerNorm(nn.LayerNorm):
-    """LayerNorm over the channels of [B, C, H, W] (the token norm of UNeXt, without flattening)."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
-
-
-def shift_groups(x: torch.Tensor, dim: int, shift_size: int) -> torch.Tensor:
-    """UNeXt's shift: channels split into `shift_size` groups, group i moved by i - shift_size // 2 cells
-    along spatial `dim` of [B, C, H, W], zero-filled (no wrap-around)."""
-    pad = shift_size // 2
-    length = x.shape[dim]
-    shifted = []
-    for group, offset in zip(x.chunk(shift_size, dim=1), range(-pad, pad + 1)):
-        step = min(abs(offset), length)
-        kept = group.narrow(dim, max(-offset, 0), length - step)
-        zeros = group.new_zeros(group.narrow(dim, 0, step).shape)
-        shifted.append(torch.cat([zeros, kept] if offset > 0 else [kept, zeros], dim=dim))
-    return torch.cat(shifted, dim=1)
-
-
-class ShiftedMLPBlock(nn.Module):
-    """UNeXt's tokenised MLP block, x + DropPath(MLP(LN(x))): width shift, token FC, depthwise conv, GELU,
-    dropout, height shift, token FC, dropout. The FCs act on each cell's channels, as 1x1 convs. Dropout and
-    drop path sit where OFPNet unext.py's `shiftmlp` and `shiftedBlock` have them."""
-
-    def __init__(
-        self, dim: int, mlp_ratio: float = 1.0, shift_size: int = 5, dropout: float = 0.0, drop_path: float = 0.0
-    ) -> None:
-        super().__init__()
-        hidden = int(dim * mlp_ratio)
-        self.shift_size = shift_size
-        self.norm = ChannelLayerNorm(dim)
-        self.fc1 = nn.Conv2d(dim, hidden, 1)
-        self.dwconv = nn.Conv2d(hidden, hidden, 3, padding=1, groups=hidden)
-        self.fc2 = nn.Conv2d(hidden, dim, 1)
-        self.dropout = nn.Dropout(dropout)
-        self.drop_path = DropPath(drop_path)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.fc1(shift_groups(self.norm(x), 3, self.shift_size))
-        y = self.dropout(F.gelu(self.dwconv(y)))
-        return x + self.drop_path(self.dropout(self.fc2(shift_groups(y, 2, self.shift_size))))
-
-
-class TokenStage(nn.Module):
-    """Encoder token stage: overlapping patch embedding (3x3 conv, stride 2, LN), shifted-MLP block, LN."""
-
-    def __init__(self, in_channels: int, dim: int, dropout: float = 0.0, drop_path: float = 0.0) -> None:
-        super().__init__()
-        self.embed = nn.Sequential(nn.Conv2d(in_channels, dim, 3, stride=2, padding=1), ChannelLayerNorm(dim))
-        self.block = ShiftedMLPBlock(dim, dropout=dropout, drop_path=drop_path)
-        self.norm = ChannelLayerNorm(dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(self.block(self.embed(x)))
-
-
-class UpAdd(nn.Module):
-    """UNeXt decoder stage: conv-BN-ReLU, 2x bilinear upsampling, the skip added; then, on the token
-    stages, a shifted-MLP block and LN."""
-
-    def __init__(
-        self, in_channels: int, out_channels: int, tokenised: bool, dropout: float = 0.0, drop_path: float = 0.0
-    ) -> None:
-        super().__init__()
-        self.conv = conv_bn_relu(in_channels, out_channels)
-        self.tokens = (
-            nn.Sequential(ShiftedMLPBlock(out_channels, dropout=dropout, drop_path=drop_path),
-                          ChannelLayerNorm(out_channels))
-            if tokenised else None
-        )
-
-    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        x = F.interpolate(self.conv(x), size=skip.shape[-2:], mode="bilinear", align_corners=False) + skip
-        return x if self.tokens is None else self.tokens(x)
 
 
 class UNeXt(OccupancyFlowModel):

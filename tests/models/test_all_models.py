@@ -12,10 +12,10 @@ import torch
 from ofmpnet import models
 from ofmpnet.cli import main
 from ofmpnet.data.random_scenes import random_scene
-from ofmpnet.features import OUTPUT_CHANNELS, build_inputs
-from ofmpnet.grids import build_grids
-from ofmpnet.losses import WAYPOINT_KEYS, OccupancyFlowLoss, Targets
+from ofmpnet.features import OUTPUT_CHANNELS
+from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.models.registry import count_parameters
+from ofmpnet.samples import build_sample
 
 MODELS = models.list_models()
 
@@ -74,9 +74,8 @@ def simulated_batch():
     """A random WOMD-schema scene as (ModelInputs, Targets) at the small preset's sizes."""
     config = models.create("ofmpnet_swin_t", preset="small").feature_config
     scenes = [random_scene(3, num_slots=48, num_roadgraph_points=2000)]
-    inputs = build_inputs(scenes, config)
-    targets = Targets.from_grids(build_grids(scenes, config.task, keys=WAYPOINT_KEYS.values()))
-    return config, inputs, targets
+    batch = build_sample(scenes, config)
+    return config, batch.inputs, batch.targets
 
 
 @pytest.mark.parametrize("name", MODELS)

@@ -1,4 +1,5 @@
-"""U-Net family (ULSTM, R2AttU, UNeXt) and the grid constant-velocity baseline `cv`."""
+"""U-Net family (ULSTM, R2AttU, UNeXt) and the grid constant-velocity baseline `cv`; their blocks are tested in
+`test_layers.py`."""
 
 from __future__ import annotations
 
@@ -8,9 +9,10 @@ from torch.nn import functional as F
 
 from ofmpnet import models
 from ofmpnet.features import OUTPUT_CHANNELS
-from ofmpnet.models.base import JointHead, SeparateHeads
+from ofmpnet.models.layers.heads import ChannelHeads, JointHead, SeparateHeads
+from ofmpnet.models.layers.recurrent_conv import RecurrentConv
+from ofmpnet.models.layers.shifted_mlp import ShiftedMLPBlock
 from ofmpnet.models.registry import count_parameters
-from ofmpnet.models.unets import ChannelHeads, RecurrentConv, ShiftedMLPBlock, shift_groups
 
 UNETS = ("ofmpnet_ulstm", "ofmpnet_ulstm_h", "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext", "ofmpnet_unext_h")
 
@@ -46,12 +48,6 @@ def test_r2attu_recurrence_steps_change_the_output():
     inputs = twice.example_inputs(1, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         assert not torch.allclose(once(inputs), twice(inputs))
-    layer = RecurrentConv(4, steps=1).eval()
-    x = torch.randn(1, 4, 8, 8)
-    with torch.no_grad():
-        h1 = layer(x)
-        layer.steps = 2
-        assert torch.allclose(layer(x), layer.conv(x + h1))
 
 
 def _body(model: torch.nn.Module) -> dict[str, torch.Size]:
@@ -73,31 +69,6 @@ def test_r2attu_h_is_r2attu_with_four_sliced_channel_heads():
     assert count_parameters(heads) - count_parameters(joint) == shared + 4 * per_channel - (16 * 32 + 32)
     unsliced = models.create("ofmpnet_r2attu_h", preset="small", sliced_heads=False)
     assert count_parameters(unsliced) - count_parameters(heads) == 4 * (32 - 8) * 8
-
-
-@pytest.mark.parametrize("sliced", (True, False))
-def test_channel_heads_are_separate(sliced):
-    """Output channel c comes from head c alone; sliced, head c sees only shared channels 8c..8c+7."""
-    torch.manual_seed(0)
-    heads = ChannelHeads(6, num_waypoints=8, sliced=sliced)
-    x = torch.randn(2, 6, 5, 5)
-    out = heads(x)
-    assert out.shape == (2, 8, 4, 5, 5)
-    for channel, name in enumerate(OUTPUT_CHANNELS):
-        heads.zero_grad()
-        (heads(x)[:, :, channel] * torch.randn(2, 8, 5, 5)).sum().backward()
-        for other, head in heads.heads.items():
-            reached = any(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
-            assert reached == (other == name), (name, other)
-        rows = heads.shared[0].weight.grad.abs().flatten(1).sum(1) > 0
-        expected = torch.arange(32) // 8 == channel if sliced else torch.ones(32, dtype=torch.bool)
-        assert torch.equal(rows, expected)
-    heads.eval()
-    with torch.no_grad():
-        shared = heads.shared(x)
-        for channel, (name, head) in enumerate(heads.heads.items()):
-            part = shared[:, 8 * channel: 8 * channel + 8] if sliced else shared
-            assert torch.equal(heads(x)[:, :, channel], head(part))
 
 
 def test_plain_unext_is_unext_h_with_one_joint_head():
@@ -130,31 +101,6 @@ def test_unext_dropout_and_drop_path_are_off_by_default_and_scheduled_as_ofpnet(
         assert not torch.equal(model(inputs), model(inputs))
         model.eval()
         assert torch.equal(model(inputs), model(inputs))
-
-
-def test_shifted_mlp_dropout_and_drop_path_act_on_the_residual_branch():
-    torch.manual_seed(0)
-    x = torch.randn(64, 8, 4, 4)
-    dropped = ShiftedMLPBlock(8, dropout=1.0)
-    assert torch.equal(dropped.train()(x), x)  # everything of the branch dropped: the block is the identity
-    assert not torch.equal(dropped.eval()(x), x)
-    block = ShiftedMLPBlock(8, drop_path=0.5).train()
-    with torch.no_grad():
-        y, branch = block(x), block.eval()(x) - x
-    skipped = torch.tensor([torch.equal(y[i], x[i]) for i in range(64)])
-    assert 10 < skipped.sum() < 54  # whole samples skip the branch, about half of them
-    assert torch.allclose(y[~skipped], x[~skipped] + 2 * branch[~skipped], atol=1e-5)  # the others scaled by 1 / 0.5
-
-
-def test_shift_groups_moves_each_group_with_zero_fill():
-    x = torch.arange(5 * 6, dtype=torch.float32).view(1, 5, 1, 6).expand(1, 5, 3, 6)
-    shifted = shift_groups(x, dim=3, shift_size=5)
-    for group, offset in enumerate(range(-2, 3)):
-        expected = torch.zeros(3, 6)
-        for col in range(6):
-            if 0 <= col - offset < 6:
-                expected[:, col] = x[0, group, :, col - offset]
-        assert torch.equal(shifted[0, group], expected)
 
 
 def test_unext_learns_a_fixed_batch():

@@ -1,0 +1,72 @@
+"""Blocks of `ofmpnet.models.layers` moved out of the model files: the recurrent conv (`recurrent_conv`),
+OFPNet's per-channel heads (`heads`) and UNeXt's shift and shifted-MLP block (`shifted_mlp`)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ofmpnet.features import OUTPUT_CHANNELS
+from ofmpnet.models.layers.heads import ChannelHeads
+from ofmpnet.models.layers.recurrent_conv import RecurrentConv
+from ofmpnet.models.layers.shifted_mlp import ShiftedMLPBlock, shift_groups
+
+
+def test_recurrent_conv_convolves_the_input_plus_the_last_state_at_each_step():
+    torch.manual_seed(0)
+    layer = RecurrentConv(4, steps=1).eval()
+    x = torch.randn(1, 4, 8, 8)
+    with torch.no_grad():
+        h1 = layer(x)
+        layer.steps = 2
+        assert torch.allclose(layer(x), layer.conv(x + h1))
+
+
+@pytest.mark.parametrize("sliced", (True, False))
+def test_channel_heads_are_separate(sliced):
+    """Output channel c comes from head c alone; sliced, head c sees only shared channels 8c..8c+7."""
+    torch.manual_seed(0)
+    heads = ChannelHeads(6, num_waypoints=8, sliced=sliced)
+    x = torch.randn(2, 6, 5, 5)
+    out = heads(x)
+    assert out.shape == (2, 8, 4, 5, 5)
+    for channel, name in enumerate(OUTPUT_CHANNELS):
+        heads.zero_grad()
+        (heads(x)[:, :, channel] * torch.randn(2, 8, 5, 5)).sum().backward()
+        for other, head in heads.heads.items():
+            reached = any(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
+            assert reached == (other == name), (name, other)
+        rows = heads.shared[0].weight.grad.abs().flatten(1).sum(1) > 0
+        expected = torch.arange(32) // 8 == channel if sliced else torch.ones(32, dtype=torch.bool)
+        assert torch.equal(rows, expected)
+    heads.eval()
+    with torch.no_grad():
+        shared = heads.shared(x)
+        for channel, (name, head) in enumerate(heads.heads.items()):
+            part = shared[:, 8 * channel: 8 * channel + 8] if sliced else shared
+            assert torch.equal(heads(x)[:, :, channel], head(part))
+
+
+def test_shifted_mlp_dropout_and_drop_path_act_on_the_residual_branch():
+    torch.manual_seed(0)
+    x = torch.randn(64, 8, 4, 4)
+    dropped = ShiftedMLPBlock(8, dropout=1.0)
+    assert torch.equal(dropped.train()(x), x)  # everything of the branch dropped: the block is the identity
+    assert not torch.equal(dropped.eval()(x), x)
+    block = ShiftedMLPBlock(8, drop_path=0.5).train()
+    with torch.no_grad():
+        y, branch = block(x), block.eval()(x) - x
+    skipped = torch.tensor([torch.equal(y[i], x[i]) for i in range(64)])
+    assert 10 < skipped.sum() < 54  # whole samples skip the branch, about half of them
+    assert torch.allclose(y[~skipped], x[~skipped] + 2 * branch[~skipped], atol=1e-5)  # the others scaled by 1 / 0.5
+
+
+def test_shift_groups_moves_each_group_with_zero_fill():
+    x = torch.arange(5 * 6, dtype=torch.float32).view(1, 5, 1, 6).expand(1, 5, 3, 6)
+    shifted = shift_groups(x, dim=3, shift_size=5)
+    for group, offset in enumerate(range(-2, 3)):
+        expected = torch.zeros(3, 6)
+        for col in range(6):
+            if 0 <= col - offset < 6:
+                expected[:, col] = x[0, group, :, col - offset]
+        assert torch.equal(shifted[0, group], expected)
