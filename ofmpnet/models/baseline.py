@@ -68,7 +68,7 @@ class ConstantVelocityGrid(OccupancyFlowModel):
         return torch.cat([logits, moved_flow], dim=2)
 
 
-@register_model("cv")
+@register_model
 def cv(preset: str = "paper", **overrides) -> ConstantVelocityGrid:
     """The grid-level constant-velocity baseline (no parameters; presets only set the grid sizes)."""
     return build(ConstantVelocityGrid, {"paper": {}, "small": {}}, preset, overrides)

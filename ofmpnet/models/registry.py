@@ -1,5 +1,6 @@
-"""Model registry in the manner of timm: `@register_model(name)` on a builder, `create(name, ...)`; and
-the numbers of a model card (`count_parameters`, `count_macs`)."""
+"""Model registry in the manner of timm: `@register_model` on a builder registers it under the builder's
+own name, `create(name, ...)` builds it; and the numbers of a model card (`count_parameters`,
+`count_macs`)."""
 
 from __future__ import annotations
 
@@ -23,16 +24,16 @@ _FAMILIES: tuple[str, ...] = (
 )
 
 
-def register_model(name: str) -> Callable[[Callable[..., nn.Module]], Callable[..., nn.Module]]:
-    """Registers `builder(preset: str = "paper", **overrides) -> nn.Module` under `name`."""
-
-    def decorate(builder: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
-        if name in _BUILDERS:
-            raise ValueError(f"model {name!r} is registered twice")
-        _BUILDERS[name] = builder
-        return builder
-
-    return decorate
+def register_model(builder: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
+    """Registers `builder(preset: str = "paper", **overrides) -> nn.Module` under its own name,
+    `builder.__name__` (as timm's `register_model`); a name registered twice is a programming error."""
+    if not callable(builder):
+        raise TypeError(f"@register_model takes no argument (the builder's name is the key), got {builder!r}")
+    name = builder.__name__
+    if name in _BUILDERS:
+        raise ValueError(f"model {name!r} is registered twice")
+    _BUILDERS[name] = builder
+    return builder
 
 
 def _load_families() -> None:

@@ -300,26 +300,26 @@ _PRESETS = {
 }
 
 
-@register_model("ofmpnet_swin_t")
+@register_model
 def ofmpnet_swin_t(preset: str = "paper", **overrides) -> OFMPNetSwin:
     """OFMPNet, Swin-T encoder (patch 4, embed 96, depths 2-2-2, heads 3-6-12, window 8), 3D-conv pyramid
     decoder."""
     return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": False, **overrides})
 
 
-@register_model("ofmpnet_swin_t_lstm")
+@register_model
 def ofmpnet_swin_t_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
     """`ofmpnet_swin_t` with a ConvLSTM decoder rolling out over the waypoints."""
     return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": True, **overrides})
 
 
-@register_model("ofmpnet_lstm")
+@register_model
 def ofmpnet_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
     """`ofmpnet_swin_t` whose agents are encoded by an LSTM over their history (STrajNet's TrajEncoderLSTM)."""
     return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": False, "trajectory_encoder": "lstm", **overrides})
 
 
-@register_model("ofmpnet_ca_lstm")
+@register_model
 def ofmpnet_ca_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
     """`ofmpnet_lstm` with an LSTM-based cross-attention: an LSTM over the waypoints inside it."""
     return build(OFMPNetSwin, _PRESETS, preset, {

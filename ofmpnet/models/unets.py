@@ -143,25 +143,25 @@ _UNEXT = {
 }
 
 
-@register_model("ofmpnet_ulstm")
+@register_model
 def ofmpnet_ulstm(preset: str = "paper", **overrides) -> UNetLSTM:
     """U-Net 64-128-256-512 with ConvLSTMs over the history at 1/2 and 1/8 scale, one joint head."""
     return build(UNetLSTM, _ULSTM, preset, {"separate_heads": False, **overrides})
 
 
-@register_model("ofmpnet_ulstm_h")
+@register_model
 def ofmpnet_ulstm_h(preset: str = "paper", **overrides) -> UNetLSTM:
     """`ofmpnet_ulstm` with separate occupancy and flow heads."""
     return build(UNetLSTM, _ULSTM, preset, {"separate_heads": True, **overrides})
 
 
-@register_model("ofmpnet_r2attu")
+@register_model
 def ofmpnet_r2attu(preset: str = "paper", **overrides) -> R2AttUNet:
     """Recurrent residual attention U-Net, t = 2 recurrent steps."""
     return build(R2AttUNet, _R2ATTU, preset, overrides)
 
 
-@register_model("ofmpnet_r2attu_h")
+@register_model
 def ofmpnet_r2attu_h(preset: str = "paper", **overrides) -> R2AttUNet:
     """`ofmpnet_r2attu` (t = 2) with OFPNet's four per-channel heads, sliced: its unet_head.py
     `R2AttU_sepHead(t=2, sliced_head=True)`, the separate-head R2AttU that its train.py trained at t = 2 and its
@@ -170,13 +170,13 @@ def ofmpnet_r2attu_h(preset: str = "paper", **overrides) -> R2AttUNet:
     return build(R2AttUNet, _R2ATTU, preset, {"separate_heads": True, **overrides})
 
 
-@register_model("ofmpnet_unext_h")
+@register_model
 def ofmpnet_unext_h(preset: str = "paper", **overrides) -> UNeXt:
     """UNeXt (3 conv stages, 2 shifted-MLP token stages) with separate occupancy and flow heads."""
     return build(UNeXt, _UNEXT, preset, {"separate_heads": True, **overrides})
 
 
-@register_model("ofmpnet_unext")
+@register_model
 def ofmpnet_unext(preset: str = "paper", **overrides) -> UNeXt:
     """`ofmpnet_unext_h` with one joint 1x1 head: OFPNet unext.py `UNext(with_head=False)`, whose output is its
     1x1 `final` conv to all 8 x 4 channels (the "unext" row of OFPNet's README.md), for the plain UNext of

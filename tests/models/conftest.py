@@ -1,4 +1,5 @@
-"""The checks every grid model passes (timm-style), as a fixture shared by the model-family test files."""
+"""The one check every model passes (timm-style), as a fixture shared by `test_all_models.py` and the
+model-family test files."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ from ofmpnet.features import OUTPUT_CHANNELS
 
 
 def _check_model(model: nn.Module, batch_size: int = 2) -> torch.Tensor:
-    """Forward and backward on `example_inputs`: output [B, K, 4, H, W], finite outputs and gradients,
-    a non-zero gradient on every parameter (dead weights fail), equal outputs in eval mode twice.
+    """Forward and backward on `example_inputs` in training mode: output [B, K, 4, H, W], float32 and
+    finite; a random-projection backward giving every trainable parameter a finite, non-zero gradient (dead
+    weights fail; a parameter-free model such as `cv` has none to check); equal outputs in eval mode twice.
     Returns the training-mode output."""
     generator = torch.Generator().manual_seed(0)
     inputs = model.example_inputs(batch_size, generator=generator)
@@ -22,12 +24,15 @@ def _check_model(model: nn.Module, batch_size: int = 2) -> torch.Tensor:
     out = model(inputs)
     grid = (task.grid_height_cells, task.grid_width_cells)
     assert out.shape == (batch_size, task.num_waypoints, len(OUTPUT_CHANNELS), *grid)
+    assert out.dtype == torch.float32
     assert torch.isfinite(out).all()
-    # A random projection, not out.sum(): the sum's gradient vanishes through any batch norm before the output.
-    (out * torch.randn(out.shape, generator=generator)).sum().backward()
-    dead = [name for name, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
-    assert not dead, f"parameters without gradient: {dead}"
-    assert all(torch.isfinite(p.grad).all() for p in model.parameters())
+    trainable = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
+    if trainable:
+        # A random projection, not out.sum(): the sum's gradient vanishes through any batch norm before the output.
+        (out * torch.randn(out.shape, generator=generator)).sum().backward()
+        dead = [name for name, p in trainable if p.grad is None or not p.grad.abs().sum() > 0]
+        assert not dead, f"parameters without gradient: {dead}"
+        assert all(torch.isfinite(p.grad).all() for _, p in trainable)
     model.eval()
     with torch.no_grad():
         assert torch.equal(model(inputs), model(inputs))

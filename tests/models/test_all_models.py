@@ -1,6 +1,7 @@
-"""Every registered model, in the manner of timm's model tests, at the `small` preset: forward and
-backward on example inputs, output shape and finiteness, a gradient for every parameter, determinism in
-eval mode, learning on a fixed batch of a simulated scene; and the `ofmpnet models` table."""
+"""Every registered model, in the manner of timm's model tests, at the `small` preset: the one model check
+of `conftest.py` (forward and backward on example inputs, output shape, dtype and finiteness, a non-zero
+gradient for every trainable parameter, determinism in eval mode), learning on a fixed batch of a simulated
+scene; and the `ofmpnet models` table."""
 
 from __future__ import annotations
 
@@ -12,7 +13,6 @@ import torch
 from ofmpnet import models
 from ofmpnet.cli import main
 from ofmpnet.data.random_scenes import random_scene
-from ofmpnet.features import OUTPUT_CHANNELS
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.samples import build_sample
@@ -46,27 +46,10 @@ def test_registry_lists_the_issue_models():
 
 
 @pytest.mark.parametrize("name", MODELS)
-def test_forward_backward(name):
-    model = _build(name)
-    inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(1))
-    out = model(inputs)
-    height, width = model.output_size
-    assert out.shape == (2, model.num_waypoints, len(OUTPUT_CHANNELS), height, width)
-    assert out.dtype == torch.float32
-    assert torch.isfinite(out).all()
-    _skip_if_parameter_free(model)
-    out.square().mean().backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
-    assert not missing, f"parameters without gradient: {missing[:5]}"
-    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
-
-
-@pytest.mark.parametrize("name", MODELS)
-def test_eval_mode_is_deterministic(name):
-    model = _build(name).eval()
-    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(2))
-    with torch.no_grad():
-        assert torch.equal(model(inputs), model(inputs))
+def test_passes_the_model_check(name, check_model):
+    """The one per-model check (`conftest._check_model`): shape, float32, finite, a finite non-zero gradient
+    on every trainable parameter, determinism in eval mode."""
+    check_model(_build(name))
 
 
 @pytest.fixture(scope="module")
