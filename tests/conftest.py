@@ -1,11 +1,17 @@
-"""Shared fixtures: the real WOMD samples and golden reference outputs in ../shared/data/womd."""
+"""Shared fixtures: the real WOMD samples and golden reference outputs in ../shared/data/womd, a simulated
+data set, simulated worlds and a small checkpoint."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:
+    from ofmpnet.data import Scene
+    from ofmpnet.sim.world import World
 
 WOMD_DIR = Path(
     os.environ.get("OFMPNET_WOMD_SAMPLES", Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "womd")
@@ -44,3 +50,12 @@ def small_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.save({"state_dict": {f"model.{key}": value for key, value in model.state_dict().items()},
                 "hyper_parameters": {"model": {"name": "ofmpnet_swin_t", "preset": "small", "overrides": {}}}}, path)
     return path
+
+
+@pytest.fixture(scope="session")
+def sim_worlds() -> list[tuple[Scene, World]]:
+    """Simulated (scene, world) pairs: 8 of the default recipe, 6 of junctions only (signals and stop signs)."""
+    from ofmpnet.sim.world import RECIPES, generate_worlds
+
+    pairs = list(generate_worlds(5, "training", range(8), RECIPES["default"]))
+    return pairs + list(generate_worlds(6, "training", range(6), RECIPES["junctions"]))

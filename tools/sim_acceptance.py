@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ofmpnet.baselines import constant_velocity_prediction
 from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
+from ofmpnet.extrapolation import constant_velocity_prediction
 from ofmpnet.grids import build_grids
 from ofmpnet.metrics import MetricsAccumulator
 from ofmpnet.sim.stats import scene_statistics

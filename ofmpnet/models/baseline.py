@@ -14,7 +14,7 @@ What it does, exactly:
   cell carries its flow(p); a cell reached by several takes their mean, an empty cell 0;
 - probabilities become logits by `torch.logit(p, eps)`, i.e. clamped into [eps, 1 - eps] first.
 
-The scene-level baseline that extrapolates agent boxes is `ofmpnet.baselines`; this one needs only the
+The scene-level baseline that extrapolates agent boxes is `ofmpnet.extrapolation`; this one needs only the
 grids, so it runs wherever a learned model does.
 """
 

@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from ofmpnet import models
-from ofmpnet.baselines import constant_velocity_prediction
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
+from ofmpnet.extrapolation import constant_velocity_prediction
 from ofmpnet.features import FeatureConfig, build_inputs, input_task
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.models.layers.present import extrapolate

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ofmpnet.baselines import constant_velocity_prediction, extrapolate
 from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import CURRENT_STEP
+from ofmpnet.extrapolation import constant_velocity_prediction, extrapolate
 from ofmpnet.grids import build_grids
 from ofmpnet.metrics import compute_metrics
 
