@@ -20,13 +20,15 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 import torch.distributed as dist
+import torchmetrics
 
 from ofmpnet.config import TaskConfig
 from ofmpnet.errors import MetricsError
@@ -52,6 +54,7 @@ WAYPOINT_COUNT_NAMES = (
     "num_scenes_with_occluded_occupancy",
     "num_scenes_with_flow",
 )
+
 
 class Metric(NamedTuple):
     """What a table needs to know of a challenge metric: its key in results, its label, which way is
@@ -123,15 +126,22 @@ def compute_metrics(true: Grids, pred: Grids, config: TaskConfig) -> dict[str, f
     return _to_dict(_finalize(_waypoint_stats(true, pred, config).pool()), pooled=True)
 
 
-class MetricsAccumulator:
+class MetricsAccumulator(torchmetrics.Metric):
     """Data-set metrics from many `update` calls; the state is sums and counts, so it merges and all-reduces.
 
     By default (the challenge's protocol) every scene is scored alone and `compute` returns the mean
     over scenes of each metric and waypoint count, and `compute_per_waypoint` the same per waypoint.
     With `pooled=True` the AUC bucket counts, IoU and EPE sums and has-occupancy flags are summed over
     all scenes instead, as if the data set were one batch. Accumulators of DataLoader workers combine
-    with `merge`; across DDP ranks `compute` sums the states with `torch.distributed.all_reduce`.
+    with `merge`. It is a `torchmetrics.Metric`: every state is declared with `add_state(...,
+    dist_reduce_fx="sum")`, and across DDP ranks `compute`, `compute_per_waypoint` and `num_scenes`
+    sum the states with torchmetrics' sync (gathered on the device the state lives on, so a CUDA
+    accumulator works under NCCL), then restore this process's own.
     """
+
+    is_differentiable = False
+    higher_is_better = None  # mixed: EPE is better lower, the rest higher (see `METRICS`)
+    full_state_update = False
 
     def __init__(
         self,
@@ -141,64 +151,64 @@ class MetricsAccumulator:
         device: torch.device | str = "cpu",
         process_group: dist.ProcessGroup | None = None,
     ) -> None:
+        # Each of `compute`, `compute_per_waypoint` and `num_scenes` syncs (or not) itself, and its result
+        # depends on its `sync` argument, so torchmetrics' compute wrapper neither syncs nor caches.
+        super().__init__(process_group=process_group, sync_on_compute=False, compute_with_cache=False)
         self.config = config
         self.pooled = pooled
-        self.device = torch.device(device)
-        self.process_group = process_group
-        self.reset()
+        k = config.num_waypoints
+        states = {"scene_count": torch.zeros((), dtype=torch.int64)}
+        if pooled:  # the `_Stats` fields, pooled over scenes
+            states.update(
+                histograms=torch.zeros(k, _FAMILIES, 2, NUM_THRESHOLDS, dtype=torch.int64),
+                iou_sums=torch.zeros(k, _FAMILIES, 3, dtype=torch.float64),
+                epe_sums=torch.zeros(k, 2, dtype=torch.float64),
+                has_occupancy=torch.zeros(k, 2, dtype=torch.int64),
+            )
+        else:
+            states.update(
+                metric_sums=torch.zeros(len(NAMES), dtype=torch.float64),
+                # Per metric and waypoint: sum over scenes of the value where it counts, and those scenes.
+                waypoint_sums=torch.zeros(len(METRIC_NAMES), k, dtype=torch.float64),
+                waypoint_counts=torch.zeros(len(METRIC_NAMES), k, dtype=torch.int64),
+            )
+        for name, default in states.items():
+            self.add_state(name, default=default, dist_reduce_fx="sum")
+        self.to(torch.device(device))
 
     def reset(self) -> None:
         """Forgets every scene seen."""
-        k = self.config.num_waypoints
-
-        def zeros(*shape: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-            return torch.zeros(shape, dtype=dtype, device=self.device)
-
-        self.state: dict[str, torch.Tensor] = {"num_scenes": zeros(dtype=torch.int64)}
-        if self.pooled:
-            self.state.update(
-                histograms=zeros(k, _FAMILIES, 2, NUM_THRESHOLDS, dtype=torch.int64),
-                iou_sums=zeros(k, _FAMILIES, 3),
-                epe_sums=zeros(k, 2),
-                has_occupancy=zeros(k, 2, dtype=torch.int64),
-            )
-        else:
-            self.state.update(
-                metric_sums=zeros(len(NAMES)),
-                # Per metric and waypoint: sum over scenes of the value where it counts, and those scenes.
-                waypoint_sums=zeros(len(METRIC_NAMES), k),
-                waypoint_counts=zeros(len(METRIC_NAMES), k, dtype=torch.int64),
-            )
+        super().reset()
 
     def update(self, true: Grids, pred: Grids) -> None:
         """Adds a batch of scenes, given as to `compute_metrics`."""
         stats = _waypoint_stats(true, pred, self.config)
-        self.state["num_scenes"] += stats.histograms.shape[0]
+        self.scene_count += stats.histograms.shape[0]
         if self.pooled:
             for name, value in stats.pool()._asdict().items():
-                self.state[name] += value.to(self.device)
+                getattr(self, name).add_(value.to(self.device))
         else:
             values, counted = _waypoint_values(stats)
-            self.state["metric_sums"] += _means(values, counted).sum(0).to(self.device)
-            self.state["waypoint_sums"] += values.sum(0).to(self.device)
-            self.state["waypoint_counts"] += counted.sum(0).to(self.device)
+            self.metric_sums += _means(values, counted).sum(0).to(self.device)
+            self.waypoint_sums += values.sum(0).to(self.device)
+            self.waypoint_counts += counted.sum(0).to(self.device)
 
     def merge(self, other: MetricsAccumulator) -> None:
         """Adds the scenes of another accumulator (of a DataLoader worker, say) to this one."""
-        if other.pooled != self.pooled or other.state.keys() != self.state.keys() or any(
-            other.state[name].shape != value.shape for name, value in self.state.items()
+        if not isinstance(other, MetricsAccumulator) or other._defaults.keys() != self._defaults.keys() or any(
+            getattr(other, name).shape != value.shape for name, value in self.metric_state.items()
         ):
             raise MetricsError("cannot merge accumulators of different modes or waypoint counts")
-        for name, value in other.state.items():
-            self.state[name] += value.to(self.device)
+        self.merge_state({name: value.to(self.device) for name, value in other.metric_state.items()})
+        self._update_count += other.update_count
 
     def compute(self, sync: bool = True) -> dict[str, float | int]:
         """The metrics of every scene seen: by all ranks when `sync` and torch.distributed is initialised
         (then every rank must call it), else by this process. The state itself is left as it is."""
-        state = self._state(sync)
-        if self.pooled:
-            return _to_dict(_finalize(_Stats(*(state[name] for name in _Stats._fields))), pooled=True)
-        return _to_dict(state["metric_sums"] / state["num_scenes"].clamp(min=1), pooled=False)
+        with self._synced(sync):
+            if self.pooled:
+                return _to_dict(_finalize(_Stats(*(getattr(self, name) for name in _Stats._fields))), pooled=True)
+            return _to_dict(self.metric_sums / self.scene_count.clamp(min=1), pooled=False)
 
     def compute_per_waypoint(self, sync: bool = True) -> list[dict[str, float | int]]:
         """One dict per waypoint, in order: each metric's mean over the scenes in which that waypoint
@@ -212,32 +222,32 @@ class MetricsAccumulator:
         """
         if self.pooled:
             raise MetricsError("per-waypoint metrics are means over scenes: use pooled=False")
-        state = self._state(sync)
-        sums, counts = state["waypoint_sums"], state["waypoint_counts"]
-        means = torch.where(counts > 0, sums / counts.clamp(min=1), 0)
-        return [
-            {**dict(zip(METRIC_NAMES, waypoint_means)), **dict(zip(WAYPOINT_COUNT_NAMES, waypoint_counts))}
-            for waypoint_means, waypoint_counts in zip(means.T.tolist(), counts[_COUNT_ROWS].T.tolist())
-        ]
+        with self._synced(sync):
+            sums, counts = self.waypoint_sums, self.waypoint_counts
+            means = torch.where(counts > 0, sums / counts.clamp(min=1), 0)
+            return [
+                {**dict(zip(METRIC_NAMES, waypoint_means)), **dict(zip(WAYPOINT_COUNT_NAMES, waypoint_counts))}
+                for waypoint_means, waypoint_counts in zip(means.T.tolist(), counts[_COUNT_ROWS].T.tolist())
+            ]
 
     def num_scenes(self, sync: bool = True) -> int:
         """The number of scenes seen, by all ranks when `sync` (as for `compute`)."""
-        return int(self._state(sync)["num_scenes"])
+        with self._synced(sync):
+            return int(self.scene_count)
 
-    def _state(self, sync: bool) -> dict[str, torch.Tensor]:
-        """The state, summed over the DDP ranks when `sync` and torch.distributed is initialised."""
-        return self._summed_over_ranks() if sync and dist.is_available() and dist.is_initialized() else self.state
-
-    def _summed_over_ranks(self) -> dict[str, torch.Tensor]:
-        """A copy of the state, all-reduced (summed) over the process group."""
-        # NCCL reduces CUDA tensors only.
-        nccl = dist.get_backend(self.process_group) == dist.Backend.NCCL
-        device = torch.device("cuda", torch.cuda.current_device()) if nccl else self.device
-        summed = {}
-        for name, value in self.state.items():
-            summed[name] = value.to(device, copy=True)
-            dist.all_reduce(summed[name], op=dist.ReduceOp.SUM, group=self.process_group)
-        return summed
+    @contextmanager
+    def _synced(self, sync: bool) -> Iterator[None]:
+        """Inside: the state summed over the process group's ranks when `sync` and torch.distributed is
+        initialised (torchmetrics' `sync`; every rank must enter it), else this process's own. After, even
+        on an error, this process's own again (torchmetrics' `unsync`), so that a second call does not
+        double-count and updates go on adding this process's scenes. A state the caller synced itself
+        (`sync()`, `sync_context()`) is used as it is, and left synced."""
+        synced_by_caller = self._is_synced
+        self.sync(dist_sync_fn=self.dist_sync_fn, should_sync=sync and not synced_by_caller)
+        try:
+            yield
+        finally:
+            self.unsync(should_unsync=self._is_synced and not synced_by_caller)
 
 
 def metrics_command(

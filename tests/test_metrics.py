@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torchmetrics
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from torchmetrics.utilities.data import dim_zero_sum
 
 from ofmpnet import metrics
 from ofmpnet.config import TaskConfig
@@ -407,6 +409,7 @@ def test_per_waypoint_means_are_over_the_scenes_that_count_each_waypoint() -> No
 
 
 @pytest.mark.parametrize("pooled", [False, True])
+@pytest.mark.filterwarnings("ignore:The ``compute`` method:UserWarning")  # torchmetrics': compute after reset
 def test_accumulators_merge(pooled: bool) -> None:
     scenes = _scenes(4, seed=2)
     whole, first, second = (MetricsAccumulator(SMALL, pooled=pooled) for _ in range(3))
@@ -426,6 +429,43 @@ def test_accumulators_merge(pooled: bool) -> None:
         assert first.compute_per_waypoint() == [empty] * SMALL.num_waypoints
 
 
+def _accumulated(scenes: list[tuple[dict, dict]], pooled: bool = False) -> MetricsAccumulator:
+    accumulator = MetricsAccumulator(SMALL, pooled=pooled)
+    for true, pred in scenes:
+        accumulator.update(true, pred)
+    return accumulator
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_accumulator_state_is_torchmetrics_summed_state(pooled: bool) -> None:
+    accumulator = _accumulated(_scenes(3, seed=5), pooled)
+    assert isinstance(accumulator, torchmetrics.Metric)
+    names = ["histograms", "iou_sums", "epe_sums", "has_occupancy"] if pooled else [
+        "metric_sums", "waypoint_sums", "waypoint_counts"]
+    assert list(accumulator.metric_state) == ["scene_count", *names]
+    # The library reduces every state across ranks, and by summing.
+    assert all(reduce is dim_zero_sum for reduce in accumulator._reductions.values())
+    for name, value in accumulator.metric_state.items():
+        assert value.dtype == (torch.float64 if name.endswith("_sums") else torch.int64), name
+    # Not distributed: sync and no sync agree, and computing (twice) leaves the state as it is.
+    state = {name: value.clone() for name, value in accumulator.metric_state.items()}
+    result = accumulator.compute()
+    assert accumulator.compute() == accumulator.compute(sync=False) == result
+    assert accumulator.num_scenes() == accumulator.num_scenes(sync=False) == 3
+    assert all(torch.equal(value, state[name]) for name, value in accumulator.metric_state.items())
+
+
+def test_merged_halves_equal_one_accumulator_of_all() -> None:
+    scenes = _scenes(6, seed=6)
+    whole, first, second = _accumulated(scenes), _accumulated(scenes[:3]), _accumulated(scenes[3:])
+    first.merge(second)
+    assert first.num_scenes() == 6
+    assert first.compute() == pytest.approx(whole.compute(), abs=1e-12)
+    assert first.compute() != pytest.approx(_accumulated(scenes[:3]).compute(), abs=1e-6)
+    assert_waypoints_close(first.compute_per_waypoint(), whole.compute_per_waypoint(), 1e-12)
+    assert second.num_scenes() == 3  # the merged-in accumulator is left as it was
+
+
 _DDP_WORKER = textwrap.dedent("""
     import json, sys
     import numpy as np, torch.distributed as dist
@@ -437,11 +477,18 @@ _DDP_WORKER = textwrap.dedent("""
     results = {{}}
     for pooled in (False, True):
         accumulator = MetricsAccumulator(SMALL, pooled=pooled)
-        for true, pred in _scenes(5, seed=3)[rank::2]:  # 3 scenes on rank 0, 2 on rank 1
+        mine = _scenes(5, seed=3)[rank::2]  # 3 scenes on rank 0, 2 on rank 1
+        accumulator.update(*mine[0])
+        results[f"{{pooled}} first"] = accumulator.compute()  # scenes 0 and 1; then back to this rank's own
+        for true, pred in mine[1:]:
             accumulator.update(true, pred)
         results[str(pooled)] = accumulator.compute()
+        results[f"{{pooled}} again"] = accumulator.compute()
+        results[f"{{pooled}} own"] = accumulator.compute(sync=False)
+        results[f"{{pooled}} num_scenes"] = [accumulator.num_scenes(), accumulator.num_scenes(sync=False)]
         if not pooled:
             results["per_waypoint"] = accumulator.compute_per_waypoint()
+            results["per_waypoint own"] = accumulator.compute_per_waypoint(sync=False)
     dist.destroy_process_group()
     print(json.dumps(results))
 """)
@@ -455,6 +502,7 @@ def test_accumulator_across_two_gloo_processes(tmp_path: Path) -> None:
                for rank in range(2)]
     outputs = [worker.communicate(timeout=300)[0] for worker in workers]
     assert [worker.returncode for worker in workers] == [0, 0]
+    scenes = _scenes(5, seed=3)
     for pooled in (False, True):
         single = MetricsAccumulator(SMALL, pooled=pooled)
         for true, pred in _scenes(5, seed=3):
@@ -464,6 +512,19 @@ def test_accumulator_across_two_gloo_processes(tmp_path: Path) -> None:
             assert json.loads(output)[str(pooled)] == pytest.approx(expected, abs=1e-6)
             if not pooled:
                 assert_waypoints_close(json.loads(output)["per_waypoint"], single.compute_per_waypoint(), 1e-6)
+        # Summed over the ranks (every call: no double counting), or this rank's own with sync=False.
+        first = _accumulated(scenes[:2], pooled).compute()
+        for rank, output in enumerate(outputs):
+            result, own = json.loads(output), _accumulated(scenes[rank::2], pooled)
+            assert result[str(pooled)] == pytest.approx(expected, abs=1e-12)
+            assert result[f"{pooled} again"] == result[str(pooled)]
+            assert result[f"{pooled} first"] == pytest.approx(first, abs=1e-12)
+            assert result[f"{pooled} own"] == pytest.approx(own.compute(), abs=1e-12)
+            assert result[f"{pooled} own"] != pytest.approx(expected, abs=1e-6)
+            assert result[f"{pooled} num_scenes"] == [5, len(scenes[rank::2])]
+            if not pooled:
+                assert_waypoints_close(result["per_waypoint"], single.compute_per_waypoint(), 1e-12)
+                assert_waypoints_close(result["per_waypoint own"], own.compute_per_waypoint(), 1e-12)
 
 
 # ---------------------------------------------------------------------------------------------
