@@ -20,10 +20,10 @@ from pathlib import Path
 import torch
 from google.protobuf import text_format
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes, write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
+from ofmpnet.task import TaskConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / ".." / "shared" / "data" / "womd" / "motion_data_one_example.tfrecord"

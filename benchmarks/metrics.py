@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.metrics import TRUE_KEYS, compute_metrics
+from ofmpnet.task import TaskConfig
 
 WOMD = Path(os.environ.get("OFMPNET_WOMD_SAMPLES", Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"))
 

@@ -41,9 +41,9 @@ from ofmpnet.data import SceneShards
 from ofmpnet.features import FeatureConfig
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.models.base import feature_config_for
+from ofmpnet.run_config import OptimizerSection, TrainerSection
 from ofmpnet.samples import Batch, SampleBuilder, collate
 from ofmpnet.sim.writer import write_dataset
-from ofmpnet.training_config import OptimizerSection, TrainerSection
 
 GRADIENT_CLIP = TrainerSection().gradient_clip_val  # the trainer's default (norm clipping)
 

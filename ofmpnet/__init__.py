@@ -1,0 +1,23 @@
+"""ofmpnet: occupancy and flow prediction on Waymo's grids, in PyTorch, without TensorFlow.
+
+The data flows one way: each layer imports only from the layers before it in this list
+(`tests/test_layering.py` checks it).
+
+    errors, task          OfmpnetError and its kinds; TaskConfig (the grid and the waypoints)
+    data/                 WOMD records <-> Scene; SceneShards splits record files over workers and ranks
+    grids                 Scene -> Waymo's exact ground-truth grids
+    features              Scene -> ModelInputs, the one input of every model
+    samples               Scene -> Batch (inputs and Targets): SampleBuilder, SampleCache, collate
+    models/               the zoo: registry, families, blocks in layers/; ModelInputs -> [B, K, 4, H, W]
+    losses, metrics       the training loss; Waymo's challenge metrics and METRICS (what each means)
+    extrapolation         constant-velocity extrapolation of Scenes, the floor a model must beat
+    inference, checkpoint models by name or from a checkpoint, and their predictions as grids
+    evaluate, submission, viz
+                          tables of models beside each other; challenge submissions; pictures
+    run_config, train     a training run: its typed YAML, and Lightning around the model
+    sim/                  a synthetic WOMD world (from data, task and grids)
+    commands/, cli        one module per `ofmpnet` subcommand, and the entry point that answers errors
+
+`atomic` (files written atomically) and `reference_math` (TensorFlow's float32 sine and cosine) serve
+every layer; `protos/` holds the generated Waymo protobuf modules.
+"""

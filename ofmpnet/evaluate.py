@@ -39,7 +39,6 @@ from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.errors import EvaluationError
 from ofmpnet.features import FeatureConfig
@@ -53,6 +52,7 @@ from ofmpnet.inference import (
 )
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
 from ofmpnet.models.base import OccupancyFlowModel
+from ofmpnet.task import TaskConfig
 
 logger = logging.getLogger(__name__)
 

@@ -15,9 +15,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, Scene
 from ofmpnet.grids import build_grids
+from ofmpnet.task import TaskConfig
 
 _KEYS = ("waypoint/vehicles/observed_occupancy", "waypoint/vehicles/flow")
 

@@ -24,9 +24,9 @@ from typing import Self
 import numpy as np
 import torch
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
 from ofmpnet.grids import SceneBatch, SdcFrame, build_grids, stack_padded
+from ofmpnet.task import TaskConfig
 
 # Channels of `ModelInputs.road_map`, in order.
 ROAD_MAP_CHANNELS = (

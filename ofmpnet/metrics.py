@@ -30,8 +30,8 @@ import torch
 import torch.distributed as dist
 import torchmetrics
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.errors import MetricsError
+from ofmpnet.task import TaskConfig
 
 METRIC_NAMES = (
     "vehicles_observed_auc",
@@ -250,10 +250,10 @@ class MetricsAccumulator(torchmetrics.Metric):
             self.unsync(should_unsync=self._is_synced and not synced_by_caller)
 
 
-def metrics_command(
+def metrics_of_files(
     truth_path: str | os.PathLike, pred_path: str | os.PathLike, config: TaskConfig | str | os.PathLike
 ) -> dict[str, float | int]:
-    """`ofmpnet metrics`: the metrics of a prediction npz against a truth npz, as a JSON-ready dict.
+    """The metrics of a prediction npz against a truth npz, as a JSON-ready dict (`ofmpnet metrics`).
 
     TRUTH holds `waypoint/vehicles/{observed_occupancy,occluded_occupancy,flow,flow_origin_occupancy}`
     (the golden grid layout), PRED holds `observed_occupancy`, `occluded_occupancy` and `flow`; with

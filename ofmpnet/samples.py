@@ -30,11 +30,11 @@ import numpy as np
 import torch
 
 from ofmpnet.atomic import atomic_path
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import Scene
 from ofmpnet.data.shards import Tagged
 from ofmpnet.features import FeatureConfig, ModelInputs, TensorFields, build_inputs
 from ofmpnet.grids import Grids, build_grids
+from ofmpnet.task import TaskConfig
 
 logger = logging.getLogger(__name__)
 

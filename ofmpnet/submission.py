@@ -36,7 +36,6 @@ from google.protobuf.message import DecodeError
 from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import expand_paths
 from ofmpnet.errors import SubmissionError
 from ofmpnet.inference import (
@@ -46,6 +45,7 @@ from ofmpnet.inference import (
 from ofmpnet.metrics import PRED_KEYS
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
+from ofmpnet.task import TaskConfig
 
 logger = logging.getLogger(__name__)
 

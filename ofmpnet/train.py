@@ -45,14 +45,14 @@ from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
 from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
 from ofmpnet.metrics import METRIC_BY_KEY, METRIC_NAMES, MetricsAccumulator
-from ofmpnet.samples import Batch, SampleBuilder, SampleCache, collate
-from ofmpnet.training_config import (
+from ofmpnet.run_config import (
     OPTIMIZERS,
     RunConfig,
     TrainerSection,
     max_time_delta,
     run_config_from_dict,
 )
+from ofmpnet.samples import Batch, SampleBuilder, SampleCache, collate
 
 logger = logging.getLogger(__name__)
 

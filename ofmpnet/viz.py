@@ -41,7 +41,6 @@ from PIL import Image, ImageDraw, ImageFont
 from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.data.scene import STEP_SECONDS
 from ofmpnet.errors import UsageError
@@ -56,6 +55,7 @@ from ofmpnet.losses import grounded_occupancy
 from ofmpnet.metrics import METRICS, compute_metrics
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.samples import Batch
+from ofmpnet.task import TaskConfig
 
 # Panel rows: (key of SceneView.truth / .pred, title, what the prediction panel shows when not obvious).
 ROWS = (

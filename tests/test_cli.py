@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from ofmpnet.cli import main
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.grids import TRAINING_KEYS, build_grids
+from ofmpnet.task import TaskConfig
 
 
 def test_grids_command_writes_one_npz_per_scenario(tmp_path, capsys):

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 from ofmpnet.cli import main
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.evaluate import evaluate_models, format_table
 from ofmpnet.inference import load_model, predict
 from ofmpnet.metrics import COUNT_NAMES, METRIC_NAMES, WAYPOINT_COUNT_NAMES, compute_metrics
 from ofmpnet.samples import SampleBuilder
+from ofmpnet.task import TaskConfig
 
 OFFICIAL_KEYS = (
     "vehicles_observed_auc", "vehicles_occluded_auc", "vehicles_observed_iou", "vehicles_occluded_iou",

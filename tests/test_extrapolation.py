@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import CURRENT_STEP
 from ofmpnet.extrapolation import constant_velocity_prediction, extrapolate
 from ofmpnet.grids import build_grids
 from ofmpnet.metrics import compute_metrics
+from ofmpnet.task import TaskConfig
 
 CONFIG = TaskConfig(
     grid_height_cells=128, grid_width_cells=128, sdc_y_in_grid=96, sdc_x_in_grid=64, pixels_per_meter=1.6

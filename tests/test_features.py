@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
@@ -24,6 +23,7 @@ from ofmpnet.features import (
     input_task,
 )
 from ofmpnet.grids import build_grids
+from ofmpnet.task import TaskConfig
 
 TASK = TaskConfig(grid_height_cells=128, grid_width_cells=128, sdc_y_in_grid=96, sdc_x_in_grid=64)
 CONFIG = FeatureConfig(task=TASK, input_height_cells=256, input_width_cells=256, num_observed_agents=6,

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import SceneError, read_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_VEHICLE
 from ofmpnet.errors import ConfigError
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
 from ofmpnet.reference_math import eigen_sincos, libm_sincos
+from ofmpnet.task import TaskConfig
 
 SMALL = TaskConfig(
     cumulative_waypoints=True, grid_height_cells=128, grid_width_cells=128, sdc_y_in_grid=96, sdc_x_in_grid=64,

@@ -3,10 +3,22 @@ metrics -> applications -> commands. A lower layer never loads a higher one."""
 
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+import ofmpnet
+
+# The layers in the order of `ofmpnet/__init__.py`'s map: a module imports only from its own layer and
+# the ones before it.
+LAYERS = (
+    ("errors", "task", "atomic", "reference_math", "protos"), ("data",), ("grids",), ("features",), ("samples",),
+    ("models",), ("losses", "metrics"), ("extrapolation",), ("inference", "checkpoint"),
+    ("evaluate", "submission", "viz"), ("run_config", "train"), ("sim",), ("commands", "cli"),
+)
 
 # Each layer and the package modules it must not load (directly or through anything it imports).
 ABOVE = {
@@ -31,3 +43,32 @@ def test_a_layer_loads_nothing_above_it(layer: str):
     assert layer in loaded  # the probe works
     above = sorted(name for name in loaded if any(name == top or name.startswith(top + ".") for top in ABOVE[layer]))
     assert not above, f"importing {layer} loads {above}"
+
+
+def _package_imports(path: Path) -> list[tuple[int, str]]:
+    """(line, top-level ofmpnet module) of every ofmpnet import in a source file, lazy ones included."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("ofmpnet"):
+            modules = [f"ofmpnet.{alias.name}" for alias in node.names] if node.module == "ofmpnet" else [node.module]
+        elif isinstance(node, ast.Import):
+            modules = [alias.name for alias in node.names]
+        else:
+            continue
+        found += [(node.lineno, module.split(".")[1]) for module in modules
+                  if module.startswith("ofmpnet.") and len(module.split(".")) > 1]
+    return found
+
+
+def test_every_module_imports_only_its_layer_and_the_ones_before():
+    rank = {name: index for index, layer in enumerate(LAYERS) for name in layer}
+    package = Path(ofmpnet.__file__).parent
+    backwards = []
+    for path in sorted(package.rglob("*.py")):
+        module = path.relative_to(package).with_suffix("").parts[0]
+        if module == "__init__" or module == "protos":
+            continue
+        assert module in rank, f"{module} is in no layer: add it to LAYERS and to ofmpnet/__init__.py's map"
+        backwards += [f"{path.relative_to(package)}:{line} imports ofmpnet.{target}"
+                      for line, target in _package_imports(path) if rank.get(target, -1) > rank[module]]
+    assert not backwards, "imports against the data flow: " + "; ".join(backwards)

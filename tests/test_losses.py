@@ -12,7 +12,6 @@ import torch
 import torch.nn.functional as F
 from torchmetrics.functional.classification import binary_average_precision
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import ConfigError
 from ofmpnet.losses import (
@@ -24,8 +23,9 @@ from ofmpnet.losses import (
     soft_iou_loss,
     warp,
 )
+from ofmpnet.run_config import load_run_config
 from ofmpnet.samples import Targets, build_targets
-from ofmpnet.training_config import load_run_config
+from ofmpnet.task import TaskConfig
 
 B, K, H, W = 2, 8, 16, 16
 

@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 from torchmetrics.utilities.data import dim_zero_sum
 
 from ofmpnet import metrics
-from ofmpnet.config import TaskConfig
 from ofmpnet.metrics import (
     COUNT_NAMES,
     METRIC_NAMES,
@@ -27,8 +26,9 @@ from ofmpnet.metrics import (
     MetricsAccumulator,
     MetricsError,
     compute_metrics,
-    metrics_command,
+    metrics_of_files,
 )
+from ofmpnet.task import TaskConfig
 
 f32 = np.float32
 CHALLENGE = TaskConfig()
@@ -530,18 +530,18 @@ def test_accumulator_across_two_gloo_processes(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------
 # CLI entry point and devices
 
-def test_metrics_command(womd_dir: Path, tmp_path: Path) -> None:
+def test_metrics_of_files(womd_dir: Path, tmp_path: Path) -> None:
     true, predictions, expected = golden(womd_dir)
     np.savez(tmp_path / "truth.npz", **{f"waypoint/vehicles/{key}": value for key, value in true.items()})
     np.savez(tmp_path / "pred.npz", **predictions["random"])
-    result = metrics_command(tmp_path / "truth.npz", tmp_path / "pred.npz", womd_dir / "challenge_config.textproto")
+    result = metrics_of_files(tmp_path / "truth.npz", tmp_path / "pred.npz", womd_dir / "challenge_config.textproto")
     assert_metrics_close(result, expected["random"])
     json.dumps(result)
     np.savez(tmp_path / "bad.npz", flow=predictions["random"]["flow"])
     with pytest.raises(MetricsError, match="observed_occupancy"):
-        metrics_command(tmp_path / "truth.npz", tmp_path / "bad.npz", CHALLENGE)
+        metrics_of_files(tmp_path / "truth.npz", tmp_path / "bad.npz", CHALLENGE)
     with pytest.raises(MetricsError, match="not a readable npz"):
-        metrics_command(tmp_path / "missing.npz", tmp_path / "pred.npz", CHALLENGE)
+        metrics_of_files(tmp_path / "missing.npz", tmp_path / "pred.npz", CHALLENGE)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -10,12 +10,12 @@ import torch
 from torch.utils.data import DataLoader
 from torch.utils.data._utils.pin_memory import pin_memory
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import SceneShards, write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.features import FeatureConfig
 from ofmpnet.grids import build_grids
 from ofmpnet.samples import WAYPOINT_KEYS, Batch, SampleBuilder, SampleCache, Targets, build_sample, collate
+from ofmpnet.task import TaskConfig
 
 SMALL = FeatureConfig(TaskConfig(grid_height_cells=64, grid_width_cells=64, sdc_y_in_grid=48, sdc_x_in_grid=32),
                       input_height_cells=96, input_width_cells=96)

@@ -15,7 +15,6 @@ import yaml
 
 from ofmpnet import submission
 from ofmpnet.cli import main
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.inference import load_model, predict, read_scenario_ids, scene_batches
 from ofmpnet.metrics import METRIC_NAMES, MetricsAccumulator
@@ -35,6 +34,7 @@ from ofmpnet.submission import (
     shard_name,
     write_submission,
 )
+from ofmpnet.task import TaskConfig
 
 EXAMPLE_METADATA = Path(__file__).resolve().parents[1] / "configs" / "submission.example.yaml"
 TINY = TaskConfig(grid_height_cells=8, grid_width_cells=6, sdc_y_in_grid=4, sdc_x_in_grid=3)

@@ -19,8 +19,8 @@ from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.errors import CheckpointError, ConfigError
 from ofmpnet.inference import load_model
+from ofmpnet.run_config import load_run_config, max_time_delta
 from ofmpnet.train import OccupancyFlowModule, train
-from ofmpnet.training_config import load_run_config, max_time_delta
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "configs" / "small.yaml"

@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.extrapolation import constant_velocity_prediction
 from ofmpnet.grids import build_grids
 from ofmpnet.metrics import MetricsAccumulator
 from ofmpnet.sim.stats import scene_statistics
 from ofmpnet.sim.writer import shard_path, write_dataset
+from ofmpnet.task import TaskConfig
 
 HERE = Path(__file__).resolve().parent
 CHALLENGE_CONFIG = HERE.parents[0] / ".." / "shared" / "data" / "womd" / "challenge_config.textproto"

@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 
 from ofmpnet.evaluate import BASELINE, evaluate_models, format_table, write_results
+from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
-from ofmpnet.training_config import load_run_config
 from ofmpnet.viz import visualize
 
 # The repository's configs/ (the demo runs from a clone: `make demo`).

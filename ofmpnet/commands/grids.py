@@ -11,9 +11,9 @@ from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
 from ofmpnet.commands.options import add_runtime, add_task, device_of
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
+from ofmpnet.task import TaskConfig
 
 HELP = "write Waymo-exact ground-truth grids, one npz per scenario"
 KEY_SETS = {"all": ALL_KEYS, "training": TRAINING_KEYS}

@@ -6,7 +6,7 @@ import argparse
 import json
 
 from ofmpnet.commands.options import add_task
-from ofmpnet.metrics import metrics_command
+from ofmpnet.metrics import metrics_of_files
 
 HELP = "Waymo occupancy-flow metrics of a prediction, as JSON"
 
@@ -18,5 +18,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    print(json.dumps(metrics_command(args.truth, args.pred, args.task), indent=2))
+    print(json.dumps(metrics_of_files(args.truth, args.pred, args.task), indent=2))
     return 0

@@ -11,12 +11,12 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ofmpnet.commands.options import add_task
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import UsageError
 from ofmpnet.sim.stats import scene_statistics
 from ofmpnet.sim.world import RECIPES, SPLITS
 from ofmpnet.sim.writer import FORMATS, write_dataset
+from ofmpnet.task import TaskConfig
 
 HELP = "write a synthetic WOMD-like data set; --stats PATH describes one"
 

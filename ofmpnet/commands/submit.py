@@ -7,10 +7,10 @@ import json
 import sys
 
 from ofmpnet.commands.options import add_scenario_ids, add_task
-from ofmpnet.config import TaskConfig
 from ofmpnet.errors import UsageError
 from ofmpnet.inference import read_scenario_ids
 from ofmpnet.submission import CHALLENGE_TASK, check_submission, pack_submission
+from ofmpnet.task import TaskConfig
 
 HELP = "pack submission shards into the server's tar.gz, or --check one"
 

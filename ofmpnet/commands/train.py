@@ -6,7 +6,7 @@ import argparse
 import json
 import os
 
-from ofmpnet.training_config import load_run_config
+from ofmpnet.run_config import load_run_config
 
 HELP = "train a model on record shards (PyTorch Lightning)"
 

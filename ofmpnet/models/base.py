@@ -16,13 +16,13 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.features import (
     HISTORY_OCCUPANCY_CHANNELS,
     ROAD_MAP_CHANNELS,
     FeatureConfig,
     ModelInputs,
 )
+from ofmpnet.task import TaskConfig
 
 # Channels of one frame of `grid_sequence`: occupancy, history flow (dx, dy), road map.
 FRAME_CHANNELS = len(HISTORY_OCCUPANCY_CHANNELS) + 2 + len(ROAD_MAP_CHANNELS)

@@ -14,7 +14,6 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data.scene import (
     CURRENT_STEP,
     STEP_SECONDS,
@@ -24,6 +23,7 @@ from ofmpnet.data.scene import (
     Scene,
 )
 from ofmpnet.grids import build_grids
+from ofmpnet.task import TaskConfig
 
 SPEED_BINS = np.arange(0.0, 32.0, 2.0)  # m/s, the last bin open-ended
 ACCELERATION_BINS = np.arange(-6.5, 7.0, 1.0)  # m/s^2, centred on whole numbers, both end bins open-ended

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.data import read_scenes, scenario_to_scene, write_scenes
 from ofmpnet.data.random_scenes import random_scenario, random_scene
 from ofmpnet.grids import build_grids
+from ofmpnet.task import TaskConfig
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parents[1] / ".." / "shared" / "data" / "womd"

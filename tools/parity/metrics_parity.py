@@ -303,7 +303,7 @@ def ours_timing(work: Path, repeats: int) -> dict[str, float]:
 
 
 def _task_configs() -> dict:
-    from ofmpnet.config import TaskConfig
+    from ofmpnet.task import TaskConfig
 
     return {name: TaskConfig.from_textproto(path) for name, path in CONFIGS.items()}
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ofmpnet.config import TaskConfig
 from ofmpnet.errors import ConfigError
 from ofmpnet.protos import occupancy_flow_metrics_pb2
+from ofmpnet.task import TaskConfig
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -91,7 +91,7 @@ class TaskConfig:
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> TaskConfig:
-        """Reads a YAML mapping of the config fields, or the `task:` section of one of our run configs."""
+        """Reads a YAML mapping of the config fields, bare or under a `task:` key (as configs/challenge.yaml)."""
         try:
             data = yaml.safe_load(_read_text(path)) or {}
         except yaml.YAMLError as error:
