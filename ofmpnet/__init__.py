@@ -3,19 +3,19 @@
 The data flows one way: each layer imports only from the layers before it in this list
 (`tests/test_layering.py` checks it).
 
-    errors, task          OfmpnetError and its kinds; TaskConfig (the grid and the waypoints)
+    errors, task, checkpoint
+                          OfmpnetError and its kinds; TaskConfig (grid, waypoints); safe checkpoint files
     data/                 WOMD records <-> Scene; SceneShards splits record files over workers and ranks
     grids                 Scene -> Waymo's exact ground-truth grids
+    extrapolation, sim/   constant-velocity extrapolation of Scenes (the floor to beat); a synthetic world
     features              Scene -> ModelInputs, the one input of every model
     samples               Scene -> Batch (inputs and Targets): SampleBuilder, SampleCache, collate
     models/               the zoo: registry, families, blocks in layers/; ModelInputs -> [B, K, 4, H, W]
     losses, metrics       the training loss; Waymo's challenge metrics and METRICS (what each means)
-    extrapolation         constant-velocity extrapolation of Scenes, the floor a model must beat
-    inference, checkpoint models by name or from a checkpoint, and their predictions as grids
+    inference             models by name or from a checkpoint, and their predictions as grids
     evaluate, submission, viz
                           tables of models beside each other; challenge submissions; pictures
     run_config, train     a training run: its typed YAML, and Lightning around the model
-    sim/                  a synthetic WOMD world (from data, task and grids)
     commands/, cli        one module per `ofmpnet` subcommand, and the entry point that answers errors
 
 `atomic` (files written atomically) and `reference_math` (TensorFlow's float32 sine and cosine) serve

@@ -2,7 +2,8 @@
 
 Errors of the user's making (`OfmpnetError`, `OSError`) end in one line on stderr and exit status 2 (a
 usage mistake as argparse's do: the usage line, then the message); anything else is a bug and shows its
-traceback. `--debug`, before or after the subcommand, shows the traceback of any error.
+traceback. `--debug`, before or after the subcommand, shows the traceback of any error. A reader that
+closes the pipe early (`| head`) ends the command quietly.
 """
 
 from __future__ import annotations
@@ -10,8 +11,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
+from importlib.metadata import version
 
 from ofmpnet.errors import OfmpnetError, UsageError
 
@@ -26,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="show the traceback of an error, not one line")
     parser = argparse.ArgumentParser(prog="ofmpnet", description="Occupancy and flow prediction toolkit.",
                                      parents=[debug])
+    parser.add_argument("--version", action="version", version=f"ofmpnet {version('ofmpnet')}")
     subcommands = parser.add_subparsers(dest="command", required=True)
     for name in COMMANDS:
         module = importlib.import_module(f"ofmpnet.commands.{name}")
@@ -41,6 +45,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = getattr(args, "debug", False)
     try:
         return args.run(args)
+    except BrokenPipeError:  # the reader went away (`ofmpnet metrics ... | head`): nothing more to say
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so that the interpreter's final flush does not fail again
+        return 1
     except UsageError as error:
         if debug:
             raise

@@ -21,6 +21,11 @@ class ConfigError(OfmpnetError):
     values; also an unknown model, preset or grid key."""
 
 
+class OutputExistsError(OfmpnetError):
+    """An output folder that holds another run's outputs: refused, so that two runs never mix; the
+    command's `--overwrite` (or `--resume`, for training) says what to do instead."""
+
+
 class CheckpointError(OfmpnetError):
     """A checkpoint file that cannot be read or does not fit the model it is loaded into."""
 

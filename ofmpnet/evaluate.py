@@ -1,5 +1,5 @@
-"""`ofmpnet evaluate`: the seven Waymo occupancy-flow metrics of trained models and baselines over a data
-set, overall and per waypoint, as one table with a row per model (shaped like the paper's: observed AUC
+"""The seven Waymo occupancy-flow metrics of trained models and baselines over a data set (`ofmpnet
+evaluate`), overall and per waypoint, as one table with a row per model (shaped like the paper's: observed AUC
 and soft IoU, occluded AUC and soft IoU, EPE, flow-grounded AUC and soft IoU).
 
 Protocol: the challenge's. Every scene is scored alone and each metric is averaged over the scenes
@@ -16,8 +16,9 @@ checked against it (a clear error otherwise), and it defaults to the models' tas
 A result row (`evaluate_models`, `metrics.json` is a list of them), JSON-ready:
 
     {"name": "ofmpnet_swin_t (best)", "model": "ofmpnet_swin_t", "source": "runs/x/best.ckpt",
-     <the 7 METRIC_NAMES>: float, <the 3 COUNT_NAMES>: float (means over scenes), "num_scenes": int,
-     "per_waypoint": [{<the 7 METRIC_NAMES>: float, <the 3 WAYPOINT_COUNT_NAMES>: int}, ...one per waypoint]}
+     <the 7 METRIC_NAMES>: float, <the 3 COUNT_NAMES>: int (summed over scenes), "num_scenes": int,
+     "per_waypoint": [{<the 7 METRIC_NAMES>: float | None (no scene counts it), <the 3 WAYPOINT_COUNT_NAMES>: int},
+                      ...one per waypoint]}
 
 `format_table` / `format_report` render rows as markdown; a row whose "model" is `BASELINE` ("cv") is
 the constant-velocity baseline that the other rows are compared with.
@@ -25,6 +26,7 @@ the constant-velocity baseline that the other rows are compared with.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import logging
@@ -48,10 +50,11 @@ from ofmpnet.inference import (
     model_from_checkpoint,
     model_spec,
     predict,
-    scene_batches,
+    sample_batches,
 )
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
-from ofmpnet.models.base import OccupancyFlowModel
+from ofmpnet.models.base import OccupancyFlowModel, feature_config_for
+from ofmpnet.models.registry import PRESETS
 from ofmpnet.task import TaskConfig
 
 logger = logging.getLogger(__name__)
@@ -84,6 +87,24 @@ def _load(source: str | os.PathLike, preset: str, device: torch.device | str, na
     return _Candidate(name or default, model_name, os.fspath(source), model)
 
 
+def _distinct_names(candidates: Sequence[_Candidate], given: bool) -> None:
+    """Makes the rows' default names distinct: checkpoints of one name get their run folder in it (the
+    folder above `checkpoints/`); names still alike, or given alike, are an error that suggests `--name`."""
+    def alike() -> list[str]:
+        counts = collections.Counter(candidate.name for candidate in candidates)
+        return sorted(name for name, count in counts.items() if count > 1)
+
+    if not given:
+        shared = alike()
+        for candidate in candidates:
+            if candidate.name in shared and not is_model_name(candidate.source):
+                path = Path(candidate.source)
+                run = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+                candidate.name = f"{candidate.model_name} ({run.name}/{path.stem})"
+    if alike():
+        raise EvaluationError(f"two rows would be called {alike()[0]!r}: give each model a --name (in order)")
+
+
 def _task_differences(first: TaskConfig, second: TaskConfig) -> str:
     """The fields in which two task configs differ, as `name first vs second, ...`."""
     return ", ".join(f"{field} {getattr(first, field)} vs {getattr(second, field)}"
@@ -102,8 +123,12 @@ def _common_task(candidates: Sequence[_Candidate], config: TaskConfig | str | os
     for candidate in candidates:
         task = candidate.model.feature_config.task
         if task != reference:
+            hint = ""
+            if is_model_name(candidate.source):
+                fitting = [preset for preset in PRESETS if feature_config_for(preset).task == reference]
+                hint = f"; --preset {fitting[0]} builds --model {candidate.source} on that task" if fitting else ""
             raise EvaluationError(f"model {candidate.name!r} predicts on another task than {label} (its value "
-                                  f"vs that one): {_task_differences(task, reference)}")
+                                  f"vs that one): {_task_differences(task, reference)}{hint}")
     return reference
 
 
@@ -132,7 +157,7 @@ def _score(
     with tqdm(total=len(scenario_ids) if scenario_ids else None, desc=description, unit="scene",
               disable=not progress) as bar:
         rank, world_size = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
-        for batch in scene_batches(files, features, batch_size=batch_size, num_workers=num_workers,
+        for batch in sample_batches(files, features, batch_size=batch_size, num_workers=num_workers,
                                    scenario_ids=scenario_ids, rank=rank, world_size=world_size):
             truth = batch.targets.truth_grids()
             for candidate, accumulator in zip(group, accumulators):
@@ -190,6 +215,7 @@ def evaluate_models(
     files = expand_paths(data)
     candidates = [_load(source, preset, device, None if names is None else names[index])
                   for index, source in enumerate(sources)]
+    _distinct_names(candidates, given=names is not None)
     task = _common_task(candidates, config)
     accumulators = [MetricsAccumulator(task, device=device) for _ in candidates]
     for number, (features, members) in enumerate(_by_features(candidates)):
@@ -234,7 +260,7 @@ def _beats(row: dict[str, Any], baseline: dict[str, Any]) -> list[Metric]:
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
     """Markdown: a line per row with its seven metrics in the paper's order (with several rows, the best
-    value of each column in bold: higher is better, except EPE) and its number of scenes; then, when a
+    value of each column in bold, by `Metric.higher_is_better`) and its number of scenes; then, when a
     `BASELINE` row is present, on which metrics each other row beats it."""
     best = {}
     for column in METRICS:

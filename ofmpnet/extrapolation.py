@@ -16,10 +16,10 @@ import numpy as np
 import torch
 
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, Scene
-from ofmpnet.grids import build_grids
+from ofmpnet.grids import build_grids, waypoint_key
 from ofmpnet.task import TaskConfig
 
-_KEYS = ("waypoint/vehicles/observed_occupancy", "waypoint/vehicles/flow")
+_KEYS = (waypoint_key("observed_occupancy"), waypoint_key("flow"))
 
 
 def extrapolate(scene: Scene) -> Scene:
@@ -50,9 +50,9 @@ def constant_velocity_prediction(
     config = config or TaskConfig()
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
     grids = build_grids([extrapolate(scene) for scene in scenes], config, keys=_KEYS, device=device)
-    observed = grids["waypoint/vehicles/observed_occupancy"].to(torch.float32)
+    observed = grids[waypoint_key("observed_occupancy")].to(torch.float32)
     return {
         "observed_occupancy": observed,
         "occluded_occupancy": torch.zeros_like(observed),
-        "flow": grids["waypoint/vehicles/flow"].clone(),
+        "flow": grids[waypoint_key("flow")].clone(),
     }

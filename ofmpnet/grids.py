@@ -46,9 +46,17 @@ TIMESTEP_FIELDS = (
 )
 WAYPOINT_FIELDS = ("observed_occupancy", "occluded_occupancy", "flow", "flow_origin_occupancy")
 VIS_KEYS = ("vis/roadgraph", "vis/agent_trails")
+
+
+def waypoint_key(field: str, agents: str = "vehicles") -> str:
+    """The key of a waypoint grid: `waypoint/<agents>/<field>`, e.g. waypoint/vehicles/flow."""
+    return f"waypoint/{agents}/{field}"
+
+
+
 ALL_KEYS: tuple[str, ...] = (
     tuple(f"timestep/{name}/{field}" for name in AGENT_TYPES for field in TIMESTEP_FIELDS)
-    + tuple(f"waypoint/{name}/{field}" for name in AGENT_TYPES for field in WAYPOINT_FIELDS)
+    + tuple(waypoint_key(field, name) for name in AGENT_TYPES for field in WAYPOINT_FIELDS)
     + VIS_KEYS
 )
 # Beyond Waymo's keys: the backward flow into the current step, which model inputs use (the reference has
@@ -59,7 +67,7 @@ KNOWN_KEYS = ALL_KEYS + EXTRA_KEYS
 TRAINING_KEYS: tuple[str, ...] = (
     tuple(f"timestep/{name}/{field}" for name in AGENT_TYPES for field in ("past_occupancy", "current_occupancy"))
     + ("vis/roadgraph",)
-    + tuple(f"waypoint/vehicles/{field}" for field in WAYPOINT_FIELDS)
+    + tuple(waypoint_key(field) for field in WAYPOINT_FIELDS)
 )
 _AGENT_TRAILS_DECAY = np.float32(0.8)
 

@@ -25,7 +25,7 @@ from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec
 from ofmpnet.data.shards import SceneShards
-from ofmpnet.errors import CheckpointError
+from ofmpnet.errors import CheckpointError, ConfigError
 from ofmpnet.features import FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.samples import Batch, SampleBuilder, collate
@@ -50,7 +50,14 @@ def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -
     """The model a read checkpoint names (`model_spec`), built as it was trained, with its weights;
     errors name the file `path` it came from."""
     spec = model_spec(checkpoint, path)
-    model = models.create(spec["name"], preset=spec["preset"], **spec["overrides"])
+    try:
+        model = models.create(spec["name"], preset=spec["preset"], **spec["overrides"])
+    except ConfigError as error:  # an unknown model, or options of another model that the builder refuses
+        if error.__cause__ is None:
+            raise CheckpointError(f"{path}: {error}") from error
+        raise CheckpointError(f"{path} names model {spec['name']!r} with options {sorted(spec['overrides'])} that it "
+                              f"does not take ({error.__cause__}); hyper_parameters['model'] must name the model "
+                              f"that was trained") from error
     state = {key[len(STATE_PREFIX):]: value for key, value in checkpoint["state_dict"].items()
              if key.startswith(STATE_PREFIX)}
     try:
@@ -99,11 +106,11 @@ def read_scenario_ids(path: str | os.PathLike) -> frozenset[str]:
     except OSError as error:
         raise OSError(f"cannot read scenario-id list {path}: {error}") from error
     if not lines:
-        raise ValueError(f"scenario-id list {path} is empty")
+        raise ConfigError(f"scenario-id list {path} is empty")
     return frozenset(lines)
 
 
-def scene_batches(
+def sample_batches(
     data: PathSpec,
     config: FeatureConfig,
     *,
@@ -111,7 +118,6 @@ def scene_batches(
     num_workers: int = 0,
     scenario_ids: frozenset[str] | None = None,
     with_targets: bool = True,
-    keep_scenes: bool = False,
     rank: int = 0,
     world_size: int = 1,
 ) -> Iterator[Batch]:
@@ -119,7 +125,7 @@ def scene_batches(
     `num_workers` DataLoader workers; only the scenes in `scenario_ids` when given; with `world_size` > 1,
     this rank's share (`SceneShards`' split). Corrupt records are skipped and counted (logged by
     `SceneShards`)."""
-    builder = SampleBuilder(config, with_targets=with_targets, keep_scenes=keep_scenes)
+    builder = SampleBuilder(config, with_targets=with_targets)
     dataset = SceneShards(data, builder, rank=rank, world_size=world_size, scenario_ids=scenario_ids)
     dataset.prepare_for_workers(num_workers)
     yield from DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)

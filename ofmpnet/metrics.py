@@ -31,23 +31,9 @@ import torch.distributed as dist
 import torchmetrics
 
 from ofmpnet.errors import MetricsError
+from ofmpnet.grids import waypoint_key
 from ofmpnet.task import TaskConfig
 
-METRIC_NAMES = (
-    "vehicles_observed_auc",
-    "vehicles_occluded_auc",
-    "vehicles_observed_iou",
-    "vehicles_occluded_iou",
-    "vehicles_flow_epe",
-    "vehicles_flow_warped_occupancy_auc",
-    "vehicles_flow_warped_occupancy_iou",
-)
-COUNT_NAMES = (
-    "num_waypoints_with_observed_occupancy",
-    "num_waypoints_with_occluded_occupancy",
-    "num_waypoints_with_flow",
-)
-NAMES = METRIC_NAMES + COUNT_NAMES
 # Per waypoint: how many scenes the observed, occluded and flow metrics' means are over.
 WAYPOINT_COUNT_NAMES = (
     "num_scenes_with_observed_occupancy",
@@ -67,7 +53,7 @@ class Metric(NamedTuple):
 
 
 _OBSERVED, _OCCLUDED, _FLOW = WAYPOINT_COUNT_NAMES
-# The seven metrics in the paper's table order (METRIC_NAMES is the proto's).
+# The seven metrics in the order of the paper's tables and of Waymo's OccupancyFlowMetrics proto.
 METRICS = (
     Metric("vehicles_observed_auc", "observed AUC", True, _OBSERVED),
     Metric("vehicles_observed_iou", "observed soft IoU", True, _OBSERVED),
@@ -78,10 +64,17 @@ METRICS = (
     Metric("vehicles_flow_warped_occupancy_iou", "flow-grounded soft IoU", True, _FLOW),
 )
 METRIC_BY_KEY = {metric.key: metric for metric in METRICS}
+# The order the reference computes them in (the AUCs, then the IoUs), which the kernels and states keep.
+METRIC_NAMES = tuple(METRICS[i].key for i in (0, 2, 1, 3, 4, 5, 6))
+COUNT_NAMES = (
+    "num_waypoints_with_observed_occupancy",
+    "num_waypoints_with_occluded_occupancy",
+    "num_waypoints_with_flow",
+)
+NAMES = METRIC_NAMES + COUNT_NAMES
 # Channels of each input; the truth also holds the flow-origin occupancy that the predicted flow warps.
 PRED_KEYS = {"observed_occupancy": 1, "occluded_occupancy": 1, "flow": 2}
 TRUE_KEYS = {**PRED_KEYS, "flow_origin_occupancy": 1}
-TRUTH_NPZ_PREFIX = "waypoint/vehicles/"  # key layout of the golden grid files
 
 NUM_THRESHOLDS = 100  # Keras' thresholds: -eps, 1/99, ..., 98/99, 1 + eps
 _FAMILIES = 3  # occupancy scored by AUC and IoU: observed, occluded, flow-grounded
@@ -115,15 +108,19 @@ class _Stats(NamedTuple):
         return _Stats(*(field.sum(0) for field in self))
 
 
-def compute_metrics(true: Grids, pred: Grids, config: TaskConfig) -> dict[str, float | int]:
+def compute_metrics(true: Grids, pred: Grids, config: TaskConfig, *,
+                    check_probabilities: bool = True) -> dict[str, float | int]:
     """The challenge's vehicle metrics of one batch, as one call of Waymo's `compute_occupancy_flow_metrics`.
 
     `true` holds observed, occluded and flow-origin occupancy [B,K,H,W,1] and flow [B,K,H,W,2]; `pred`
     holds observed and occluded occupancy and flow. Numpy arrays or torch tensors on any device (the
     work runs on the first tensor's device); arrays without the batch axis mean B=1. The cells of the
     whole batch are pooled into one AUC and one IoU per waypoint.
+
+    Occupancy outside [0, 1] is refused (logits, most often); `check_probabilities=False` scores it as
+    the reference does, which clips it for the AUC only.
     """
-    return _to_dict(_finalize(_waypoint_stats(true, pred, config).pool()), pooled=True)
+    return _to_dict(_finalize(_waypoint_stats(true, pred, config, check_probabilities).pool()))
 
 
 class MetricsAccumulator(torchmetrics.Metric):
@@ -176,10 +173,6 @@ class MetricsAccumulator(torchmetrics.Metric):
             self.add_state(name, default=default, dist_reduce_fx="sum")
         self.to(torch.device(device))
 
-    def reset(self) -> None:
-        """Forgets every scene seen."""
-        super().reset()
-
     def update(self, true: Grids, pred: Grids) -> None:
         """Adds a batch of scenes, given as to `compute_metrics`."""
         stats = _waypoint_stats(true, pred, self.config)
@@ -207,27 +200,35 @@ class MetricsAccumulator(torchmetrics.Metric):
         (then every rank must call it), else by this process. The state itself is left as it is."""
         with self._synced(sync):
             if self.pooled:
-                return _to_dict(_finalize(_Stats(*(getattr(self, name) for name in _Stats._fields))), pooled=True)
-            return _to_dict(self.metric_sums / self.scene_count.clamp(min=1), pooled=False)
+                return _to_dict(_finalize(_Stats(*(getattr(self, name) for name in _Stats._fields))))
+            # Metrics are means over the scenes; counts stay counts (summed over the scenes).
+            divisors = torch.ones_like(self.metric_sums)
+            divisors[: len(METRIC_NAMES)] = self.scene_count.clamp(min=1)
+            return _to_dict(self.metric_sums / divisors)
 
     def compute_per_waypoint(self, sync: bool = True) -> list[dict[str, float | int]]:
         """One dict per waypoint, in order: each metric's mean over the scenes in which that waypoint
         counts for it, as `compute_metrics` counts waypoints (observed metrics: the scene has observed
         occupancy there; occluded: occluded occupancy; flow, EPE and flow-grounded: occupancy of one
-        kind there and at the waypoint before), 0 where no scene counts it; and those scenes' numbers
-        (`WAYPOINT_COUNT_NAMES`). Per-scene mode only; `sync` as for `compute`.
+        kind there and at the waypoint before), None where no scene counts it (undefined, `null` in
+        JSON); and those scenes' numbers (`WAYPOINT_COUNT_NAMES`). Per-scene mode only; `sync` as for
+        `compute`.
 
-        The counts sum over waypoints to num_scenes times `compute`'s waypoint counts; where every scene
-        counts every waypoint, `compute`'s metrics are the means of these over the waypoints.
+        The counts sum over waypoints to `compute`'s waypoint counts; where every scene counts every
+        waypoint, `compute`'s metrics are the means of these over the waypoints.
         """
         if self.pooled:
             raise MetricsError("per-waypoint metrics are means over scenes: use pooled=False")
         with self._synced(sync):
             sums, counts = self.waypoint_sums, self.waypoint_counts
-            means = torch.where(counts > 0, sums / counts.clamp(min=1), 0)
+            means = (sums / counts.clamp(min=1)).T.tolist()
+            defined = (counts > 0).T.tolist()
             return [
-                {**dict(zip(METRIC_NAMES, waypoint_means)), **dict(zip(WAYPOINT_COUNT_NAMES, waypoint_counts))}
-                for waypoint_means, waypoint_counts in zip(means.T.tolist(), counts[_COUNT_ROWS].T.tolist())
+                {**{name: mean if ok else None
+                    for name, mean, ok in zip(METRIC_NAMES, waypoint_means, waypoint_defined)},
+                 **dict(zip(WAYPOINT_COUNT_NAMES, waypoint_counts))}
+                for waypoint_means, waypoint_defined, waypoint_counts
+                in zip(means, defined, counts[_COUNT_ROWS].T.tolist())
             ]
 
     def num_scenes(self, sync: bool = True) -> int:
@@ -250,6 +251,16 @@ class MetricsAccumulator(torchmetrics.Metric):
             self.unsync(should_unsync=self._is_synced and not synced_by_caller)
 
 
+def truth_from_grids(grids: Grids) -> dict[str, np.ndarray | torch.Tensor]:
+    """`compute_metrics`' truth from `grids.build_grids` output (or a golden grid npz): the
+    `waypoint/vehicles/*` grids under the short keys of `TRUE_KEYS`. (A `samples.Targets` gives the same
+    with `truth_grids()`.)"""
+    missing = [waypoint_key(key) for key in TRUE_KEYS if waypoint_key(key) not in grids]
+    if missing:
+        raise MetricsError(f"the grids lack {missing}: build them with keys including these (grids.ALL_KEYS does)")
+    return {key: grids[waypoint_key(key)] for key in TRUE_KEYS}
+
+
 def metrics_of_files(
     truth_path: str | os.PathLike, pred_path: str | os.PathLike, config: TaskConfig | str | os.PathLike
 ) -> dict[str, float | int]:
@@ -261,7 +272,7 @@ def metrics_of_files(
     """
     if not isinstance(config, TaskConfig):
         config = TaskConfig.load(config)
-    true = _read_npz(truth_path, {TRUTH_NPZ_PREFIX + key: key for key in TRUE_KEYS})
+    true = _read_npz(truth_path, {waypoint_key(key): key for key in TRUE_KEYS})
     pred = _read_npz(pred_path, {key: key for key in PRED_KEYS})
     return compute_metrics(true, pred, config)
 
@@ -277,20 +288,22 @@ def _read_npz(path: str | os.PathLike, keys: dict[str, str]) -> dict[str, np.nda
     with arrays:
         missing = [key for key in keys if key not in arrays.files]
         if missing:
-            raise MetricsError(f"{path}: missing array(s) {missing}")
+            found = ", ".join(arrays.files[:6]) or "none"
+            raise MetricsError(f"{path}: missing array(s) {missing} (it holds {found}; a truth file holds "
+                               f"`ofmpnet grids`' {waypoint_key('*')} keys, a prediction file the short keys)")
         return {name: arrays[key] for key, name in keys.items()}
 
 
 @torch.no_grad()
-def _waypoint_stats(true: Grids, pred: Grids, config: TaskConfig) -> _Stats:
+def _waypoint_stats(true: Grids, pred: Grids, config: TaskConfig, check_probabilities: bool = True) -> _Stats:
     """Per-scene, per-waypoint statistics of every metric, with leading dims [B].
 
     `_ChunkKernel`s do the work chunk by chunk of (scene, waypoint) slices, writing into family-major
     outputs here.
     """
     device = _device_of(pred, true)
-    t = _as_grids(true, TRUE_KEYS, config, "true", device)
-    p = _as_grids(pred, PRED_KEYS, config, "pred", device)
+    t = _as_grids(true, TRUE_KEYS, config, "true", device, check_probabilities)
+    p = _as_grids(pred, PRED_KEYS, config, "pred", device, check_probabilities)
     b, k, h, w = t["observed_occupancy"].shape[:4]
     if p["observed_occupancy"].shape[0] != b:
         raise MetricsError(f"true has {b} scene(s) but pred has {p['observed_occupancy'].shape[0]}")
@@ -506,12 +519,11 @@ def _means(values: torch.Tensor, counted: torch.Tensor) -> torch.Tensor:
     return torch.cat([means, counts[..., _COUNT_ROWS]], dim=-1)
 
 
-def _to_dict(values: torch.Tensor, pooled: bool) -> dict[str, float | int]:
-    """Names the 10 values; counts are ints for a pooled result, means over scenes otherwise."""
+def _to_dict(values: torch.Tensor) -> dict[str, float | int]:
+    """Names the 10 values: 7 metrics, then 3 counts (ints)."""
     numbers = values.tolist()
     result: dict[str, float | int] = dict(zip(METRIC_NAMES, numbers[: len(METRIC_NAMES)]))
-    for name, count in zip(COUNT_NAMES, numbers[len(METRIC_NAMES):]):
-        result[name] = int(count) if pooled else count
+    result.update({name: int(round(count)) for name, count in zip(COUNT_NAMES, numbers[len(METRIC_NAMES):])})
     return result
 
 
@@ -526,15 +538,18 @@ def _device_of(*grids: Grids) -> torch.device:
 
 
 def _as_grids(
-    grids: Grids, keys: dict[str, int], config: TaskConfig, role: str, device: torch.device
+    grids: Grids, keys: dict[str, int], config: TaskConfig, role: str, device: torch.device,
+    check_probabilities: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """Contiguous float32 tensors [B,K,H,W,C] on `device`, checked against the config; errors name the key."""
+    """Contiguous float32 tensors [B,K,H,W,C] on `device`, checked against the config (and occupancy in [0, 1]
+    with `check_probabilities`); errors name the key."""
     if not isinstance(grids, Mapping):
-        raise MetricsError(f"{role} must be a mapping with keys {sorted(keys)}, got {type(grids).__name__}")
+        raise MetricsError(f"{role} must be a mapping with keys {sorted(keys)}, got {type(grids).__name__}"
+                           f"{_grids_hint(grids, keys)}")
     out = {}
     for key, channels in keys.items():
         if key not in grids:
-            raise MetricsError(f"{role}[{key!r}] is missing (need {sorted(keys)})")
+            raise MetricsError(f"{role}[{key!r}] is missing (need {sorted(keys)}){_grids_hint(grids, keys)}")
         try:
             value = torch.as_tensor(grids[key], dtype=torch.float32, device=device)
         except (TypeError, ValueError, RuntimeError) as error:
@@ -546,10 +561,35 @@ def _as_grids(
         value = value.reshape(-1, *expected).contiguous()
         # Flow is also read as one int64 per cell, which needs 8-byte alignment.
         out[key] = value.clone() if channels == 2 and value.storage_offset() % 2 else value
+        if channels == 1 and check_probabilities:
+            _check_probabilities(value, role, key)
     batches = {value.shape[0] for value in out.values()}
     if len(batches) > 1:
         raise MetricsError(f"{role} arrays disagree on the batch size: {sorted(batches)}")
     return out
+
+
+def _grids_hint(grids: object, keys: dict[str, int]) -> str:
+    """The way from `build_grids` output, when that is what came in."""
+    try:
+        from_build_grids = any(waypoint_key(key) in grids for key in keys)
+    except TypeError:
+        return ""
+    return ": these are build_grids' keys, pass metrics.truth_from_grids(grids)" if from_build_grids else ""
+
+
+def _check_probabilities(occupancy: torch.Tensor, role: str, key: str) -> None:
+    """Raises when an occupancy grid holds values outside [0, 1] (NaN and inf are `_check_finite`'s to name)."""
+    if occupancy.numel() == 0:
+        return
+    low, high = torch.aminmax(occupancy)
+    if not (torch.isfinite(low) and torch.isfinite(high)):
+        return
+    if low < 0 or high > 1:
+        what = ("these look like logits: apply a sigmoid first (inference.to_predictions does)" if role == "pred"
+                else "occupancy is 0 or 1")
+        raise MetricsError(f"{role}[{key!r}] holds values in [{low.item():.4g}, {high.item():.4g}], outside [0, 1]: "
+                           f"{what}")
 
 
 def _check_finite(total: torch.Tensor, true: dict[str, torch.Tensor], pred: dict[str, torch.Tensor]) -> None:

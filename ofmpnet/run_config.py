@@ -26,7 +26,7 @@ from ofmpnet.data.errors import OfmpnetDataError
 from ofmpnet.data.io import expand_paths
 from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
-from ofmpnet.metrics import METRIC_NAMES
+from ofmpnet.metrics import METRIC_BY_KEY
 
 _MONITOR = "vehicles_flow_warped_occupancy_auc"
 PRECISIONS = ("auto", "32-true", "bf16-mixed", "16-mixed", "bf16-true", "64-true")
@@ -145,8 +145,10 @@ class RunConfig:
             raise ConfigError(
                 f"trainer.on_nonfinite_loss must be raise or skip, not {self.trainer.on_nonfinite_loss!r}"
             )
-        if self.trainer.monitor not in METRIC_NAMES:
-            raise ConfigError(f"trainer.monitor must be one of {', '.join(METRIC_NAMES)}, not {self.trainer.monitor!r}")
+        if self.trainer.monitor not in METRIC_BY_KEY:
+            raise ConfigError(
+                f"trainer.monitor must be one of {', '.join(METRIC_BY_KEY)}, not {self.trainer.monitor!r}"
+            )
         if self.trainer.precision not in PRECISIONS:
             raise ConfigError(
                 f"trainer.precision must be one of {', '.join(PRECISIONS)}, not {self.trainer.precision!r}"

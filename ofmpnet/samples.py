@@ -33,17 +33,17 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.scene import Scene
 from ofmpnet.data.shards import Tagged
 from ofmpnet.features import FeatureConfig, ModelInputs, TensorFields, build_inputs
-from ofmpnet.grids import Grids, build_grids
+from ofmpnet.grids import Grids, build_grids, waypoint_key
 from ofmpnet.task import TaskConfig
 
 logger = logging.getLogger(__name__)
 
 # The grids `Targets` are made of: Waymo's waypoint grids of vehicles.
 WAYPOINT_KEYS = {
-    "observed": "waypoint/vehicles/observed_occupancy",
-    "occluded": "waypoint/vehicles/occluded_occupancy",
-    "flow_origin": "waypoint/vehicles/flow_origin_occupancy",
-    "flow": "waypoint/vehicles/flow",
+    "observed": waypoint_key("observed_occupancy"),
+    "occluded": waypoint_key("occluded_occupancy"),
+    "flow_origin": waypoint_key("flow_origin_occupancy"),
+    "flow": waypoint_key("flow"),
 }
 
 
@@ -97,15 +97,13 @@ class Batch:
 
     - targets: None where they were not asked for (prediction);
     - consumers: int64 [B], the `SceneShards` consumer that delivered each sample (training, for exact
-      resume); None elsewhere;
-    - scenes: the Scenes themselves, where kept (pictures).
+      resume); None elsewhere.
     """
 
     scenario_ids: list[str]
     inputs: ModelInputs
     targets: Targets | None = None
     consumers: torch.Tensor | None = None
-    scenes: list[Scene] | None = None
 
     def __len__(self) -> int:
         return len(self.scenario_ids)
@@ -140,29 +138,24 @@ def collate(items: Sequence[Batch | Tagged]) -> Batch:
         consumers = torch.tensor([item.consumer for item in items], dtype=torch.int64)
         items = [item.item for item in items]
     targets = [batch.targets for batch in items]
-    scenes = [batch.scenes for batch in items]
     return Batch(
         scenario_ids=[scenario_id for batch in items for scenario_id in batch.scenario_ids],
         inputs=ModelInputs.cat([batch.inputs for batch in items]),
         targets=None if targets[0] is None else Targets.cat(targets),
         consumers=consumers,
-        scenes=None if scenes[0] is None else [scene for part in scenes for scene in part],
     )
 
 
 @dataclasses.dataclass(frozen=True)
 class SampleBuilder:
     """Scene -> its `Batch` of one at `config` (picklable: it runs in DataLoader workers), the transform
-    that `SceneShards` is handed. `with_targets=False` skips the targets (prediction); `keep_scenes`
-    keeps the Scene in the Batch (pictures)."""
+    that `SceneShards` is handed. `with_targets=False` skips the targets (prediction)."""
 
     config: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
     with_targets: bool = True
-    keep_scenes: bool = False
 
     def __call__(self, scene: Scene) -> Batch:
-        sample = build_sample(scene, self.config, self.with_targets)
-        return dataclasses.replace(sample, scenes=[scene]) if self.keep_scenes else sample
+        return build_sample(scene, self.config, self.with_targets)
 
 
 # Fields `SampleCache` bit-packs (0/1 values); the others stay float32. zlib then shrinks the mostly-zero
@@ -186,8 +179,8 @@ class SampleCache:
     folder: str
 
     def __post_init__(self) -> None:
-        if not self.builder.with_targets or self.builder.keep_scenes:
-            raise ValueError("SampleCache stores training samples: inputs and targets, no scenes")
+        if not self.builder.with_targets:
+            raise ValueError("SampleCache stores training samples: inputs and targets")
 
     def __call__(self, scene: Scene) -> Batch:
         path = self.path(scene.scenario_id)

@@ -40,7 +40,7 @@ from ofmpnet.data.io import expand_paths
 from ofmpnet.errors import SubmissionError
 from ofmpnet.inference import (
     predict,
-    scene_batches,
+    sample_batches,
 )
 from ofmpnet.metrics import PRED_KEYS
 from ofmpnet.models.base import OccupancyFlowModel
@@ -260,7 +260,7 @@ def write_submission(
         for path, name in zip(files, names):
             submission = submission_pb2.ChallengeSubmission()
             submission.CopyFrom(metadata)
-            for batch in scene_batches(path, model.feature_config, batch_size=batch_size, num_workers=num_workers,
+            for batch in sample_batches(path, model.feature_config, batch_size=batch_size, num_workers=num_workers,
                                        scenario_ids=scenario_ids, with_targets=False):
                 grids = {key: value.cpu().numpy() for key, value in predict(model, batch.inputs).items()}
                 for j, scenario_id in enumerate(batch.scenario_ids):
@@ -271,6 +271,12 @@ def write_submission(
                 bar.update(len(batch.scenario_ids))
             with atomic_path(out / name) as temp:
                 temp.write_bytes(submission.SerializeToString())
+    if not written:  # shards with no scenario would only be rejected by the server
+        for name in names:
+            (out / name).unlink(missing_ok=True)
+        data_text = files[0] if len(files) == 1 else f"the {len(files)} files from {files[0]} on"
+        wanted = f"none of the {len(scenario_ids)} listed scenario ids is" if scenario_ids else "no scene is"
+        raise SubmissionError(f"{wanted} in {data_text}: nothing to submit")
     missing = len(scenario_ids - found) if scenario_ids else 0
     if missing:
         logger.warning("%d of the %d requested scenario ids are not in the data", missing, len(scenario_ids))

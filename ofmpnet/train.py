@@ -21,6 +21,7 @@ import logging
 import math
 import os
 import random
+import shutil
 import time
 import warnings
 from pathlib import Path
@@ -40,7 +41,7 @@ from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint, write_checkpoint
 from ofmpnet.data.shards import SceneShards
-from ofmpnet.errors import ConfigError
+from ofmpnet.errors import ConfigError, OutputExistsError
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
 from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
@@ -65,13 +66,15 @@ warnings.filterwarnings("ignore", message="You're resuming from a checkpoint tha
 
 
 class ShardLoader(DataLoader):
-    """A DataLoader over a tagged `SceneShards` that knows its number of batches (planned from the record
-    counts), so that progress bars show an ETA and DDP ranks run equal epochs."""
+    """A DataLoader over a tagged `SceneShards` that knows its number of batches from the record counts,
+    so that progress bars show the true length and an ETA: planned, so that DDP ranks run equal epochs
+    (training), or counted, every scene once (validation)."""
 
-    def __init__(self, dataset: SceneShards, batch_size: int, num_workers: int, pin_memory: bool) -> None:
+    def __init__(self, dataset: SceneShards, batch_size: int, num_workers: int, pin_memory: bool,
+                 planned: bool = True) -> None:
         super().__init__(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate,
                          pin_memory=pin_memory)
-        self.batches = dataset.plan(batch_size, num_workers)
+        self.batches = (dataset.plan if planned else dataset.batches)(batch_size, num_workers)
 
     def __len__(self) -> int:
         return self.batches
@@ -324,15 +327,13 @@ class ShardDataModule(L.LightningDataModule):
         return ShardLoader(dataset, section.batch_size, section.num_workers,
                            section.pin_memory and torch.cuda.is_available())
 
-    def val_dataloader(self) -> DataLoader:
+    def val_dataloader(self) -> ShardLoader:
         section = self.run.data
         dataset = SceneShards(section.val_paths(), self.builder, rank=self.trainer.global_rank,
                               world_size=self.trainer.world_size, tagged=True)
         workers = min(section.num_workers, len(dataset.files))
-        dataset.prepare_for_workers(workers)
-        return DataLoader(dataset, batch_size=section.val_batch_size or section.batch_size,
-                          num_workers=workers, collate_fn=collate,
-                          pin_memory=section.pin_memory and torch.cuda.is_available())
+        return ShardLoader(dataset, section.val_batch_size or section.batch_size, workers,
+                           section.pin_memory and torch.cuda.is_available(), planned=False)
 
 
 def last_checkpoint(run_dir: Path) -> Path:
@@ -399,8 +400,15 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
     return trainer, module, data
 
 
-def train(run: RunConfig, *, resume: str | os.PathLike | bool = False, **bounds: Any) -> Path:
-    """Trains `run` (resuming from `RUN/checkpoints/last.ckpt` or a given checkpoint); returns the run folder."""
+def train(run: RunConfig, *, resume: str | os.PathLike | bool = False, overwrite: bool = False,
+          **bounds: Any) -> Path:
+    """Trains `run` (resuming from `RUN/checkpoints/last.ckpt` or a given checkpoint); returns the run folder.
+
+    A fresh run into a folder that holds an earlier run's checkpoints is refused, so that `best.ckpt`,
+    `last.ckpt` and `config.yaml` always come from one run; `overwrite` removes that run's checkpoints,
+    logs and config first."""
+    if not resume:
+        _clear_earlier_run(run.run_dir, overwrite)
     trainer, module, data = build_trainer(run, **bounds)
     ckpt_path = None
     if resume:
@@ -412,6 +420,19 @@ def train(run: RunConfig, *, resume: str | os.PathLike | bool = False, **bounds:
             temp.write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
     trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
     return run.run_dir
+
+
+def _clear_earlier_run(run_dir: Path, overwrite: bool) -> None:
+    """Refuses a run folder with checkpoints, or with `overwrite` removes what a run writes there (on the
+    first process only: the others write nothing before training starts)."""
+    earlier = sorted(path.name for path in (run_dir / "checkpoints").glob("*.ckpt"))
+    if earlier and not overwrite:
+        raise OutputExistsError(f"{run_dir} holds the checkpoints of an earlier run ({', '.join(earlier)}): "
+                                f"--resume continues it, --overwrite replaces it, name=OTHER starts another")
+    if overwrite and int(os.environ.get("RANK", os.environ.get("SLURM_PROCID", 0))) == 0:
+        for folder in ("checkpoints", "tensorboard", "csv"):
+            shutil.rmtree(run_dir / folder, ignore_errors=True)
+        (run_dir / "config.yaml").unlink(missing_ok=True)
 
 
 def _world_size(section: TrainerSection) -> int:
@@ -433,6 +454,12 @@ def _hardware(accelerator: str, precision: str) -> tuple[str, str]:
     """The accelerator and precision to use: bf16-mixed where a GPU supports it, for `precision: auto`."""
     if accelerator == "auto":
         accelerator = "gpu" if torch.cuda.is_available() else "cpu"
+    if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"trainer.accelerator={accelerator}: this machine (or this torch build) has no CUDA "
+                          f"device; use trainer.accelerator=auto or cpu")
+    if accelerator == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError("trainer.accelerator=mps: this machine has no MPS device; use trainer.accelerator=auto "
+                          "or cpu")
     if precision == "auto":
         precision = "bf16-mixed" if accelerator in ("gpu", "cuda") and torch.cuda.is_bf16_supported() else "32-true"
     return accelerator, precision

@@ -1,4 +1,4 @@
-"""`ofmpnet visualize`: pictures of a model's predictions beside the truth, scene by scene.
+"""Pictures of a model's predictions beside the truth, scene by scene (`ofmpnet visualize`).
 
 Per scene it writes one PNG frame per waypoint (`OUT/<scenario_id>/waypoint_<k>.png`, k from 1) and an
 animated GIF of them (`OUT/<scenario_id>.gif`); `OUT/index.html` lists the scenes with their metrics.
@@ -43,13 +43,13 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.data.scene import STEP_SECONDS
-from ofmpnet.errors import UsageError
+from ofmpnet.errors import ConfigError
 from ofmpnet.features import ROAD_MAP_CHANNELS, FeatureConfig
 from ofmpnet.inference import (
     is_model_name,
     load_model,
     predict,
-    scene_batches,
+    sample_batches,
 )
 from ofmpnet.losses import grounded_occupancy
 from ofmpnet.metrics import METRICS, compute_metrics
@@ -90,7 +90,7 @@ PAST_ALPHA, CURRENT_ALPHA = 0.22, 0.55
 HEAT_STOPS = np.array([0.0, 0.4, 0.75, 1.0])
 HEAT_COLOURS = np.array([(120, 20, 40), (220, 60, 30), (250, 150, 30), (255, 230, 90)], dtype=np.float32) / 255
 
-MARGIN, GAP, ROW_LABEL, HEADER, FOOTER = 16, 12, 26, 84, 118
+MARGIN, GAP, ROW_LABEL, HEADER, FOOTER = 16, 12, 26, 84, 150
 
 
 # --- Colours ------------------------------------------------------------------------------------------
@@ -296,13 +296,18 @@ def _legend(draw: ImageDraw.ImageDraw, frame: Image.Image, top: int, flow_scale:
     frame.paste(Image.fromarray(_to_uint8(bar)), (left, top + 26))
     draw.text((left, top + 44), "0", font=small, fill=text)
     draw.text((left + bar_w, top + 44), "1", font=small, fill=text, anchor="ra")
-    # Key of the map and history.
-    for i, (label, colour) in enumerate((("road map", ROAD_COLOURS["road_edge"]),
-                                         ("vehicles, past 1 s / now", HISTORY_COLOURS[0][1]),
-                                         ("pedestrians, cyclists", HISTORY_COLOURS[1][1]))):
+    # Key of the map and history: a swatch per colour, then the label.
+    key = (("road map", [ROAD_COLOURS["road_edge"]]),
+           ("stop signs", [ROAD_COLOURS["stop_sign"]]),
+           ("traffic lights: stop, caution, go",
+            [ROAD_COLOURS[name] for name in ("light_stop", "light_caution", "light_go")]),
+           ("vehicles, past 1 s / now", [HISTORY_COLOURS[0][1]]),
+           ("pedestrians, cyclists", [HISTORY_COLOURS[1][1]]))
+    for i, (label, colours) in enumerate(key):
         y = top + 66 + 16 * i
-        draw.rectangle((left, y + 2, left + 10, y + 12), fill=colour)
-        draw.text((left + 16, y), label, font=small, fill=text)
+        for j, colour in enumerate(colours):
+            draw.rectangle((left + 14 * j, y + 2, left + 14 * j + 10, y + 12), fill=colour)
+        draw.text((left + 14 * len(colours) + 2, y), label, font=small, fill=text)
     # Colour wheel and the flow scale.
     radius = 40
     wheel_x = left + bar_w + 60
@@ -374,7 +379,7 @@ th:first-child,td:first-child{text-align:left}a{color:#8ab4f8}img{display:block;
 
 def index_page(rows: Sequence[tuple[str, Mapping[str, float]]], num_waypoints: int, label: str, data: str) -> str:
     """The static index: one table row per (scenario id, metrics) with its GIF, frame links and the
-    seven challenge metrics in `evaluate`'s columns (the scene's own values, as `compute_metrics` gives them)."""
+    seven challenge metrics in `metrics.METRICS`' columns (the scene's own values, as `compute_metrics` gives them)."""
     head = "".join(f'<th title="{column.key}">{column.label}</th>' for column in METRICS)
     body = []
     for scenario_id, metrics in rows:
@@ -411,7 +416,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     `scenario_ids` when given), predicted by `source` (a registered model at `preset`, or a checkpoint);
     returns the index page's path and the scenario ids shown."""
     if scenes < 1:
-        raise UsageError("--scenes must be at least 1")
+        raise ConfigError(f"scenes must be at least 1, not {scenes}")
     patterns = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     files = expand_paths(patterns)  # a bad path fails before the model loads
     model = load_model(source, preset=preset, device=device)
@@ -421,7 +426,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     out = Path(out)
     rows: list[tuple[str, dict[str, float]]] = []
     with tqdm(total=scenes, desc="visualize", unit="scene", disable=not progress) as bar:
-        for items in scene_batches(files, config, batch_size=min(scenes, 4), scenario_ids=scenario_ids):
+        for items in sample_batches(files, config, batch_size=min(scenes, 4), scenario_ids=scenario_ids):
             pred = predict(model, items.inputs)
             truth = items.targets.truth_grids()
             for i, view in enumerate(itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows))):
@@ -435,7 +440,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
                 break
     described = " ".join(map(str, patterns))
     if not rows:
-        raise ValueError(f"no scene to visualize in {described}")
+        raise ConfigError(f"no scene to visualize in {described}")
     with atomic_path(out / "index.html") as temp:
         temp.write_text(index_page(rows, config.task.num_waypoints, label, described), encoding="utf-8")
     return out / "index.html", [scenario_id for scenario_id, _ in rows]

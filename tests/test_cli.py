@@ -3,16 +3,24 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from ofmpnet.cli import main
 from ofmpnet.data import write_scenes
 from ofmpnet.data.random_scenes import random_scene
+from ofmpnet.errors import MetricsError
 from ofmpnet.grids import TRAINING_KEYS, build_grids
 from ofmpnet.task import TaskConfig
+
+REPO = Path(__file__).resolve().parents[1]
+CHALLENGE_YAML = REPO / "configs" / "challenge.yaml"
 
 
 def test_grids_command_writes_one_npz_per_scenario(tmp_path, capsys):
@@ -71,11 +79,8 @@ def test_metrics_command_prints_the_golden_perfect_scores(tmp_path, capsys, womd
 
 
 def test_errors_are_one_line_unless_debug(tmp_path, capsys):
-    from ofmpnet.errors import MetricsError
-
-    config = Path(__file__).resolve().parents[1] / "configs" / "challenge.yaml"
     args = ["metrics", "--truth", str(tmp_path / "none.npz"), "--pred", str(tmp_path / "none.npz"), "--task",
-            str(config)]
+            str(CHALLENGE_YAML)]
     assert main(args) == 2
     assert "none.npz: not a readable npz file" in capsys.readouterr().err
     with pytest.raises(MetricsError, match="none.npz"):
@@ -103,3 +108,98 @@ def test_a_checkpoint_named_like_a_model_is_read_as_a_file(command, tmp_path, mo
     err = capsys.readouterr().err
     assert "checkpoint cv is unreadable (truncated, corrupt, or not a checkpoint)" in err
     assert "weights_only" not in err  # torch's advice to load it as code is not passed on
+
+
+def _one_line_error(argv: list[str], capsys) -> str:
+    """Runs a mistake through the CLI: exit status 2, no traceback, one error line; returns that line."""
+    try:
+        code = main(argv)
+    except SystemExit as usage:  # argparse's way: the usage, then the error line
+        code = usage.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "Traceback" not in err, err
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1, err
+    return errors[0]
+
+
+def _record(tmp_path: Path) -> str:
+    write_scenes(tmp_path / "scenes.tfrecord", [random_scene(31)])
+    return str(tmp_path / "scenes.tfrecord")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the mistake is asking for CUDA where there is none")
+@pytest.mark.parametrize("command", ["grids", "evaluate", "visualize", "predict"])
+def test_a_device_this_machine_lacks_is_one_line(command, tmp_path, capsys):
+    record = _record(tmp_path)
+    source = {"grids": [record, "--task", str(CHALLENGE_YAML), "--out", str(tmp_path / "out")],
+              "evaluate": ["--model", "cv", "--data", record],
+              "visualize": ["--model", "cv", "--data", record, "--out", str(tmp_path / "out")],
+              "predict": ["--model", "cv", "--data", record, "--out", str(tmp_path / "out")]}[command]
+    line = _one_line_error([command, *source, "--device", "cuda"], capsys)
+    assert "--device cuda: this machine (or this torch build) has no CUDA device" in line
+    line = _one_line_error([command, *source, "--device", "gpu"], capsys)
+    assert "--device gpu: not a torch device (cpu, cuda, cuda:1, ... or auto)" in line
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the mistake is asking for a GPU where there is none")
+def test_training_mistakes_are_one_line(tmp_path, capsys, sim_dataset):
+    config = ["--config", str(REPO / "configs" / "small.yaml"), f"data.root={sim_dataset}", f"out_dir={tmp_path}"]
+    line = _one_line_error(["train", *config, "--devices", "0"], capsys)
+    assert "argument --devices: a device count is at least 1; device 0 alone is written '0,'" in line
+    line = _one_line_error(["train", *config, "trainer.accelerator=gpu"], capsys)
+    assert "trainer.accelerator=gpu: this machine (or this torch build) has no CUDA device; use " in line
+
+
+def test_a_checkpoint_naming_another_model_is_one_line(tmp_path, capsys, small_checkpoint):
+    checkpoint = torch.load(small_checkpoint, weights_only=True)
+    checkpoint["hyper_parameters"]["model"] = {"name": "ofmpnet_unext", "preset": "small",
+                                               "overrides": {"present_skip": True}}
+    torch.save(checkpoint, tmp_path / "other.ckpt")
+    line = _one_line_error(["evaluate", "--checkpoint", str(tmp_path / "other.ckpt"), "--data", _record(tmp_path)],
+                           capsys)
+    assert "other.ckpt names model 'ofmpnet_unext' with options ['present_skip'] that it does not take" in line
+
+
+def test_debug_after_the_subcommand_shows_the_traceback(tmp_path):
+    args = ["metrics", "--truth", str(tmp_path / "none.npz"), "--pred", str(tmp_path / "none.npz"),
+            "--task", str(CHALLENGE_YAML)]
+    with pytest.raises(MetricsError, match="none.npz"):
+        main([*args, "--debug"])
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out == f"ofmpnet {version('ofmpnet')}\n"
+
+
+def test_a_closed_pipe_ends_quietly():
+    """A reader that goes away (`| head`) before the command writes: no error message, no traceback."""
+    process = subprocess.Popen([sys.executable, "-m", "ofmpnet.cli", "models", "cv", "--quick", "--json", "--quiet"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process.stdout.close()
+    err = process.stderr.read().decode()
+    assert process.wait(timeout=120) == 1
+    assert "Broken pipe" not in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("mistake", ["empty id list", "no listed scene", "model option"])
+def test_selection_and_option_mistakes_are_one_line(mistake, tmp_path, capsys, sim_dataset):
+    data = str(sim_dataset / "tf_example" / "validation" / "*")
+    (tmp_path / "empty.txt").write_text("")
+    (tmp_path / "other.txt").write_text("not-in-the-data\n")
+    argv, message = {
+        "empty id list": (["evaluate", "--model", "cv", "--data", data, "--scenario-ids", str(tmp_path / "empty.txt")],
+                          "scenario-id list"),
+        "no listed scene": (["visualize", "--model", "cv", "--preset", "small", "--data", data, "--out",
+                             str(tmp_path / "viz"), "--scenario-ids", str(tmp_path / "other.txt")],
+                            "no scene to visualize in"),
+        "model option": (["train", "--config", str(REPO / "configs" / "small.yaml"), f"data.root={sim_dataset}",
+                          f"out_dir={tmp_path}", "model.name=ofmpnet_unext", "model.overrides.no_such_option=1"],
+                         "model 'ofmpnet_unext' cannot be built with {'no_such_option': 1}"),
+    }[mistake]
+    assert message in _one_line_error(argv, capsys)

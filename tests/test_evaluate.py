@@ -9,6 +9,7 @@ import dataclasses
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,7 @@ import pytest
 
 from ofmpnet.cli import main
 from ofmpnet.data import read_scenes
+from ofmpnet.errors import EvaluationError
 from ofmpnet.evaluate import evaluate_models, format_table
 from ofmpnet.inference import load_model, predict
 from ofmpnet.metrics import COUNT_NAMES, METRIC_NAMES, WAYPOINT_COUNT_NAMES, compute_metrics
@@ -50,8 +52,10 @@ def waypoint_slice(grids: dict, waypoint: int) -> dict:
 
 def assert_row_is_the_mean(row: dict, singles: list[dict]) -> None:
     assert row["num_scenes"] == len(singles)
-    for name in METRIC_NAMES + COUNT_NAMES:
+    for name in METRIC_NAMES:
         assert row[name] == pytest.approx(np.mean([single[name] for single in singles]), rel=1e-6, abs=1e-7), name
+    for name in COUNT_NAMES:  # counts of (scene, waypoint) pairs, summed as counts
+        assert row[name] == sum(single[name] for single in singles), name
 
 
 def test_cv_on_the_real_womd_sample_is_the_mean_of_per_scene_metrics(womd_dir: Path, tmp_path: Path, capsys) -> None:
@@ -106,7 +110,7 @@ def test_rows_keep_their_order_and_the_scenario_ids_restrict(
     # Per-waypoint counts add up to the overall waypoint counts.
     for row in rows:
         for count, name in zip(WAYPOINT_COUNT_NAMES, COUNT_NAMES):
-            assert sum(waypoint[count] for waypoint in row["per_waypoint"]) == pytest.approx(2 * row[name])
+            assert sum(waypoint[count] for waypoint in row["per_waypoint"]) == row[name]
 
     # The other order, renamed, through the library: the same rows, swapped.
     swapped = evaluate_models(["cv", small_checkpoint], records, names=["baseline", "swin"], preset="small",
@@ -202,4 +206,27 @@ def test_two_torchrun_processes_give_the_single_process_rows(sim_dataset: Path, 
         for name in METRIC_NAMES:
             assert two[name] == pytest.approx(one[name], rel=tolerance), name
         for waypoint_one, waypoint_two in zip(one["per_waypoint"], two["per_waypoint"]):
-            assert waypoint_two == pytest.approx(waypoint_one, rel=tolerance)
+            assert waypoint_two.keys() == waypoint_one.keys()
+            for name, value in waypoint_one.items():  # None: no scene defines the metric at that waypoint
+                assert waypoint_two[name] == (None if value is None else pytest.approx(value, rel=tolerance)), name
+
+
+def test_two_checkpoints_of_one_name_get_their_run_folders_in_their_rows(sim_dataset: Path, small_checkpoint: Path,
+                                                                          tmp_path: Path) -> None:
+    for run in ("a", "b"):
+        (tmp_path / run / "checkpoints").mkdir(parents=True)
+        shutil.copy(small_checkpoint, tmp_path / run / "checkpoints" / "best.ckpt")
+    sources = [tmp_path / run / "checkpoints" / "best.ckpt" for run in ("a", "b")]
+    data = str(sim_dataset / "tf_example" / "validation" / "*")
+    rows = evaluate_models(sources, data, preset="small")
+    assert [row["name"] for row in rows] == ["ofmpnet_swin_t (a/best)", "ofmpnet_swin_t (b/best)"]
+    with pytest.raises(EvaluationError, match="two rows would be called 'x': give each model a --name"):
+        evaluate_models(sources, data, names=["x", "x"])
+
+
+def test_a_model_on_another_grid_than_the_checkpoints_suggests_the_preset(sim_dataset: Path, small_checkpoint: Path,
+                                                                            capsys) -> None:
+    code = main(["evaluate", "--checkpoint", str(small_checkpoint), "--model", "cv",
+                 "--data", str(sim_dataset / "tf_example" / "validation" / "*"), "--quiet"])
+    assert code == 2
+    assert "--preset small builds --model cv on that task" in capsys.readouterr().err

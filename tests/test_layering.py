@@ -15,9 +15,9 @@ import ofmpnet
 # The layers in the order of `ofmpnet/__init__.py`'s map: a module imports only from its own layer and
 # the ones before it.
 LAYERS = (
-    ("errors", "task", "atomic", "reference_math", "protos"), ("data",), ("grids",), ("features",), ("samples",),
-    ("models",), ("losses", "metrics"), ("extrapolation",), ("inference", "checkpoint"),
-    ("evaluate", "submission", "viz"), ("run_config", "train"), ("sim",), ("commands", "cli"),
+    ("errors", "task", "atomic", "reference_math", "protos", "checkpoint"), ("data",), ("grids",),
+    ("extrapolation", "sim"), ("features",), ("samples",), ("models",), ("losses", "metrics"), ("inference",),
+    ("evaluate", "submission", "viz"), ("run_config", "train"), ("commands", "cli"),
 )
 
 # Each layer and the package modules it must not load (directly or through anything it imports).

@@ -19,14 +19,18 @@ from hypothesis import strategies as st
 from torchmetrics.utilities.data import dim_zero_sum
 
 from ofmpnet import metrics
+from ofmpnet.data import read_scenes
+from ofmpnet.errors import MetricsError
+from ofmpnet.grids import build_grids
 from ofmpnet.metrics import (
     COUNT_NAMES,
     METRIC_NAMES,
+    PRED_KEYS,
     WAYPOINT_COUNT_NAMES,
     MetricsAccumulator,
-    MetricsError,
     compute_metrics,
     metrics_of_files,
+    truth_from_grids,
 )
 from ofmpnet.task import TaskConfig
 
@@ -244,8 +248,9 @@ def _tiny_case(draw: st.DrawFn) -> tuple[dict, dict]:
 @settings(max_examples=60, deadline=None)
 @given(_tiny_case())
 def test_matches_literal_port_on_edge_values(case: tuple[dict, dict]) -> None:
-    true, pred = case
-    assert_metrics_close(compute_metrics(true, pred, TINY), reference_numpy(true, pred, TINY), 1e-6)
+    true, pred = case  # edge values include occupancy just above 1, which the reference takes as it comes
+    ours = compute_metrics(true, pred, TINY, check_probabilities=False)
+    assert_metrics_close(ours, reference_numpy(true, pred, TINY), 1e-6)
 
 
 def test_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -302,7 +307,11 @@ def test_out_of_range_probabilities_clip_for_auc_only() -> None:
     rng = np.random.default_rng(5)
     wild = {**pred, "observed_occupancy": rng.uniform(-1, 2, pred["observed_occupancy"].shape).astype(f32)}
     clipped = {**wild, "observed_occupancy": np.clip(wild["observed_occupancy"], 0, 1)}
-    ours, ours_clipped = compute_metrics(true, wild, SMALL), compute_metrics(true, clipped, SMALL)
+    with pytest.raises(MetricsError, match="look like logits"):  # refused by default...
+        compute_metrics(true, wild, SMALL)
+    # ...and scored as the reference scores them when asked.
+    ours = compute_metrics(true, wild, SMALL, check_probabilities=False)
+    ours_clipped = compute_metrics(true, clipped, SMALL)
     assert ours["vehicles_observed_auc"] == ours_clipped["vehicles_observed_auc"]
     assert ours["vehicles_observed_iou"] != ours_clipped["vehicles_observed_iou"]  # IoU uses raw values
     assert_metrics_close(ours, reference_numpy(true, wild, SMALL), 1e-6)
@@ -368,8 +377,10 @@ def test_accumulator_is_the_mean_of_single_scene_calls() -> None:
         accumulator.update(*_batch(part))
     singles = [compute_metrics(true, pred, SMALL) for true, pred in scenes]
     result = accumulator.compute()
-    for name in METRIC_NAMES + COUNT_NAMES:
+    for name in METRIC_NAMES:
         assert result[name] == pytest.approx(np.mean([single[name] for single in singles]), abs=1e-6), name
+    for name in COUNT_NAMES:  # counts stay counts: of (scene, waypoint) pairs
+        assert result[name] == sum(single[name] for single in singles), name
 
 
 def test_pooled_accumulator_is_one_big_batch() -> None:
@@ -396,14 +407,17 @@ def test_per_waypoint_means_are_over_the_scenes_that_count_each_waypoint() -> No
     for k, waypoint in enumerate(result):
         for name in METRIC_NAMES:
             values = [reference[k][name] for reference in references if name in reference[k]]
-            assert waypoint[name] == pytest.approx(np.mean(values) if values else 0.0, abs=1e-5), (k, name)
+            if values:
+                assert waypoint[name] == pytest.approx(np.mean(values), abs=1e-5), (k, name)
+            else:
+                assert waypoint[name] is None, (k, name)  # undefined, not 0
         for count, name in zip(WAYPOINT_COUNT_NAMES, COUNTED_BY.values()):
             assert waypoint[count] == sum(name in reference[k] for reference in references), (k, count)
     assert result[3]["num_scenes_with_observed_occupancy"] == 5
     assert result[0]["num_scenes_with_flow"] == result[1]["num_scenes_with_flow"] == 5
     overall = accumulator.compute()
     for count, name in zip(WAYPOINT_COUNT_NAMES, COUNT_NAMES):
-        assert sum(waypoint[count] for waypoint in result) == pytest.approx(len(scenes) * overall[name])
+        assert sum(waypoint[count] for waypoint in result) == overall[name]
     with pytest.raises(MetricsError, match="pooled"):
         MetricsAccumulator(SMALL, pooled=True).compute_per_waypoint()
 
@@ -425,7 +439,7 @@ def test_accumulators_merge(pooled: bool) -> None:
     first.reset()
     assert first.compute() == {**dict.fromkeys(METRIC_NAMES, 0.0), **dict.fromkeys(COUNT_NAMES, 0)}
     if not pooled:
-        empty = {**dict.fromkeys(METRIC_NAMES, 0.0), **dict.fromkeys(WAYPOINT_COUNT_NAMES, 0)}
+        empty = {**dict.fromkeys(METRIC_NAMES), **dict.fromkeys(WAYPOINT_COUNT_NAMES, 0)}
         assert first.compute_per_waypoint() == [empty] * SMALL.num_waypoints
 
 
@@ -552,3 +566,26 @@ def test_cuda_matches_cpu(womd_dir: Path) -> None:
         result = compute_metrics(true, cuda, CHALLENGE)
         assert_metrics_close(result, expected[name])
         assert result == pytest.approx(compute_metrics(true, pred, CHALLENGE), abs=1e-6)
+
+
+def test_logits_are_refused_with_the_remedy() -> None:
+    true, pred = _scenes(1)[0]
+    logits = {**pred, "observed_occupancy": (pred["observed_occupancy"] - 0.5) * 8}
+    with pytest.raises(MetricsError, match=r"pred\['observed_occupancy'\] holds values in \[-\S+, \S+\], outside "
+                                           r"\[0, 1\]: these look like logits: apply a sigmoid"):
+        compute_metrics(true, logits, SMALL)
+    bad_truth = {**true, "flow_origin_occupancy": true["flow_origin_occupancy"] * 2}
+    with pytest.raises(MetricsError, match=r"true\['flow_origin_occupancy'\] .* outside \[0, 1\]"):
+        compute_metrics(bad_truth, pred, SMALL)
+
+
+def test_build_grids_output_reaches_compute_metrics_through_truth_from_grids(womd_dir: Path) -> None:
+    scenes = list(read_scenes(str(womd_dir / "motion_data_one_example.tfrecord")))
+    grids = build_grids(scenes, CHALLENGE)
+    truth = truth_from_grids(grids)
+    perfect = {key: truth[key] for key in PRED_KEYS}
+    assert compute_metrics(truth, perfect, CHALLENGE)["vehicles_observed_auc"] == pytest.approx(1.0)
+    with pytest.raises(MetricsError, match=r"these are build_grids' keys, pass metrics.truth_from_grids\(grids\)"):
+        compute_metrics(grids, perfect, CHALLENGE)
+    with pytest.raises(MetricsError, match="the grids lack"):
+        truth_from_grids(build_grids(scenes, CHALLENGE, keys=["waypoint/vehicles/flow"]))

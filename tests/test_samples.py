@@ -119,9 +119,9 @@ def test_sample_cache_reads_back_bit_for_bit_and_rebuilds_bad_entries(
     assert SampleCache(SampleBuilder(FeatureConfig()), str(tmp_path)).path(scene.scenario_id).parent != entry.parent
 
 
-def test_a_builder_can_leave_out_targets_and_keep_scenes(one_file: tuple[str, list[str]]):
+def test_a_builder_can_leave_out_the_targets(one_file: tuple[str, list[str]]):
     pattern, ids = one_file
     scene = next(iter(SceneShards(pattern)))
-    batch = collate([SampleBuilder(SMALL, with_targets=False, keep_scenes=True)(scene)] * 2)
-    assert batch.targets is None and batch.scenes == [scene, scene] and batch.scenario_ids == [ids[0]] * 2
+    batch = collate([SampleBuilder(SMALL, with_targets=False)(scene)] * 2)
+    assert batch.targets is None and batch.scenario_ids == [ids[0]] * 2
     assert torch.equal(batch.inputs.agents[0], build_sample(scene, SMALL).inputs.agents[0])

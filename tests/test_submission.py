@@ -16,7 +16,7 @@ import yaml
 from ofmpnet import submission
 from ofmpnet.cli import main
 from ofmpnet.data import read_scenes
-from ofmpnet.inference import load_model, predict, read_scenario_ids, scene_batches
+from ofmpnet.inference import load_model, predict, read_scenario_ids, sample_batches
 from ofmpnet.metrics import METRIC_NAMES, MetricsAccumulator
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
@@ -166,6 +166,17 @@ def test_predict_refuses_other_grids_and_stale_folders(sim_dataset, tmp_path):
         write_submission(load_model("cv"), data, tmp_path / "b", metadata)
 
 
+def test_predict_with_no_scene_to_write_is_an_error_and_leaves_no_shard(sim_dataset, tmp_path, capsys):
+    (tmp_path / "ids.txt").write_text("not-in-the-data\n")
+    out = tmp_path / "shards"
+    code = main(["predict", "--model", "cv", "--data", str(sim_dataset / "tf_example" / "testing" / "*"),
+                 "--out", str(out), "--scenario-ids", str(tmp_path / "ids.txt"), "--metadata", str(EXAMPLE_METADATA),
+                 "--quiet"])
+    assert code == 2
+    assert "none of the 1 listed scenario ids is in the 2 files from" in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())  # no empty shard is left to be rejected
+
+
 # The acceptance test: the simulated testing split, end to end.
 
 @pytest.fixture(scope="module")
@@ -226,7 +237,7 @@ def test_round_trip_loses_only_the_quantisation(sim_dataset, small_checkpoint, t
     batches, predictions = [], []
 
     def recorded_batches(*args, **kwargs):
-        for batch in scene_batches(*args, **{**kwargs, "with_targets": True}):
+        for batch in sample_batches(*args, **{**kwargs, "with_targets": True}):
             batches.append(batch)
             yield batch
 
@@ -235,7 +246,7 @@ def test_round_trip_loses_only_the_quantisation(sim_dataset, small_checkpoint, t
         predictions.append({key: value.numpy().copy() for key, value in grids.items()})
         return grids
 
-    monkeypatch.setattr(submission, "scene_batches", recorded_batches)
+    monkeypatch.setattr(submission, "sample_batches", recorded_batches)
     monkeypatch.setattr(submission, "predict", recorded_predict)
     data = sorted(str(path) for path in (sim_dataset / "tf_example" / "validation").glob("*"))
     ids = sorted(read_scenario_ids(sim_dataset / "occupancy_flow_challenge" / "validation_scenario_ids.txt"))[:4]

@@ -17,7 +17,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
-from ofmpnet.errors import CheckpointError, ConfigError
+from ofmpnet.cli import main
+from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.inference import load_model
 from ofmpnet.run_config import load_run_config, max_time_delta
 from ofmpnet.train import OccupancyFlowModule, train
@@ -251,3 +252,22 @@ def test_ddp_on_two_gloo_processes_matches_one_process(tmp_path: Path, sim_datas
     moved = torch.cat([(a[key] - start[key]).flatten() for key in weights]).norm()
     apart = torch.cat([(a[key] - b[key]).flatten() for key in weights]).norm()
     assert apart < 0.25 * moved, (float(apart), float(moved))
+
+
+def test_a_fresh_run_refuses_an_earlier_runs_checkpoints_and_overwrite_replaces_them(tmp_path: Path,
+                                                                                      sim_dataset: Path, capsys):
+    run = _config(tmp_path, sim_dataset, "used", "trainer.max_steps=1")
+    checkpoints = run.run_dir / "checkpoints"
+    checkpoints.mkdir(parents=True)
+    (checkpoints / "best.ckpt").write_bytes(b"an earlier run's")
+    (run.run_dir / "csv").mkdir()
+    with pytest.raises(OutputExistsError, match=r"used holds the checkpoints of an earlier run \(best.ckpt\): "
+                                                r"--resume continues it, --overwrite replaces it"):
+        train(run)
+    assert main(["train", *_cli_args(tmp_path, sim_dataset, "used")]) == 2  # one line on the command line
+    assert "holds the checkpoints of an earlier run" in capsys.readouterr().err
+    assert (checkpoints / "best.ckpt").read_bytes() == b"an earlier run's"  # nothing was touched
+    train(run, overwrite=True)
+    assert _state(checkpoints / "last.ckpt")["global_step"] == 1
+    assert not (checkpoints / "best.ckpt").is_file() or (checkpoints / "best.ckpt").read_bytes() != b"an earlier run's"
+    assert [path.name for path in (run.run_dir / "csv").iterdir()] == ["version_0"]  # the old logs went first

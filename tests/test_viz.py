@@ -14,7 +14,7 @@ from PIL import Image
 from ofmpnet import viz
 from ofmpnet.cli import main
 from ofmpnet.features import ROAD_MAP_CHANNELS
-from ofmpnet.inference import load_model, predict, scene_batches
+from ofmpnet.inference import load_model, predict, sample_batches
 from ofmpnet.metrics import METRIC_NAMES, compute_metrics
 
 
@@ -67,7 +67,7 @@ def scene(sim_dataset):
     """A simulated scene's `SceneView` with constant-velocity predictions (flow jittered to fractions),
     its truth and predictions, and the small task config."""
     model = load_model("cv", preset="small")
-    items = next(scene_batches(sim_dataset / "tf_example" / "validation" / "*", model.feature_config, batch_size=1))
+    items = next(sample_batches(sim_dataset / "tf_example" / "validation" / "*", model.feature_config, batch_size=1))
     truth = items.targets.truth_grids()
     pred = predict(model, items.inputs)
     pred["flow"] = pred["flow"] + 0.3 * torch.randn(pred["flow"].shape, generator=torch.Generator().manual_seed(0))
@@ -130,7 +130,7 @@ def test_visualize_command_writes_frames_gifs_and_an_index(sim_dataset, tmp_path
     assert json.loads(capsys.readouterr().out) == {"scenes": 2, "out": str(out), "index": str(out / "index.html")}
 
     model = load_model("cv", preset="small")
-    items = next(scene_batches(data, model.feature_config, batch_size=2))
+    items = next(sample_batches(data, model.feature_config, batch_size=2))
     rows = _index_rows((out / "index.html").read_text())
     assert list(rows) == items.scenario_ids
     truth, pred = items.targets.truth_grids(), predict(model, items.inputs)

@@ -94,9 +94,9 @@ def main() -> None:
     parser.add_argument("--recipe", default="default")
     parser.add_argument("--parity", type=int, default=16, help="scenes to compare with the reference grids")
     parser.add_argument("--reference-python", default="/work/refvenv/bin/python")
-    parser.add_argument("--config", type=Path, default=CHALLENGE_CONFIG)
+    parser.add_argument("--task", type=Path, default=CHALLENGE_CONFIG, help="task config (default: the challenge's)")
     args = parser.parse_args()
-    config = TaskConfig.load(args.config)
+    config = TaskConfig.load(args.task)
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
         write_dataset(work, seed=args.seed, num_scenes=args.scenes, splits=["validation"], recipe=args.recipe)
@@ -104,7 +104,7 @@ def main() -> None:
         scenes = list(read_scenes(records))
         waymo = subprocess.run([args.reference_python, "-c", _WAYMO_PARSE, str(records)], check=True,
                                capture_output=True, text=True).stdout.split()[-1]
-        parity = grid_parity(records, scenes, args.config, args.reference_python, args.parity, work)
+        parity = grid_parity(records, scenes, args.task, args.reference_python, args.parity, work)
     gap = baseline_gap(scenes, config)
     stats = scene_statistics(scenes, config)
     turn_or_stop = stats["moving_vehicles_within_8s"]["turning_or_stopping"]

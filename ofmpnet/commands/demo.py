@@ -4,6 +4,7 @@ constant-velocity baseline on the validation split, render a few scenes, and pri
 
 Outputs under `--out` (default `runs/demo`): `data/` (the simulated set, WOMD's layout), `run/` (checkpoints,
 TensorBoard and CSV logs), `metrics.json` and `metrics.md` (`ofmpnet evaluate`'s format), `viz/index.html`.
+A demo into the `--out` of an earlier one replaces that one's data and run.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+from ofmpnet.commands.options import positive_int
 from ofmpnet.evaluate import BASELINE, evaluate_models, format_table, write_results
 from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
@@ -27,12 +29,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     parser.add_argument("--config", default=DEFAULT_CONFIG,
                         help="training config (default: the repository's configs/small/ofmpnet_swin_t.yaml)")
-    parser.add_argument("--train-scenes", type=int, default=600, help="simulated training scenes (default: 600)")
-    parser.add_argument("--val-scenes", type=int, default=200, help="simulated validation scenes (default: 200)")
+    parser.add_argument("--train-scenes", type=positive_int, default=600,
+                        help="simulated training scenes (default: 600)")
+    parser.add_argument("--val-scenes", type=positive_int, default=200,
+                        help="simulated validation scenes (default: 200)")
     parser.add_argument("--train-time", default="9m", help="training time bound (default: 9m)")
     parser.add_argument("--workers", type=int, default=1, help="data-loader workers and simulator processes")
     parser.add_argument("--seed", type=int, default=0, help="world and training seed (default: 0)")
-    parser.add_argument("--pictures", type=int, default=6, help="validation scenes to render (default: 6)")
+    parser.add_argument("--pictures", type=positive_int, default=6, help="validation scenes to render (default: 6)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,13 +53,13 @@ def run(args: argparse.Namespace) -> int:
     step(1, f"simulating {args.train_scenes} training and {args.val_scenes} validation scenes into {data}")
     for split, scenes, shards in (("training", args.train_scenes, 4), ("validation", args.val_scenes, 2)):
         write_dataset(data, seed=args.seed, num_scenes=scenes, shards=min(shards, scenes), splits=[split],
-                      workers=max(args.workers, 1))
+                      workers=max(args.workers, 1), overwrite=True)
 
     config = load_run_config(args.config, [
         "name=run", f"out_dir={out}", f"data.root={data}", f"data.num_workers={args.workers}", f"seed={args.seed}",
     ])
     step(2, f"training {config.model.name} ({config.model.preset}) for at most {args.train_time} (progress bar below)")
-    run_dir = train(config, max_time=args.train_time)
+    run_dir = train(config, max_time=args.train_time, overwrite=True)
     checkpoint = last_checkpoint(run_dir)
 
     validation = config.data.val_paths()

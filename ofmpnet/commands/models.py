@@ -7,6 +7,7 @@ import json
 import time
 
 import torch
+from tqdm import tqdm
 
 from ofmpnet import models
 from ofmpnet.models.registry import PRESETS, count_macs, count_parameters
@@ -46,12 +47,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model size (default: paper, the 256x256 challenge grid)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for the latency (default: 2)")
     parser.add_argument("--repeat", type=int, default=3, help="timed forwards, best kept; 0: no latency (default: 3)")
+    parser.add_argument("--quick", action="store_true",
+                        help="seconds, not minutes: the small preset, no latency (--preset small --repeat 0)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     names = args.names or models.list_models()
-    cards = [model_card(name, args.preset, args.threads, args.repeat) for name in names]
+    preset, repeat = ("small", 0) if args.quick else (args.preset, args.repeat)
+    cards = [model_card(name, preset, args.threads, repeat)
+             for name in tqdm(names, desc="models", unit="model", disable=args.quiet, leave=False)]
     if args.json:
         print(json.dumps(cards, indent=2))
         return 0

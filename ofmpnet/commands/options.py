@@ -30,6 +30,17 @@ def checkpoint_path(path: str) -> str:
     return os.path.join(".", path) if is_model_name(path) else path
 
 
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def boolean(text: str) -> bool:
     """argparse type of a true/false flag value."""
     value = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}.get(text.lower())
@@ -94,4 +105,6 @@ def device_of(args: argparse.Namespace) -> str:
         raise UsageError(f"--device {args.device}: not a torch device (cpu, cuda, cuda:1, ... or auto)") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise UsageError(f"--device {args.device}: this machine (or this torch build) has no CUDA device")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise UsageError(f"--device {args.device}: this machine has CUDA devices 0 to {torch.cuda.device_count() - 1}")
     return args.device

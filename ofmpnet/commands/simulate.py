@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", choices=FORMATS, default="tf_example", help="record type (default: tf_example)")
     parser.add_argument("--splits", default=",".join(SPLITS), help="comma-separated splits to write (default: all)")
     parser.add_argument("--workers", type=int, default=1, help="processes, one shard at a time each (default: 1)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the shards and id lists of these splits that --out already holds")
     parser.add_argument("--stats", metavar="PATH",
                         help="instead of writing: figures of a data set folder (its validation split) or of TFRecords")
     parser.add_argument("--real", metavar="PATH", help="with --stats: real WOMD records to describe alongside")
@@ -64,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         counts = write_dataset(
             args.out, seed=args.seed, num_scenes=args.scenes, shards=args.shards, splits=splits,
             recipe=args.recipe, fmt=args.format, workers=args.workers, on_shard=lambda path, count: progress.update(1),
+            overwrite=args.overwrite,
         )
     print(json.dumps({"written": counts, "out": os.fspath(args.out), "format": args.format}))
     return 0

@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 
-from ofmpnet.commands.options import add_data, add_model_source, add_runtime, add_scenario_ids, device_of
+from ofmpnet.commands.options import (
+    add_data,
+    add_model_source,
+    add_runtime,
+    add_scenario_ids,
+    device_of,
+    positive_int,
+)
 from ofmpnet.inference import read_scenario_ids
 from ofmpnet.viz import visualize
 
@@ -17,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data(parser, "TFRecord files or globs with the scenes to show")
     parser.add_argument("--out", required=True,
                         help="output folder: OUT/index.html, OUT/<id>.gif, OUT/<id>/waypoint_<k>.png")
-    parser.add_argument("--scenes", type=int, default=8, help="at most this many scenes, in file order (default: 8)")
+    parser.add_argument("--scenes", type=positive_int, default=8,
+                        help="at most this many scenes, in file order (default: 8)")
     add_scenario_ids(parser, "only the scenes listed in FILE")
     parser.add_argument("--scale", type=int, help="pixels per grid cell (default: panels about 384 pixels wide)")
     add_runtime(parser, batches=False)

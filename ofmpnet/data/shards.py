@@ -50,9 +50,9 @@ class SceneShards(IterableDataset):
     """The Scenes of record files, each once per epoch over all DataLoader workers and DDP ranks.
 
     - `transform`: applied to each Scene in the worker (e.g. `samples.SampleBuilder`); None yields raw Scenes.
+    - `tagged`: items come as `Tagged(consumer, scenario_id, item)`, for the trainer's exact resume.
     - `scenario_ids`: only these scenes (the others are parsed and passed over), for evaluation and
       prediction; `plan`, which counts records, refuses a selection.
-      With `tagged`, items come as `Tagged(consumer, scenario_id, item)`, for `ShardLoader`'s resume.
     - `shuffle`: each consumer's file order (or, in record split, the file order) is shuffled per epoch
       from (seed, epoch, consumer); call `set_epoch` before each epoch.
     - `shuffle_buffer`: if > 1, scenes also pass through a shuffle buffer of that many scenes (raw Scenes,
@@ -169,6 +169,13 @@ class SceneShards(IterableDataset):
                 sizes[consumer] += max(0, (count - first + consumers - 1) // consumers)
         return sizes
 
+    def batches(self, batch_size: int, num_workers: int) -> int:
+        """Batches this rank yields per epoch with DataLoader(batch_size, num_workers), each worker's last
+        one possibly short, without DDP quotas (for validation, which scores every scene)."""
+        workers = max(num_workers, 1)
+        sizes = self.consumer_sizes(num_workers)[self.rank * workers:(self.rank + 1) * workers]
+        return sum(-(-size // batch_size) for size in sizes)
+
     def plan(self, batch_size: int, num_workers: int) -> int:
         """Batches this rank yields per epoch with DataLoader(batch_size, num_workers).
 
@@ -179,11 +186,11 @@ class SceneShards(IterableDataset):
         """
         if self.scenario_ids is not None:
             raise ValueError("plan counts every record: it cannot plan a scenario_ids selection")
-        workers = max(num_workers, 1)
-        sizes = self.consumer_sizes(num_workers)
         if self.world_size == 1:
             self.quotas = None
-            return sum(-(-size // batch_size) for size in sizes)
+            return self.batches(batch_size, num_workers)
+        workers = max(num_workers, 1)
+        sizes = self.consumer_sizes(num_workers)
         capacity = [
             [size // batch_size for size in sizes[r * workers:(r + 1) * workers]] for r in range(self.world_size)
         ]

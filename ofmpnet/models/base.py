@@ -99,17 +99,16 @@ def small_feature_config() -> FeatureConfig:
     )
 
 
+# The model sizes: each preset's input and output grids (every family gives its widths per preset too).
+FEATURE_CONFIGS: dict[str, Callable[[], FeatureConfig]] = {"paper": FeatureConfig, "small": small_feature_config}
+PRESETS = tuple(FEATURE_CONFIGS)
+
+
 def feature_config_for(preset: str) -> FeatureConfig:
-    """The `FeatureConfig` of a registry preset: Waymo's challenge grid, or the small one."""
-    if preset == "paper":
-        return FeatureConfig()
-    if preset == "small":
-        return small_feature_config()
-    raise ValueError(f"unknown preset {preset!r}")
+    """The `FeatureConfig` of a preset: Waymo's challenge grid ("paper"), or the small one."""
+    return FEATURE_CONFIGS[preset]()
 
 
 def build(model: Callable[..., nn.Module], presets: dict[str, dict], preset: str, overrides: dict) -> nn.Module:
     """A registry builder's body: `model(feature_config=<preset's>, **presets[preset], **overrides)`."""
-    if preset not in presets:
-        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(presets)}")
     return model(**{"feature_config": feature_config_for(preset), **presets[preset], **overrides})

@@ -13,9 +13,9 @@ from torch import nn
 from torch.utils import flop_counter
 
 from ofmpnet.errors import ConfigError
+from ofmpnet.models.base import PRESETS
 
 _BUILDERS: dict[str, Callable[..., nn.Module]] = {}
-PRESETS = ("paper", "small")
 # Modules whose import registers models; each file is one model family.
 _FAMILIES: tuple[str, ...] = (
     "ofmpnet.models.baseline",
@@ -55,7 +55,12 @@ def create(name: str, preset: str = "paper", **overrides) -> nn.Module:
         raise ConfigError(f"unknown model {name!r}; known: {', '.join(sorted(_BUILDERS)) or 'none'}")
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
-    return _BUILDERS[name](preset=preset, **overrides)
+    if not overrides:
+        return _BUILDERS[name](preset=preset)
+    try:
+        return _BUILDERS[name](preset=preset, **overrides)
+    except (TypeError, ValueError) as error:  # an option the model does not take, or a value it refuses
+        raise ConfigError(f"model {name!r} cannot be built with {overrides}: {error}") from error
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -22,14 +22,15 @@ from ofmpnet.data.scene import (
     TYPE_VEHICLE,
     Scene,
 )
-from ofmpnet.grids import build_grids
+from ofmpnet.errors import ConfigError
+from ofmpnet.grids import build_grids, waypoint_key
 from ofmpnet.task import TaskConfig
 
 SPEED_BINS = np.arange(0.0, 32.0, 2.0)  # m/s, the last bin open-ended
 ACCELERATION_BINS = np.arange(-6.5, 7.0, 1.0)  # m/s^2, centred on whole numbers, both end bins open-ended
 _TURN = np.radians(30.0)
 _ACCELERATION_STEPS = 5
-_GRID_KEYS = ("waypoint/vehicles/observed_occupancy", "waypoint/vehicles/occluded_occupancy")
+_GRID_KEYS = (waypoint_key("observed_occupancy"), waypoint_key("occluded_occupancy"))
 _BATCH = 8
 
 
@@ -120,7 +121,7 @@ def scene_statistics(scenes: Iterable[Scene], config: TaskConfig | None = None) 
     if batch:
         _grid_counts(batch, config, tally)
     if not tally.scenes:
-        raise ValueError("no scenes to describe")
+        raise ConfigError("no scenes to describe")
     sums = tally.sums
     share = lambda name, of: round(sums.get(name, 0.0) / sums[of], 4) if sums.get(of) else None  # noqa: E731
     per_scene = lambda name: round(sums.get(name, 0.0) / tally.scenes, 3)  # noqa: E731

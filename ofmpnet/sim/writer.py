@@ -18,7 +18,7 @@ from pathlib import Path
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data import TFRecordWriter, scene_to_example
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
-from ofmpnet.errors import ConfigError
+from ofmpnet.errors import ConfigError, OutputExistsError
 from ofmpnet.protos import map_pb2, scenario_pb2
 from ofmpnet.sim.roads import Feature
 from ofmpnet.sim.world import RECIPES, SPLITS, World, generate_worlds, scenario_id
@@ -131,6 +131,26 @@ def _run(tasks: list[tuple], workers: int) -> Iterator[tuple[str, int]]:
         yield from pool.imap_unordered(write_shard, tasks)
 
 
+def _earlier_files(out: str | os.PathLike, split: str, fmt: str, ids: str) -> list[Path]:
+    """What a simulation of `split` in `fmt` would replace under `out`: the split's shards in that format,
+    and its challenge id list where that lists other scenes (`ids` is the new list). The other format of
+    the same data set (same scenes, same list) is no conflict."""
+    first = shard_path(out, fmt, split, 0, 1)
+    files = sorted(first.parent.glob(first.name.replace("00000-of-00001", "?????-of-?????")))
+    id_list = _id_list_path(out, split)
+    if split in CHALLENGE_SPLITS and id_list.is_file() and id_list.read_text() != ids:
+        files.append(id_list)
+    return files
+
+
+def _id_list_path(out: str | os.PathLike, split: str) -> Path:
+    return Path(out) / "occupancy_flow_challenge" / f"{split}_scenario_ids.txt"
+
+
+def _id_list(seed: int, split: str, num_scenes: int) -> str:
+    return "".join(f"{scenario_id(seed, split, i)}\n" for i in range(num_scenes))
+
+
 def write_dataset(
     out: str | os.PathLike,
     *,
@@ -143,9 +163,13 @@ def write_dataset(
     workers: int = 1,
     batch_size: int = 16,
     on_shard: Callable[[str, int], None] | None = None,
+    overwrite: bool = False,
 ) -> dict[str, int]:
     """Writes `num_scenes` scenes of each split in `shards` shards (with `workers` processes) and the
-    challenge id lists; returns the scene count per split. `on_shard(path, count)` reports progress."""
+    challenge id lists; returns the scene count per split. `on_shard(path, count)` reports progress.
+
+    A split that `out` already holds (shards of this format, or an id list of other scenes) is refused, so
+    that two data sets never mix; `overwrite` removes those files first, and nothing else."""
     if num_scenes < 1 or shards < 1 or workers < 1:
         raise ConfigError(f"scenes, shards and workers must be >= 1, got {num_scenes}, {shards}, {workers}")
     if shards > num_scenes:
@@ -157,6 +181,13 @@ def write_dataset(
         raise ConfigError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
     if fmt not in FORMATS:
         raise ConfigError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
+    earlier = [path for split in splits for path in _earlier_files(out, split, fmt, _id_list(seed, split, num_scenes))]
+    if earlier and not overwrite:
+        shown = ", ".join(str(path) for path in earlier[:2]) + (f" and {len(earlier) - 2} more" * (len(earlier) > 2))
+        raise OutputExistsError(f"{out} already holds a data set of these splits ({shown}): give an empty --out, "
+                                f"or --overwrite to replace those files")
+    for path in earlier:
+        path.unlink()
     tasks = [(os.fspath(out), seed, split, num_scenes, shard, shards, recipe, fmt, batch_size)
              for split in splits for shard in range(shards)]
     counts = dict.fromkeys(splits, 0)
@@ -166,7 +197,6 @@ def write_dataset(
             on_shard(path, count)
     for split in splits:
         if split in CHALLENGE_SPLITS:
-            target = Path(out) / "occupancy_flow_challenge" / f"{split}_scenario_ids.txt"
-            with atomic_path(target) as temp:
-                temp.write_text("".join(f"{scenario_id(seed, split, i)}\n" for i in range(num_scenes)))
+            with atomic_path(_id_list_path(out, split)) as temp:
+                temp.write_text(_id_list(seed, split, num_scenes))
     return counts

@@ -8,6 +8,7 @@ import json
 import pytest
 
 from ofmpnet.cli import main
+from ofmpnet.data import read_scenes
 
 
 def test_simulate_writes_a_dataset_and_describes_it(tmp_path, capsys):
@@ -39,3 +40,23 @@ def test_simulate_rejects_bad_arguments(tmp_path, capsys, arguments, message):
         assert main(["simulate", *arguments, "--quiet"]) == 2
     assert usage is None or usage.value.code == 2  # a usage error exits as argparse's do
     assert message in capsys.readouterr().err
+
+
+def test_a_used_folder_is_refused_and_overwrite_replaces_only_what_a_simulation_wrote(tmp_path, capsys):
+    out = tmp_path / "world"
+    first = ["simulate", "--out", str(out), "--scenes", "4", "--shards", "2", "--splits", "validation", "--quiet"]
+    assert main(first) == 0
+    (out / "notes.txt").write_text("mine")
+    again = ["simulate", "--out", str(out), "--scenes", "2", "--seed", "9", "--splits", "validation", "--quiet"]
+    assert main(again) == 2
+    err = capsys.readouterr().err
+    assert "already holds a data set of these splits (" in err and "validation_tfexample.tfrecord-00000-of-00002" in err
+    assert "--overwrite to replace those files" in err
+    assert len(list((out / "tf_example" / "validation").iterdir())) == 2  # nothing was written or removed
+    assert main([*again, "--overwrite"]) == 0
+    shards = sorted(path.name for path in (out / "tf_example" / "validation").iterdir())
+    assert shards == ["validation_tfexample.tfrecord-00000-of-00001"]  # the earlier run's shards are gone
+    ids = (out / "occupancy_flow_challenge" / "validation_scenario_ids.txt").read_text().split()
+    scenes = read_scenes(str(out / "tf_example" / "validation" / "*"))
+    assert sorted(scene.scenario_id for scene in scenes) == sorted(ids)  # the id list is this run's
+    assert (out / "notes.txt").read_text() == "mine"  # what a simulation does not write is left alone

@@ -140,3 +140,13 @@ def test_a_scenario_id_selection_yields_only_those_scenes_and_cannot_be_planned(
     assert _ids(dataset, 0) == ids[3:6]
     with pytest.raises(ValueError, match="cannot plan a scenario_ids selection"):
         dataset.plan(batch_size=2, num_workers=0)
+
+
+@pytest.mark.parametrize("world_size, num_workers", [(1, 0), (1, 2), (2, 2)])
+def test_batches_counts_what_a_loader_yields_without_quotas(one_file: tuple[str, list[str]], world_size: int,
+                                                           num_workers: int):
+    pattern, _ = one_file
+    for rank in range(world_size):
+        dataset = SceneShards(pattern, rank=rank, world_size=world_size)
+        loader = DataLoader(dataset, batch_size=3, num_workers=num_workers, collate_fn=list)
+        assert dataset.batches(3, num_workers) == len(list(loader))

@@ -14,6 +14,7 @@ import torch
 from ofmpnet import models
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
+from ofmpnet.errors import ConfigError
 from ofmpnet.extrapolation import constant_velocity_prediction
 from ofmpnet.features import FeatureConfig, build_inputs, input_task
 from ofmpnet.models.base import crop_to_output
@@ -107,7 +108,7 @@ def test_the_skip_starts_as_the_constant_velocity_prediction():
     assert torch.allclose(logits, 12 * crop_to_output(ahead, config) - 8, atol=1e-5)
     assert torch.equal(flow, crop_to_output(moved, config))
     assert flow.abs().sum() > 0
-    with pytest.raises(ValueError, match="present_skip"):
+    with pytest.raises(ConfigError, match="extrapolated_skip feeds the present skip: it needs present_skip=True"):
         models.create("ofmpnet_swin_t", preset="small", extrapolated_skip=True)
 
 

@@ -1,5 +1,5 @@
-"""U-Net family (ULSTM, R2AttU, UNeXt) and the grid constant-velocity baseline `cv`; their blocks are tested in
-`test_layers.py`."""
+"""U-Net family (ULSTM, R2AttU, UNeXt) and the grid constant-velocity baseline `cv`, beyond the one model check of
+`test_all_models.py` (which runs at the small preset's 128x128 grid); their blocks are tested in `test_layers.py`."""
 
 from __future__ import annotations
 
@@ -15,14 +15,6 @@ from ofmpnet.models.layers.shifted_mlp import ShiftedMLPBlock
 from ofmpnet.models.registry import count_parameters
 
 UNETS = ("ofmpnet_ulstm", "ofmpnet_ulstm_h", "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext", "ofmpnet_unext_h")
-
-
-@pytest.mark.parametrize("name", UNETS)
-def test_small_model_trains(name, check_model):
-    torch.manual_seed(0)
-    model = models.create(name, preset="small")
-    assert model.feature_config.task.grid_height_cells == model.feature_config.task.grid_width_cells == 128
-    assert check_model(model).shape == (2, 8, 4, 128, 128)
 
 
 @pytest.mark.parametrize("name", UNETS)

@@ -29,12 +29,12 @@ def ours(work: Path, model: str) -> dict:
     """Our evaluate row for `model` on the WOMD records; writes each scene's truth and prediction."""
     sys.path.insert(0, str(REPO))
     from ofmpnet.evaluate import evaluate_models
-    from ofmpnet.inference import load_model, predict, scene_batches
+    from ofmpnet.inference import load_model, predict, sample_batches
 
     records = [str(WOMD / name) for name in RECORDS]
     network = load_model(model)
     cases = []
-    for batch in scene_batches(records, network.feature_config, batch_size=1):
+    for batch in sample_batches(records, network.feature_config, batch_size=1):
         truth = {key: value.numpy() for key, value in batch.targets.truth_grids().items()}
         pred = {key: value.numpy() for key, value in predict(network, batch.inputs).items()}
         cases.append((batch.scenario_ids[0], "challenge", truth, pred))
