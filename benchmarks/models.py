@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/models.py [--models M ...] [--preset paper|small] [--batch-size B]
                                           [--threads 2] [--repeat 3] [--no-gpu] [--no-compile]
 
-CPU: float32, eager, `--threads` intra-op threads (2 by default, the machine the issue measures on).
-GPU: bf16 autocast, eager and `torch.compile`d. A forward runs in eval mode without gradients; a
+CPU: float32 and bf16 autocast, eager, `--threads` intra-op threads (2 by default, the machine the issue
+measures on). GPU: bf16 autocast, eager and `torch.compile`d. A forward is `inference.Predictor`'s (eval
+mode, inference mode, the precision's autocast), what evaluate, predict and visualize run; a
 training step is forward, `OccupancyFlowLoss`, backward and an AdamW step. Each figure is the best of
 `--repeat` timed runs after warm-up runs, divided by the batch size. Prints JSON, one object per model.
 """
@@ -21,6 +22,7 @@ import torch
 
 from ofmpnet import models
 from ofmpnet.features import ModelInputs
+from ofmpnet.inference import Predictor
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.samples import Targets
 
@@ -66,9 +68,10 @@ def measure(
     autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     warmup = 3 if compile_model else 1
 
+    predictor = Predictor(model, "bf16" if bf16 else "fp32", compile=compile_model)
+
     def forward() -> None:
-        with torch.no_grad(), autocast():
-            step_model(inputs)
+        predictor(inputs)
 
     def train_step() -> None:
         with autocast():
@@ -77,7 +80,6 @@ def measure(
         loss.backward()
         optimiser.step()
 
-    model.eval()
     forward_s = best_seconds(forward, device, repeat, warmup)
     model.train()
     train_s = best_seconds(train_step, device, repeat, warmup)
@@ -101,9 +103,11 @@ def main() -> None:
     for name in args.models or models.list_models():
         result: dict[str, object] = {"model": name, "preset": args.preset, "batch_size": args.batch_size}
         if not args.no_cpu:
-            result[f"cpu_fp32_{args.threads}_threads"] = measure(
-                name, args.preset, args.batch_size, torch.device("cpu"), args.repeat, bf16=False, compile_model=False
-            )
+            for precision in ("fp32", "bf16"):
+                result[f"cpu_{precision}_{args.threads}_threads"] = measure(
+                    name, args.preset, args.batch_size, torch.device("cpu"), args.repeat, bf16=precision == "bf16",
+                    compile_model=False,
+                )
         if gpu:
             cuda = torch.device("cuda")
             result["gpu"] = torch.cuda.get_device_name(cuda)

@@ -45,6 +45,7 @@ from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.errors import EvaluationError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
+    Predictor,
     is_model_name,
     load_model,
     model_from_checkpoint,
@@ -71,11 +72,14 @@ class _Candidate:
     model_name: str  # its registered model
     source: str  # the model name or checkpoint path it came from
     model: OccupancyFlowModel
+    predictor: Predictor
 
 
-def _load(source: str | os.PathLike, preset: str, device: torch.device | str, name: str | None) -> _Candidate:
+def _load(source: str | os.PathLike, preset: str, device: torch.device | str, name: str | None,
+          precision: str) -> _Candidate:
     """The model of `source` (a registered name, built at `preset`, or a checkpoint path, as `load_model`
-    reads it); its row is called `name`, by default the model name (plus the file stem for a checkpoint)."""
+    reads it), predicting at `precision`; its row is called `name`, by default the model name (plus the
+    file stem for a checkpoint)."""
     if is_model_name(source):
         model_name, model = str(source), load_model(source, preset=preset, device=device)
         default = model_name
@@ -84,7 +88,7 @@ def _load(source: str | os.PathLike, preset: str, device: torch.device | str, na
         model_name = model_spec(checkpoint, source)["name"]
         model = model_from_checkpoint(checkpoint, source).to(device).eval()
         default = f"{model_name} ({Path(source).stem})"
-    return _Candidate(name or default, model_name, os.fspath(source), model)
+    return _Candidate(name or default, model_name, os.fspath(source), model, Predictor(model, precision))
 
 
 def _distinct_names(candidates: Sequence[_Candidate], given: bool) -> None:
@@ -161,7 +165,7 @@ def _score(
                                    scenario_ids=scenario_ids, rank=rank, world_size=world_size):
             truth = batch.targets.truth_grids()
             for candidate, accumulator in zip(group, accumulators):
-                accumulator.update(truth, predict(candidate.model, batch.inputs))
+                accumulator.update(truth, predict(candidate.predictor, batch.inputs))
             seen.update(batch.scenario_ids)
             bar.update(len(batch.scenario_ids))
     if dist.is_initialized():  # every rank reports the whole selection
@@ -197,10 +201,12 @@ def evaluate_models(
     batch_size: int = 4,
     num_workers: int = 0,
     device: torch.device | str = "cpu",
+    precision: str = "fp32",
     progress: bool = False,
 ) -> list[dict[str, Any]]:
     """One result row (see the module doc) per source, in the order given: the metrics of each model over
-    the scenes of `data` (record paths or globs), only those in `scenario_ids` when given.
+    the scenes of `data` (record paths or globs), only those in `scenario_ids` when given, predicted at
+    `precision` (`inference.Predictor`).
 
     `sources` are registered model names (built at `preset`) or checkpoint paths; `names` override the
     rows' names, one per source. Models that take the same inputs share one pass over the data. Errors:
@@ -213,7 +219,7 @@ def evaluate_models(
     if names is not None and len(names) != len(sources):
         raise EvaluationError(f"{len(names)} row name(s) for {len(sources)} model(s): give one per model or none")
     files = expand_paths(data)
-    candidates = [_load(source, preset, device, None if names is None else names[index])
+    candidates = [_load(source, preset, device, None if names is None else names[index], precision)
                   for index, source in enumerate(sources)]
     _distinct_names(candidates, given=names is not None)
     task = _common_task(candidates, config)

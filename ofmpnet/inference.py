@@ -4,6 +4,7 @@ predictions as Waymo's grids.
     model = load_model("cv", preset="small")            # a registered model, fresh weights (cv has none)
     model = load_model("runs/small/checkpoints/best.ckpt")
     pred = predict(model, inputs)   # {"observed_occupancy", "occluded_occupancy": [B,K,H,W,1], "flow": [B,K,H,W,2]}
+    pred = predict(Predictor(model, precision="bf16"), inputs)   # the same through bf16 autocast
 
 A checkpoint (written by `ofmpnet train`) names its model in `hyper_parameters["model"]`
 (`{"name", "preset", "overrides"}`) and holds its weights under `state_dict` with the prefix `model.`;
@@ -90,13 +91,34 @@ def to_predictions(output: torch.Tensor) -> dict[str, torch.Tensor]:
     }
 
 
-@torch.no_grad()
-def predict(model: OccupancyFlowModel, inputs: ModelInputs) -> dict[str, torch.Tensor]:
-    """The model's predictions for a batch, as `to_predictions` gives them, on the model's device."""
-    weight = next(itertools.chain(model.parameters(), model.buffers()), None)  # cv has none
-    if weight is not None:
-        inputs = inputs.to(weight.device)
-    return to_predictions(model(inputs))
+PRECISIONS = ("fp32", "bf16")
+
+
+class Predictor:
+    """A model made ready to predict: eval mode, `inference_mode`, and with `precision="bf16"` bf16 autocast
+    (on CPUs with AMX-BF16 and on GPUs, ~1.5x faster; the output stays float32), with `compile`
+    `torch.compile` (CPU inductor needs gcc). Called on ModelInputs (moved to the model's device), it
+    returns the float32 output [B, K, 4, H, W]."""
+
+    def __init__(self, model: OccupancyFlowModel, precision: str = "fp32", compile: bool = False) -> None:
+        if precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+        self.model = model.eval()
+        self.precision = precision
+        weight = next(itertools.chain(model.parameters(), model.buffers()), None)  # cv has none
+        self.device = torch.device("cpu") if weight is None else weight.device
+        self._forward = torch.compile(model) if compile else model
+
+    def __call__(self, inputs: ModelInputs) -> torch.Tensor:
+        with torch.inference_mode(), torch.autocast(self.device.type, torch.bfloat16, enabled=self.precision == "bf16"):
+            return self._forward(inputs.to(self.device)).float()
+
+
+def predict(model: OccupancyFlowModel | Predictor, inputs: ModelInputs) -> dict[str, torch.Tensor]:
+    """The predictions of a model (in fp32) or of a Predictor for a batch, as `to_predictions` gives them,
+    on the model's device."""
+    predictor = model if isinstance(model, Predictor) else Predictor(model)
+    return to_predictions(predictor(inputs))
 
 
 def read_scenario_ids(path: str | os.PathLike) -> frozenset[str]:

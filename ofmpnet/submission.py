@@ -39,6 +39,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import expand_paths
 from ofmpnet.errors import SubmissionError
 from ofmpnet.inference import (
+    Predictor,
     predict,
     sample_batches,
 )
@@ -235,6 +236,7 @@ def write_submission(
     batch_size: int = 4,
     num_workers: int = 0,
     allow_any_task: bool = False,
+    precision: str = "fp32",
     progress: bool = False,
 ) -> dict[str, Any]:
     """Writes OUT/`shard_name(i, K)` for the i-th of the K sorted input files (paths or globs): `metadata`
@@ -248,6 +250,7 @@ def write_submission(
         raise SubmissionError(f"the model predicts for another task than the challenge's: {differ}; the server "
                               "scores only the challenge's grid (allow_any_task / --allow-any-task writes it anyway)")
     files = sorted(set(expand_paths(data)))
+    predictor = Predictor(model, precision)
     out = Path(out)
     names = [shard_name(i, len(files)) for i in range(len(files))]
     stale = sorted(path.name for path in out.glob(f"{SHARD_PREFIX}*") if path.name not in names) if out.is_dir() else []
@@ -262,7 +265,7 @@ def write_submission(
             submission.CopyFrom(metadata)
             for batch in sample_batches(path, model.feature_config, batch_size=batch_size, num_workers=num_workers,
                                        scenario_ids=scenario_ids, with_targets=False):
-                grids = {key: value.cpu().numpy() for key, value in predict(model, batch.inputs).items()}
+                grids = {key: value.cpu().numpy() for key, value in predict(predictor, batch.inputs).items()}
                 for j, scenario_id in enumerate(batch.scenario_ids):
                     submission.scenario_predictions.append(
                         encode_scenario(scenario_id, {key: value[j] for key, value in grids.items()}))

@@ -46,6 +46,7 @@ from ofmpnet.data.scene import STEP_SECONDS
 from ofmpnet.errors import ConfigError
 from ofmpnet.features import ROAD_MAP_CHANNELS, FeatureConfig
 from ofmpnet.inference import (
+    Predictor,
     is_model_name,
     load_model,
     predict,
@@ -411,7 +412,8 @@ def scene_views(items: Batch, truth: Mapping[str, torch.Tensor], pred: Mapping[s
 
 def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike, *, scenes: int = 8,
               preset: str = "paper", scenario_ids: frozenset[str] | None = None, scale: int | None = None,
-              device: torch.device | str = "cpu", progress: bool = True) -> tuple[Path, list[str]]:
+              device: torch.device | str = "cpu", precision: str = "fp32",
+              progress: bool = True) -> tuple[Path, list[str]]:
     """Frames, GIFs and `index.html` under `out` for the first `scenes` scenes of `data` (those in
     `scenario_ids` when given), predicted by `source` (a registered model at `preset`, or a checkpoint);
     returns the index page's path and the scenario ids shown."""
@@ -420,6 +422,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     patterns = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     files = expand_paths(patterns)  # a bad path fails before the model loads
     model = load_model(source, preset=preset, device=device)
+    predictor = Predictor(model, precision)
     config = model.feature_config
     label = str(source) if is_model_name(source) else Path(source).name
     scale = scale or default_scale(config.task.grid_height_cells, config.task.grid_width_cells)
@@ -427,7 +430,7 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     rows: list[tuple[str, dict[str, float]]] = []
     with tqdm(total=scenes, desc="visualize", unit="scene", disable=not progress) as bar:
         for items in sample_batches(files, config, batch_size=min(scenes, 4), scenario_ids=scenario_ids):
-            pred = predict(model, items.inputs)
+            pred = predict(predictor, items.inputs)
             truth = items.targets.truth_grids()
             for i, view in enumerate(itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows))):
                 scene_truth = {key: value[i:i + 1] for key, value in truth.items()}

@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         rows = evaluate_models(
             args.sources, args.data, names=args.names, config=args.task, preset=args.preset,
             scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
-            batch_size=args.batch_size, num_workers=args.workers, device=device,
+            batch_size=args.batch_size, num_workers=args.workers, device=device, precision=args.precision,
             progress=not args.quiet and (not distributed or dist.get_rank() == 0),
         )
         if not distributed or dist.get_rank() == 0:

@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         values["num_model_parameters"] = format_parameter_count(count_parameters(model))
     metadata = build_metadata(values)
     summary = write_submission(model, args.data, args.out, metadata, scenario_ids=ids, batch_size=args.batch_size,
-                               num_workers=args.workers, allow_any_task=args.allow_any_task, progress=not args.quiet)
+                               num_workers=args.workers, allow_any_task=args.allow_any_task,
+                               precision=args.precision, progress=not args.quiet)
     if args.archive:
         pack_submission(args.out, args.archive)
     print(json.dumps({**summary, "archive": args.archive}))

@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     index, shown = visualize(args.checkpoint or args.model, args.data, args.out, scenes=args.scenes,
                              preset=args.preset,
                              scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
-                             scale=args.scale, device=device_of(args), progress=not args.quiet)
+                             scale=args.scale, device=device_of(args), precision=args.precision,
+                             progress=not args.quiet)
     print(json.dumps({"scenes": len(shown), "out": str(index.parent), "index": str(index)}))
     return 0

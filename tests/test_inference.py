@@ -1,0 +1,54 @@
+"""`Predictor`: the one way models predict (evaluate, predict, visualize): fp32 exactly the model's output,
+bf16 autocast with a float32 output whose metrics stay close to fp32's."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from ofmpnet import models
+from ofmpnet.cli import main
+from ofmpnet.errors import ConfigError
+from ofmpnet.evaluate import evaluate_models
+from ofmpnet.inference import Predictor, load_model, predict, to_predictions
+from ofmpnet.metrics import METRICS
+
+
+def test_fp32_is_the_models_own_output_and_bf16_is_close_in_float32():
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_swin_t", preset="small")
+    inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        reference = model.eval()(inputs)
+    assert torch.equal(Predictor(model)(inputs), reference)
+    assert predict(model, inputs).keys() == to_predictions(reference).keys()
+    bf16 = Predictor(model, precision="bf16")(inputs)
+    assert bf16.dtype == torch.float32 and bf16.shape == reference.shape
+    assert not torch.equal(bf16, reference)  # autocast did run in bf16
+    probabilities = torch.sigmoid(bf16[:, :, :2]) - torch.sigmoid(reference[:, :, :2])
+    assert probabilities.abs().max() < 0.05
+
+
+def test_an_unknown_precision_is_a_config_error():
+    with pytest.raises(ConfigError, match="precision must be one of fp32, bf16, not 'fp16'"):
+        Predictor(load_model("cv", preset="small"), precision="fp16")
+
+
+def test_bf16_metrics_stay_within_the_issue_bounds_of_fp32(sim_dataset: Path, small_checkpoint: Path):
+    data = str(sim_dataset / "tf_example" / "validation" / "*")
+    fp32, bf16 = (evaluate_models([small_checkpoint], data, precision=precision)[0] for precision in ("fp32", "bf16"))
+    for metric in METRICS:
+        bound = 0.05 if metric.key.endswith("epe") else 0.005
+        assert abs(bf16[metric.key] - fp32[metric.key]) <= bound, metric.key
+
+
+def test_the_commands_take_the_precision(sim_dataset: Path, small_checkpoint: Path, tmp_path: Path):
+    data = str(sim_dataset / "tf_example" / "validation" / "*")
+    assert main(["evaluate", "--checkpoint", str(small_checkpoint), "--data", data, "--precision", "bf16",
+                 "--out", str(tmp_path), "--quiet"]) == 0
+    (row,) = json.loads((tmp_path / "metrics.json").read_text())
+    expected = evaluate_models([small_checkpoint], data, precision="bf16")[0]
+    assert all(row[metric.key] == expected[metric.key] for metric in METRICS)
