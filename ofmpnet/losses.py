@@ -24,7 +24,8 @@ vehicles), the loss is
   and of the trace's flow-grounded occupancy, each over the batch per waypoint, averaged over the
   waypoints where prediction or truth is non-empty. The cross-entropies are minimised by calibrated, and
   so blurred, probabilities where a vehicle's place is uncertain; soft IoU rewards committing to one
-  place. Under DDP each rank's IoU is over its own batch.
+  place. Under DDP (`over_ranks`, as training passes it) the intersections and unions are summed over the
+  ranks first, so that every rank's IoU is the global batch's.
 
 Everything is computed in float32 (autocast off) and stays finite for empty scenes: no flow cells,
 no occupancy.
@@ -33,8 +34,10 @@ no occupancy.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 
 from ofmpnet.errors import ConfigError
@@ -156,11 +159,23 @@ def trace_bce(output: torch.Tensor, targets: Targets, trace: str = "per_waypoint
     return -(truth * torch.log(p) + (1 - truth) * torch.log1p(-p)).mean()
 
 
-def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor, over_ranks: bool = False) -> torch.Tensor:
     """1 - soft IoU (sum p t / sum (p + t - p t)) of probabilities p against truth [B, K, H, W], over the
-    batch per waypoint, averaged over the waypoints with a non-empty union (0 if there is none)."""
+    batch per waypoint, averaged over the waypoints with a non-empty union (0 if there is none).
+
+    `over_ranks`, where torch.distributed is initialised with more than one rank: over the global batch of
+    all ranks, the intersections and unions summed over the ranks by an autograd-aware all-reduce, so every
+    rank returns the same global value. Its backward sums the ranks' gradients of that value, and DDP's
+    average over ranks divides the sum back: the ranks' mean gradient is that of one process holding the
+    global batch, with no further scaling."""
     intersection = (p * truth).sum(dim=(0, 2, 3))
     union = p.sum(dim=(0, 2, 3)) + truth.sum(dim=(0, 2, 3)) - intersection
+    if over_ranks and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        from torch.distributed.nn.functional import all_reduce
+
+        with warnings.catch_warnings():  # torch 2.13 deprecates it for a private module
+            warnings.filterwarnings("ignore", message=".*all_reduce is deprecated", category=FutureWarning)
+            intersection, union = all_reduce(torch.stack([intersection, union])).unbind()
     counted = union > 0
     iou = intersection / union.clamp(min=_EPS)
     return ((1 - iou) * counted).sum() / counted.sum().clamp(min=1)
@@ -169,15 +184,18 @@ def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
 class OccupancyFlowLoss(torch.nn.Module):
     """`loss(output [B, K, 4, H, W], targets) -> dict` of the weighted terms "observed", "occluded",
     "flow", "trace", those IoU terms whose weight is not zero ("observed_iou", "trace_iou"), and their sum
-    "total" (each a scalar tensor)."""
+    "total" (each a scalar tensor). Under DDP, training passes the global batch's `flow_cells` and
+    `over_ranks=True`, so that the ranks' mean gradient is that of one process holding the global batch
+    (the means over cells need every rank to hold the same number of scenes, as the planned DDP epochs do)."""
 
     def __init__(self, config: LossConfig | None = None) -> None:
         super().__init__()
         self.config = config or LossConfig()
 
-    def forward(self, output: torch.Tensor, targets: Targets,
-                flow_cells: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """`flow_cells`: the `cell_counts` of `masked_flow_l1`."""
+    def forward(self, output: torch.Tensor, targets: Targets, flow_cells: torch.Tensor | None = None,
+                over_ranks: bool = False) -> dict[str, torch.Tensor]:
+        """`flow_cells`: the `cell_counts` of `masked_flow_l1`; `over_ranks`: that of `soft_iou_loss` (a
+        collective: every rank must call with it together)."""
         c = self.config
         with torch.autocast(output.device.type, enabled=False):
             output = output.float()
@@ -195,9 +213,9 @@ class OccupancyFlowLoss(torch.nn.Module):
             }
             if c.observed_iou_weight:
                 terms["observed_iou"] = c.observed_iou_weight * soft_iou_loss(
-                    torch.sigmoid(output[:, :, 0]), targets.observed
+                    torch.sigmoid(output[:, :, 0]), targets.observed, over_ranks
                 )
             if c.trace_iou_weight:
-                terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*flow_grounded(output, targets))
+                terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*flow_grounded(output, targets), over_ranks)
         terms["total"] = sum(terms.values())
         return terms

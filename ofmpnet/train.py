@@ -12,6 +12,13 @@ resume). Checkpoints:
 - `--resume` continues exactly: model, optimizer, scheduler, step, epoch and the position in the epoch's
   data (how many scenes each data consumer has delivered); random numbers are drawn per step from (seed,
   step, rank).
+
+Under DDP the ranks' mean gradient is that of one process holding the global batch (the flow term's cell
+counts and the soft-IoU terms' sums are taken over the ranks; see `losses`), clipped after DDP's all-reduce,
+so N processes of batch B train the model of 1 process of batch N x B up to float rounding (which the
+trace cross-entropy amplifies within a few steps, as it does thread counts: tools/ddp_drift.py), as far as
+the data give them the same scenes. Not so with dropout or drop-path on (the paper presets; the small presets
+have them off): their draws come from each rank's own stream.
 """
 
 from __future__ import annotations
@@ -229,7 +236,7 @@ class OccupancyFlowModule(L.LightningModule):
             flow_cells = flow_cell_counts(batch.targets.flow)
             dist.all_reduce(flow_cells)
             flow_cells = flow_cells / self.trainer.world_size
-        terms = self.criterion(output, batch.targets, flow_cells)
+        terms = self.criterion(output, batch.targets, flow_cells, over_ranks=self.trainer.world_size > 1)
         finite = torch.isfinite(terms["total"]).float()
         if self.trainer.world_size > 1:  # every rank must skip together
             dist.all_reduce(finite, op=dist.ReduceOp.MIN)

@@ -1,10 +1,16 @@
 """The training loss: each term against a hand computation, the original's defects fixed (flow not
 doubled, trace gradients into occupancy), the paper's recursive trace, finiteness on empty scenes, targets
-from the grids, and the paper-row configs' balance against a transcription of the original formula."""
+from the grids, the paper-row configs' balance against a transcription of the original formula, and under
+DDP on two gloo processes the gradient of one process holding the global batch."""
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -315,3 +321,87 @@ def test_paper_row_loss_balance_is_the_originals(config_path, balance_batches):
         ratios = {term: ours[term].item() / original[term] for term in original}
         print(f"{config_path.stem} {where}: ours/original " + ", ".join(f"{t} {r:.4f}" for t, r in ratios.items()))
         assert all(abs(ratio - 1) <= 0.02 for ratio in ratios.values()), (config_path.stem, where, ratios)
+
+
+# Under DDP: 2 gloo processes, each with half of a global batch, against one process with all of it.
+ALL_TERMS = LossConfig(observed_iou_weight=400, trace_iou_weight=100, flow_weight=2)
+
+
+def _global_batch(scenes: int = 4) -> tuple[torch.nn.Module, torch.Tensor, Targets]:
+    """A tiny model (a convolution to [N, K, 4, H, W]), its inputs and sparse targets with flow, seeded; the
+    even scenes (rank 0's) are busier than the odd ones, so that the ranks' own soft IoUs differ."""
+    generator = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    model = torch.nn.Conv2d(3, K * 4, 3, padding=1)
+    inputs = torch.randn(scenes, 3, H, W, generator=generator)
+    density = torch.tensor([0.2, 0.02] * (scenes // 2))[:, None, None, None]
+    observed = (torch.rand(scenes, K, H, W, generator=generator) < density).float()
+    occluded = (torch.rand(scenes, K, H, W, generator=generator) < density / 2).float()
+    origin = (torch.rand(scenes, K, H, W, generator=generator) < density).float()
+    flow = torch.randn(scenes, K, 2, H, W, generator=generator) * (observed + occluded).clamp(max=1)[:, :, None]
+    return model, inputs, Targets(observed, occluded, origin, flow)
+
+
+def _forward(model: torch.nn.Module, inputs: torch.Tensor) -> torch.Tensor:
+    return model(inputs).unflatten(1, (K, 4))
+
+
+_DDP_LOSS_WORKER = textwrap.dedent("""
+    import json, sys
+    import torch, torch.distributed as dist
+    sys.path.insert(0, {tests!r})
+    from test_losses import ALL_TERMS, _forward, _global_batch
+    from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
+    rank = int(sys.argv[1])
+    dist.init_process_group("gloo", init_method={store!r}, rank=rank, world_size=2)
+    results = {{}}
+    for over_ranks in (True, False):
+        model, inputs, targets = _global_batch()
+        ddp = torch.nn.parallel.DistributedDataParallel(model)
+        mine = targets.map(lambda tensor: tensor[rank::2])
+        cells = flow_cell_counts(mine.flow)  # as train.py's training_step
+        dist.all_reduce(cells)
+        terms = OccupancyFlowLoss(ALL_TERMS)(_forward(ddp, inputs[rank::2]), mine, cells / 2, over_ranks=over_ranks)
+        terms["total"].backward()  # DDP averages the gradients over the ranks
+        results[str(over_ranks)] = {{"terms": {{name: value.item() for name, value in terms.items()}},
+                                     "grad": torch.cat([p.grad.flatten() for p in model.parameters()]).tolist()}}
+    dist.destroy_process_group()
+    print(json.dumps(results))
+""")
+
+
+def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_global_batch(tmp_path: Path):
+    """With `over_ranks` each rank's soft-IoU terms are the global batch's, and the gradient that DDP averages
+    over the ranks is one process's on the whole batch, with no further scaling: the all-reduce's backward
+    sums the ranks' gradients, DDP's average divides the sum back. The flow term gets the global cell counts,
+    the means over cells are the global means for equal halves. Without `over_ranks` the IoU terms are the
+    ranks' own and the gradient is not the global batch's."""
+    model, inputs, targets = _global_batch()
+    single = OccupancyFlowLoss(ALL_TERMS)(_forward(model, inputs), targets)
+    single["total"].backward()
+    expected = torch.cat([p.grad.flatten() for p in model.parameters()])
+    assert single["observed_iou"] > 0 and single["trace_iou"] > 0 and single["flow"] > 0
+    script = tmp_path / "worker.py"
+    script.write_text(_DDP_LOSS_WORKER.format(tests=str(Path(__file__).parent), store=f"file://{tmp_path / 'store'}"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    workers = [subprocess.Popen([sys.executable, str(script), str(rank)], stdout=subprocess.PIPE, env=env, text=True)
+               for rank in range(2)]
+    outputs = [json.loads(worker.communicate(timeout=300)[0]) for worker in workers]
+    assert [worker.returncode for worker in workers] == [0, 0]
+    for over_ranks in (True, False):
+        ranks = [output[str(over_ranks)] for output in outputs]
+        grads = [torch.tensor(rank["grad"]) for rank in ranks]
+        assert torch.equal(grads[0], grads[1])  # DDP's all-reduce
+        apart = float((grads[0] - expected).norm() / expected.norm())
+        print(f"over_ranks={over_ranks}: the DDP gradient is apart from one process's by {apart:.3g} of its norm")
+        if over_ranks:
+            assert apart < 1e-6, apart
+            for rank in ranks:
+                for name in ("observed_iou", "trace_iou"):
+                    assert rank["terms"][name] == pytest.approx(single[name].item(), rel=1e-6), name
+            # Averaged over the ranks, as Lightning logs it, the total is the global batch's.
+            mean_total = sum(rank["terms"]["total"] for rank in ranks) / 2
+            assert mean_total == pytest.approx(single["total"].item(), rel=1e-6)
+        else:
+            assert apart > 1e-3, apart
+            assert ranks[0]["terms"]["observed_iou"] != pytest.approx(ranks[1]["terms"]["observed_iou"], rel=1e-2)
