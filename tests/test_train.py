@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import lightning as L
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -182,14 +183,14 @@ def test_paper_row_config_trains_three_steps_on_the_real_womd_sample(config_path
     assert _state(run.run_dir / "checkpoints" / "last.ckpt")["global_step"] == 3
 
 
-def _cli(*args: str, env: dict | None = None) -> subprocess.Popen:
+def _cli(*args: str, env: dict | None = None, **popen) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "ofmpnet.cli", "train", *args], cwd=REPO,
                             env={**os.environ, **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+                            text=True, **popen)
 
 
-def _cli_args(tmp_path: Path, data: Path, name: str, *overrides: str) -> list[str]:
-    return ["--config", str(SMALL), "model.name=ofmpnet_swin_t", f"name={name}", f"out_dir={tmp_path}",
+def _cli_args(tmp_path: Path, data: Path, name: str, *overrides: str, config: Path = SMALL) -> list[str]:
+    return ["--config", str(config), "model.name=ofmpnet_swin_t", f"name={name}", f"out_dir={tmp_path}",
             f"data.root={data}", "data.num_workers=0", "data.val_scenes=2", "trainer.num_images=0",
             "trainer.log_every_n_steps=1", "trainer.progress_bar=false", *overrides]
 
@@ -222,36 +223,58 @@ def test_sigkill_then_resume_continues_from_last_checkpoint(tmp_path: Path, sim_
     _assert_same_training_state(read_checkpoint(tmp_path / "straight" / "checkpoints" / "last.ckpt"), after)
 
 
-def test_ddp_on_two_gloo_processes_matches_one_process(tmp_path: Path, sim_dataset: Path):
-    # The global batch is the whole training split (6 scenes): each step sees the same scenes either way.
-    # Without gradient clipping: with it the two runs' weights drift apart ~20x faster (1e-3 after 3 steps,
-    # not understood yet; the loss curves still agree).
-    common = (
-        "trainer.max_steps=3", "trainer.accelerator=cpu", "data.shuffle_buffer=0", "trainer.gradient_clip_val=null"
-    )
-    one = _cli(*_cli_args(tmp_path, sim_dataset, "one", "data.batch_size=6", *common), env={"OMP_NUM_THREADS": "1"})
-    assert one.wait(timeout=300) == 0, one.communicate()[0]
-    two = _cli(*_cli_args(tmp_path, sim_dataset, "two", "data.batch_size=3", "trainer.devices=2", *common),
-               env={"OMP_NUM_THREADS": "1"})
+# DDP on 2 gloo processes of batch 2 against 1 process of batch 4: the demo model's config (clipping at 5, the
+# soft-IoU terms on), 6 steps over 2 epochs, fp32 on the CPU, one thread each (the runs are bit-for-bit
+# reproducible only on equal thread counts), a checkpoint every step for the kill-and-resume test.
+SWIN_T = REPO / "configs" / "small" / "ofmpnet_swin_t.yaml"
+DDP = ("trainer.accelerator=cpu", "data.shuffle_buffer=0", "trainer.max_steps=6", "trainer.val_every_n_epochs=1000",
+       "trainer.checkpoint_every_n_steps=1", "loss.trace_weight=0")
+ONE_THREAD = {"OMP_NUM_THREADS": "1"}
+
+
+@pytest.fixture(scope="module")
+def two_process_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(data, run folder) of an uninterrupted 2-process run. The data: 12 simulated scenes in ONE training
+    file, so that the record split (record i to consumer i mod 2) gives the 2 ranks together, at every step
+    of every epoch, the 4 scenes that 1 process reads (rank 0 the even ones, rank 1 the odd ones)."""
+    from ofmpnet.sim.writer import write_dataset
+
+    out = tmp_path_factory.mktemp("ddp")
+    write_dataset(out / "data", seed=3, num_scenes=12, shards=1, splits=("training", "validation"))
+    two = _cli(*_cli_args(out, out / "data", "two", "data.batch_size=2", "trainer.devices=2", *DDP, config=SWIN_T),
+               env=ONE_THREAD)
     output = two.communicate(timeout=300)[0]
     assert two.returncode == 0, output
-    single, ddp = _losses(tmp_path / "one"), _losses(tmp_path / "two")
-    assert sorted(single) == sorted(ddp) == [0, 1, 2]
+    return out / "data", out / "two"
+
+
+def test_ddp_on_two_gloo_processes_matches_one_process(tmp_path: Path, two_process_run: tuple[Path, Path]):
+    """The weights end apart by at most 1e-3 of how far they moved, clipping and the soft-IoU terms on (before
+    those were summed over the ranks: 0.1 to 0.25). The trace cross-entropy is off: its gradient is that of the
+    few hundred cells whose flow-grounded probability sits just above its 1e-6 clamp, so that float rounding
+    alone sends 6 steps ~0.1 apart, as far as the 1-process run on 2 threads lands from itself on 1 (the
+    2-process loss test in tests/test_losses.py covers the term's gradient). tools/ddp_drift.py measures it."""
+    data, two = two_process_run
+    one = _cli(*_cli_args(tmp_path, data, "one", "data.batch_size=4", *DDP, config=SWIN_T), env=ONE_THREAD)
+    assert one.wait(timeout=300) == 0, one.communicate()[0]
+    single, ddp = _losses(tmp_path / "one"), _losses(two)
+    assert sorted(single) == sorted(ddp) == list(range(6))
     for step in single:
         assert ddp[step] == pytest.approx(single[step], rel=1e-4), (step, single, ddp)
-    # The weights agree up to float noise, which NAdam amplifies where gradients are tiny (it moves every
-    # weight by about lr whatever its gradient's size), so this is a coarse check against how far the
-    # weights moved from their common start.
-    torch.manual_seed(0)  # the trainer's seed_everything(0) before it builds the model
-    start = {
-        f"model.{key}": value for key, value in models.create("ofmpnet_swin_t", preset="small").state_dict().items()
-    }
-    a = read_checkpoint(tmp_path / "one" / "checkpoints" / "last.ckpt")["state_dict"]
-    b = read_checkpoint(tmp_path / "two" / "checkpoints" / "last.ckpt")["state_dict"]
-    weights = [key for key in a if a[key].is_floating_point()]
-    moved = torch.cat([(a[key] - start[key]).flatten() for key in weights]).norm()
-    apart = torch.cat([(a[key] - b[key]).flatten() for key in weights]).norm()
-    assert apart < 0.25 * moved, (float(apart), float(moved))
+    a = read_checkpoint(tmp_path / "one" / "checkpoints" / "last.ckpt")
+    b = read_checkpoint(two / "checkpoints" / "last.ckpt")
+    config = a["hyper_parameters"]
+    assert config["trainer"]["gradient_clip_val"] == 5.0  # clipping on: the gradients' norms are ~1e3
+    assert config["loss"]["observed_iou_weight"] and config["loss"]["trace_iou_weight"]
+    L.seed_everything(config["seed"], verbose=False)  # as the trainer builds the module
+    module = OccupancyFlowModule(config)
+    assert all(layer.p == 0 for layer in module.modules() if type(layer).__name__ in ("Dropout", "DropPath"))
+    start = module.state_dict()
+    weights = [key for key in a["state_dict"] if a["state_dict"][key].is_floating_point()]
+    moved = torch.cat([(a["state_dict"][key] - start[key]).flatten() for key in weights]).norm()
+    apart = torch.cat([(a["state_dict"][key] - b["state_dict"][key]).flatten() for key in weights]).norm()
+    print(f"DDP drift after 6 steps: {float(apart / moved):.3g} of how far the weights moved ({float(moved):.3g})")
+    assert apart <= 1e-3 * moved, (float(apart), float(moved))
 
 
 def test_a_fresh_run_refuses_an_earlier_runs_checkpoints_and_overwrite_replaces_them(tmp_path: Path,
