@@ -1,5 +1,6 @@
 """`ofmpnet train`: configs, runs on simulated and real records, exact resume (also after SIGKILL), a DDP run
-on 2 gloo processes equal to one process, loud non-finite losses, safe checkpoints."""
+on 2 gloo processes equal to one process and resumed bit for bit after SIGKILL, loud non-finite losses, safe
+checkpoints."""
 
 from __future__ import annotations
 
@@ -195,17 +196,22 @@ def _cli_args(tmp_path: Path, data: Path, name: str, *overrides: str, config: Pa
             "trainer.log_every_n_steps=1", "trainer.progress_bar=false", *overrides]
 
 
+def _wait_for_checkpoint(process: subprocess.Popen, last: Path, step: int) -> None:
+    """Returns once `last` holds step `step` or a later one, `process` still running."""
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and process.poll() is None:
+        if last.exists() and read_checkpoint(last)["global_step"] >= step:
+            break
+        time.sleep(0.2)
+    assert process.poll() is None, process.communicate()[0]
+
+
 def test_sigkill_then_resume_continues_from_last_checkpoint(tmp_path: Path, sim_dataset: Path):
     args = _cli_args(tmp_path, sim_dataset, "killed", "data.batch_size=1", "trainer.checkpoint_every_n_steps=1",
                      "trainer.max_steps=12")
     process = _cli(*args)
     last = tmp_path / "killed" / "checkpoints" / "last.ckpt"
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and process.poll() is None:
-        if last.exists() and read_checkpoint(last)["global_step"] >= 3:
-            break
-        time.sleep(0.2)
-    assert process.poll() is None, process.communicate()[0]
+    _wait_for_checkpoint(process, last, 3)
     process.send_signal(signal.SIGKILL)
     process.wait()
     before = read_checkpoint(last)  # never corrupt: the previous complete save
@@ -275,6 +281,37 @@ def test_ddp_on_two_gloo_processes_matches_one_process(tmp_path: Path, two_proce
     apart = torch.cat([(a["state_dict"][key] - b["state_dict"][key]).flatten() for key in weights]).norm()
     print(f"DDP drift after 6 steps: {float(apart / moved):.3g} of how far the weights moved ({float(moved):.3g})")
     assert apart <= 1e-3 * moved, (float(apart), float(moved))
+
+
+def test_ddp_sigkill_of_both_processes_then_resume_is_bit_identical(tmp_path: Path,
+                                                                     two_process_run: tuple[Path, Path]):
+    """Both processes of a 2-process run killed (SIGKILL) once it has a checkpoint of step 2 or later, of 6 in
+    epochs of 3; `--resume` ends equal to the uninterrupted run to the bit: weights, optimizer state, step,
+    epoch, schedule."""
+    data, straight = two_process_run
+    args = _cli_args(tmp_path, data, "killed", "data.batch_size=2", "trainer.devices=2", *DDP, config=SWIN_T)
+    process = _cli(*args, env=ONE_THREAD, start_new_session=True)  # rank 1 is rank 0's child, in its group
+    last = tmp_path / "killed" / "checkpoints" / "last.ckpt"
+    _wait_for_checkpoint(process, last, 2)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # both processes gone
+        try:
+            os.killpg(process.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail("a process of the killed run is still alive")
+    killed_at = read_checkpoint(last)["global_step"]
+    print(f"both processes killed after the checkpoint of step {killed_at}")
+    assert 2 <= killed_at < 6
+
+    resumed = _cli("--resume", *args, env=ONE_THREAD)
+    output = resumed.communicate(timeout=300)[0]
+    assert resumed.returncode == 0, output
+    _assert_same_training_state(read_checkpoint(straight / "checkpoints" / "last.ckpt"), read_checkpoint(last))
 
 
 def test_a_fresh_run_refuses_an_earlier_runs_checkpoints_and_overwrite_replaces_them(tmp_path: Path,
