@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -312,6 +313,30 @@ def test_ddp_sigkill_of_both_processes_then_resume_is_bit_identical(tmp_path: Pa
     output = resumed.communicate(timeout=300)[0]
     assert resumed.returncode == 0, output
     _assert_same_training_state(read_checkpoint(straight / "checkpoints" / "last.ckpt"), read_checkpoint(last))
+
+
+def test_two_torchrun_nodes_on_one_machine_train_as_two_processes_of_one_node(tmp_path: Path,
+                                                                               two_process_run: tuple[Path, Path]):
+    """The README's multi-node launch: two torchrun agents, `--nnodes 2` of one process each, meeting by c10d
+    rendezvous on 127.0.0.1, with `trainer.num_nodes=2`. Their first 2 steps log the losses of the 2-process
+    run on one node to the bit: the node ranks give the same global ranks, so the same share of the data."""
+    data, one_node = two_process_run
+    with socket.socket() as probe:  # a free port for the rendezvous
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    args = _cli_args(tmp_path, data, "nodes", "data.batch_size=2", "trainer.devices=1", "trainer.num_nodes=2",
+                     *DDP, "trainer.max_steps=2", config=SWIN_T)
+    agents = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--nproc-per-node",
+                                "1", "--rdzv-backend", "c10d", "--rdzv-endpoint", f"127.0.0.1:{port}",
+                                "--rdzv-id", "multi-node-test", "-m", "ofmpnet.cli", "train", *args],
+                               cwd=REPO, env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+    outputs = [agent.communicate(timeout=300)[0] for agent in agents]
+    assert [agent.returncode for agent in agents] == [0, 0], "\n".join(outputs)
+    assert read_checkpoint(tmp_path / "nodes" / "checkpoints" / "last.ckpt")["global_step"] == 2
+    losses, reference = _losses(tmp_path / "nodes"), _losses(one_node)
+    assert sorted(losses) == [0, 1]
+    assert losses == {step: reference[step] for step in losses}
 
 
 def test_a_fresh_run_refuses_an_earlier_runs_checkpoints_and_overwrite_replaces_them(tmp_path: Path,
