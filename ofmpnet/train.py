@@ -376,6 +376,12 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
     if section.progress_bar:
         callbacks.append(TQDMProgressBar(refresh_rate=1))
     accelerator, precision = _hardware(section.accelerator, section.precision)
+    batch_norms = (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)
+    if (distributed and section.sync_batchnorm and accelerator == "cpu"
+            and any(isinstance(layer, batch_norms) for layer in module.modules())):
+        raise ConfigError(f"trainer.sync_batchnorm=true: {run.model.name} has BatchNorm layers, whose statistics "
+                          "torch syncs over GPU processes only; on CPU processes set trainer.sync_batchnorm=false "
+                          "(each then normalises with its own batch's statistics)")
     trainer = L.Trainer(
         accelerator=accelerator,
         devices=section.devices,

@@ -339,6 +339,15 @@ def test_two_torchrun_nodes_on_one_machine_train_as_two_processes_of_one_node(tm
     assert losses == {step: reference[step] for step in losses}
 
 
+def test_cpu_ddp_of_a_batchnorm_model_with_sync_batchnorm_is_one_line(tmp_path: Path, sim_dataset: Path, capsys):
+    args = _cli_args(tmp_path, sim_dataset, "unext", "model.name=ofmpnet_unext", "trainer.accelerator=cpu",
+                     "trainer.devices=2", config=REPO / "configs" / "small" / "ofmpnet_unext.yaml")
+    assert main(["train", *args]) == 2
+    assert ("trainer.sync_batchnorm=true: ofmpnet_unext has BatchNorm layers, whose statistics torch syncs over GPU "
+            "processes only; on CPU processes set trainer.sync_batchnorm=false") in capsys.readouterr().err
+    assert not (tmp_path / "unext" / "checkpoints").exists()
+
+
 def test_a_fresh_run_refuses_an_earlier_runs_checkpoints_and_overwrite_replaces_them(tmp_path: Path,
                                                                                       sim_dataset: Path, capsys):
     run = _config(tmp_path, sim_dataset, "used", "trainer.max_steps=1")
