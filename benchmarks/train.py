@@ -95,17 +95,19 @@ def steps_seconds(step: Callable[[Batch], None], batches: list[Batch], device: t
 
 
 def measure_training(name: str, preset: str, batches: list[Batch], device: torch.device, bf16: bool, warmup: int,
-                     steps: int) -> dict[str, float]:
-    """Seconds per optimizer step and samples per second of one model in one setting."""
+                     steps: int, compiled: bool = False) -> dict[str, float]:
+    """Seconds per optimizer step and samples per second of one model in one setting; `compiled` runs the
+    forward through `torch.compile` (its compilation falls in the warm-up steps)."""
     torch.manual_seed(0)
     model = models.create(name, preset).to(device).train()
+    forward = torch.compile(model) if compiled else model
     loss_fn = OccupancyFlowLoss()
     optimiser = torch.optim.NAdam(model.parameters(), lr=OptimizerSection().lr)
     autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
 
     def train_step(batch: Batch) -> None:
         with autocast():
-            loss = loss_fn(model(batch.inputs), batch.targets)["total"]
+            loss = loss_fn(forward(batch.inputs), batch.targets)["total"]
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), GRADIENT_CLIP)
