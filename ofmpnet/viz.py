@@ -3,7 +3,8 @@
 Per scene it writes one PNG frame per waypoint (`OUT/<scenario_id>/waypoint_<k>.png`, k from 1) and an
 animated GIF of them (`OUT/<scenario_id>.gif`); `OUT/index.html` lists the scenes with their metrics.
 
-A frame is a grid of panels: one row per `ROWS` entry, truth on the left, prediction on the right. Each
+A frame is a grid of panels: one row per `ROWS` entry, truth on the left, prediction on the right; under
+them, the scene's seven metrics at every waypoint (the frame's own column marked), then the legend. Each
 panel is the output grid as the grids store it (row 0 at the top, the SDC heading up), every cell an
 s x s block of pixels, drawn bottom-up so that the map sits under the agents:
 
@@ -21,6 +22,8 @@ s x s block of pixels, drawn bottom-up so that the map sits under the agents:
    - flow-grounded occupancy: truth, the occupancy of all vehicles, clip(observed + occluded, 0, 1);
      prediction, the true flow-origin occupancy warped by the predicted flow times the predicted
      occupancy of all vehicles: what the metrics' flow-warped AUC and IoU score.
+4. on the prediction panels only, the outline of the true occupancy that the row scores against (of all
+   vehicles for flow), so that what is predicted and what is true show at a glance in one panel.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ from ofmpnet.inference import (
     sample_batches,
 )
 from ofmpnet.losses import grounded_occupancy
-from ofmpnet.metrics import METRICS, compute_metrics
+from ofmpnet.metrics import METRICS, MetricsAccumulator
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.samples import Batch
 from ofmpnet.task import TaskConfig
@@ -87,11 +90,14 @@ ROAD_COLOURS = {
 POINT_CHANNELS = frozenset({"stop_sign", "light_unknown", "light_stop", "light_caution", "light_go"})
 HISTORY_COLOURS = ((0, (80, 125, 200)), (1, (80, 175, 120)))
 PAST_ALPHA, CURRENT_ALPHA = 0.22, 0.55
+TRUTH_OUTLINE = (90, 220, 255)  # the true occupancy's outline over a prediction: cyan, apart from the heat colours
 # Heat colour stops of occupancy probability 0 .. 1.
 HEAT_STOPS = np.array([0.0, 0.4, 0.75, 1.0])
 HEAT_COLOURS = np.array([(120, 20, 40), (220, 60, 30), (250, 150, 30), (255, 230, 90)], dtype=np.float32) / 255
 
-MARGIN, GAP, ROW_LABEL, HEADER, FOOTER = 16, 12, 26, 84, 150
+MARGIN, GAP, ROW_LABEL, HEADER, FOOTER = 16, 12, 26, 84, 172
+STRIP_LINE = 16
+STRIP = 16 + STRIP_LINE * (len(METRICS) + 1)  # a title, the waypoints, one line a metric
 
 
 # --- Colours ------------------------------------------------------------------------------------------
@@ -184,19 +190,25 @@ def flow_grounded_occupancy(origin: np.ndarray, flow: np.ndarray, observed: np.n
 class SceneView:
     """One scene on the output grid, numpy float32: the road map [C, H, W], the history occupancy
     [2, T, H, W] and, for truth and prediction, "observed", "occluded", "vehicles" (clip(observed +
-    occluded)), "grounded" (flow-grounded occupancy) [K, H, W] and "flow" [K, H, W, 2]."""
+    occluded)), "grounded" (flow-grounded occupancy) [K, H, W] and "flow" [K, H, W, 2]; and the scene's
+    challenge metrics, overall and per waypoint (`MetricsAccumulator.compute` and `compute_per_waypoint`
+    of this scene alone: None where a waypoint does not count for a metric)."""
 
     scenario_id: str
     road_map: np.ndarray
     history: np.ndarray
     truth: dict[str, np.ndarray]
     pred: dict[str, np.ndarray]
+    metrics: dict[str, float | int]
+    waypoint_metrics: list[dict[str, float | int | None]]
 
     @classmethod
     def from_grids(cls, scenario_id: str, road_map: np.ndarray, history: np.ndarray,
-                   truth: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarray]) -> SceneView:
+                   truth: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarray], task: TaskConfig) -> SceneView:
         """From the metrics' layouts of one scene: truth observed, occluded, flow-origin occupancy
-        [K, H, W, 1] and flow [K, H, W, 2]; prediction observed, occluded and flow."""
+        [K, H, W, 1] and flow [K, H, W, 2]; prediction observed, occluded and flow; scored at `task`."""
+        scores = MetricsAccumulator(task)
+        scores.update(truth, pred)
         def grids(source: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
             observed = np.asarray(source["observed_occupancy"], dtype=np.float32)[..., 0]
             occluded = np.asarray(source["occluded_occupancy"], dtype=np.float32)[..., 0]
@@ -209,7 +221,7 @@ class SceneView:
             np.asarray(truth["flow_origin_occupancy"], dtype=np.float32)[..., 0], predicted["flow"],
             predicted["observed"], predicted["occluded"])
         return cls(scenario_id, np.asarray(road_map, dtype=np.float32), np.asarray(history, dtype=np.float32),
-                   true, predicted)
+                   true, predicted, scores.compute(sync=False), scores.compute_per_waypoint(sync=False))
 
     @property
     def num_waypoints(self) -> int:
@@ -227,13 +239,18 @@ class SceneView:
         return max(float(np.hypot(*np.moveaxis(self.truth["flow"], -1, 0)).max(initial=0.0)), MIN_FLOW_SCALE)
 
     def panels(self, waypoint: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(truth, prediction) float32 RGB [H, W, 3] of every `ROWS` entry at 0-based `waypoint`."""
+        """(truth, prediction) float32 RGB [H, W, 3] of every `ROWS` entry at 0-based `waypoint`; the
+        prediction carries the outline of the truth it is scored against."""
         def panel(grids: dict[str, np.ndarray], key: str) -> np.ndarray:
             if key == "flow":
                 return render_flow(self.base, grids["flow"][waypoint], grids["vehicles"][waypoint], self.flow_scale)
             return render_occupancy(self.base, grids[key][waypoint])
 
-        return [(panel(self.truth, key), panel(self.pred, key)) for key, _, _ in ROWS]
+        def outlined(key: str) -> np.ndarray:
+            truth = self.truth["vehicles" if key == "flow" else key][waypoint] > 0.5
+            return _over(panel(self.pred, key), _rgb(TRUTH_OUTLINE), _outline(truth.astype(np.float32)))
+
+        return [(panel(self.truth, key), outlined(key)) for key, _, _ in ROWS]
 
 
 # --- Frames ------------------------------------------------------------------------------------------
@@ -255,7 +272,7 @@ class Layout:
     def size(self) -> tuple[int, int]:
         """(width, height) of the frame in pixels."""
         panel_w, panel_h = self.panel_size
-        return 2 * MARGIN + 2 * panel_w + GAP, HEADER + len(ROWS) * (ROW_LABEL + panel_h) + FOOTER
+        return 2 * MARGIN + 2 * panel_w + GAP, HEADER + len(ROWS) * (ROW_LABEL + panel_h) + STRIP + FOOTER
 
     def panel_origin(self, row: int, column: int) -> tuple[int, int]:
         """(x, y) of the top-left pixel of panel (`row`, `column`); column 0 is the truth."""
@@ -303,7 +320,8 @@ def _legend(draw: ImageDraw.ImageDraw, frame: Image.Image, top: int, flow_scale:
            ("traffic lights: stop, caution, go",
             [ROAD_COLOURS[name] for name in ("light_stop", "light_caution", "light_go")]),
            ("vehicles, past 1 s / now", [HISTORY_COLOURS[0][1]]),
-           ("pedestrians, cyclists", [HISTORY_COLOURS[1][1]]))
+           ("pedestrians, cyclists", [HISTORY_COLOURS[1][1]]),
+           ("true occupancy, over predictions", [TRUTH_OUTLINE]))
     for i, (label, colours) in enumerate(key):
         y = top + 66 + 16 * i
         for j, colour in enumerate(colours):
@@ -326,9 +344,43 @@ def _legend(draw: ImageDraw.ImageDraw, frame: Image.Image, top: int, flow_scale:
         draw.text((wheel_x + 2 * radius + 30, top + 14 + 18 * i), line, font=small, fill=text)
 
 
+def _format_metric(value: float | int | None, higher_is_better: bool) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.3f}" if higher_is_better else f"{value:.2f}"
+
+
+def _metric_strip(draw: ImageDraw.ImageDraw, top: int, width: int, view: SceneView, waypoint: int) -> None:
+    """The scene's seven metrics at every waypoint, a column a waypoint, the frame's own column boxed."""
+    small, text, dim = _font(12), (200, 200, 205), (150, 152, 160)
+    label_width = 150
+    columns = view.num_waypoints + 1  # the waypoints, then the scene's overall value
+    column_width = (width - 2 * MARGIN - label_width) // columns
+    draw.text((MARGIN, top), "this scene's metrics per waypoint (EPE in cells, lower is better; the rest higher; "
+              "-: the waypoint does not count for the metric)", font=small, fill=dim)
+    first = top + 16
+
+    def column_centre(column: int) -> int:
+        return MARGIN + label_width + column * column_width + column_width // 2
+
+    box_left = MARGIN + label_width + waypoint * column_width
+    draw.rectangle((box_left + 2, first - 1, box_left + column_width - 2, first + STRIP_LINE * (len(METRICS) + 1) - 2),
+                   outline=TRUTH_OUTLINE)
+    for column in range(view.num_waypoints):
+        draw.text((column_centre(column), first), str(column + 1), font=small, fill=text, anchor="ma")
+    draw.text((column_centre(view.num_waypoints), first), "scene", font=small, fill=text, anchor="ma")
+    for row, metric in enumerate(METRICS, start=1):
+        y = first + STRIP_LINE * row
+        draw.text((MARGIN, y), metric.label, font=small, fill=text)
+        values = [entry[metric.key] for entry in view.waypoint_metrics] + [view.metrics[metric.key]]
+        for column, value in enumerate(values):
+            draw.text((column_centre(column), y), _format_metric(value, metric.higher_is_better), font=small,
+                      fill=text, anchor="ma")
+
+
 def render_frame(view: SceneView, waypoint: int, task: TaskConfig, scale: int, label: str) -> Image.Image:
-    """The frame of 0-based `waypoint`: title, `ROWS` x (truth, prediction) panels (`Layout`), legend.
-    `label` names the prediction's model."""
+    """The frame of 0-based `waypoint`: title, `ROWS` x (truth, prediction) panels (`Layout`), the
+    metrics strip, legend. `label` names the prediction's model."""
     layout = Layout(*view.road_map.shape[1:], scale)
     frame = Image.new("RGB", layout.size, BACKGROUND)
     draw = ImageDraw.Draw(frame)
@@ -349,6 +401,7 @@ def render_frame(view: SceneView, waypoint: int, task: TaskConfig, scale: int, l
                       font=_font(12), fill=dim, anchor="ld")
         for column, panel in enumerate(panels):
             frame.paste(_upscale(panel, scale), layout.panel_origin(row, column))
+    _metric_strip(draw, layout.size[1] - FOOTER - STRIP, layout.size[0], view, waypoint)
     _legend(draw, frame, layout.size[1] - FOOTER, view.flow_scale, task)
     return frame
 
@@ -407,7 +460,7 @@ def scene_views(items: Batch, truth: Mapping[str, torch.Tensor], pred: Mapping[s
     for i, scenario_id in enumerate(items.scenario_ids):
         yield SceneView.from_grids(scenario_id, road_map[i], history[i],
                                    {key: value[i] for key, value in truth.items()},
-                                   {key: value[i] for key, value in pred.items()})
+                                   {key: value[i] for key, value in pred.items()}, config.task)
 
 
 def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike, *, scenes: int = 8,
@@ -432,12 +485,9 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
         for items in sample_batches(files, config, batch_size=min(scenes, 4), scenario_ids=scenario_ids):
             pred = predict(predictor, items.inputs)
             truth = items.targets.truth_grids()
-            for i, view in enumerate(itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows))):
-                scene_truth = {key: value[i:i + 1] for key, value in truth.items()}
-                scene_pred = {key: value[i:i + 1] for key, value in pred.items()}
-                metrics = compute_metrics(scene_truth, scene_pred, config.task)
+            for view in itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows)):
                 write_scene(out, view, config.task, scale, label)
-                rows.append((view.scenario_id, metrics))
+                rows.append((view.scenario_id, view.metrics))
                 bar.update(1)
             if len(rows) == scenes:
                 break

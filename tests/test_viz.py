@@ -114,6 +114,47 @@ def test_truth_panels_match_the_grids_with_the_map_under_the_agents(scene):
             assert (truth & road).any(), "the scene should have vehicles on the road map"
 
 
+def test_prediction_panels_carry_the_true_outline_over_the_prediction(scene):
+    view, _, _, task = scene
+    waypoint, scale = 2, 2
+    frame = np.asarray(viz.render_frame(view, waypoint, task, scale, "cv"))
+    layout = viz.Layout(task.grid_height_cells, task.grid_width_cells, scale)
+    outlined = 0
+    for row, (key, _, _) in enumerate(viz.ROWS):
+        x, y = layout.panel_origin(row, 1)
+        cells = frame[y:y + task.grid_height_cells * scale:scale, x:x + task.grid_width_cells * scale:scale]
+        truth = view.truth["vehicles" if key == "flow" else key][waypoint] > 0.5
+        edge = viz._outline(truth.astype(np.float32)) > 0
+        if key == "flow":
+            plain = viz.render_flow(view.base, view.pred["flow"][waypoint], view.pred["vehicles"][waypoint],
+                                    view.flow_scale)
+        else:
+            plain = viz.render_occupancy(view.base, view.pred[key][waypoint])
+        assert (cells[edge] == viz.TRUTH_OUTLINE).all(), key
+        np.testing.assert_array_equal(cells[~edge], viz._to_uint8(plain)[~edge], err_msg=key)
+        outlined += int(edge.sum())
+    assert outlined > 0, "the scene should have true vehicles at the waypoint"
+
+
+def test_the_metrics_strip_holds_the_scene_per_waypoint_and_boxes_the_frames_waypoint(scene):
+    view, truth, pred, task = scene
+    assert view.metrics == compute_metrics(truth, pred, task)
+    assert len(view.waypoint_metrics) == task.num_waypoints
+    for name in METRIC_NAMES:  # the scene's value is the mean over the waypoints that count for it
+        counted = [entry[name] for entry in view.waypoint_metrics if entry[name] is not None]
+        assert view.metrics[name] == pytest.approx(float(np.mean(counted)) if counted else 0.0, abs=1e-6), name
+    layout = viz.Layout(task.grid_height_cells, task.grid_width_cells, 1)
+    strip_top = layout.size[1] - viz.FOOTER - viz.STRIP
+    boxes = []
+    for waypoint in range(task.num_waypoints):
+        strip = np.asarray(viz.render_frame(view, waypoint, task, 1, "cv"))[strip_top:layout.size[1] - viz.FOOTER]
+        columns = np.flatnonzero((strip == viz.TRUTH_OUTLINE).all(-1).any(0))
+        boxes.append((columns.min(), columns.max()))
+    widths = {right - left for left, right in boxes}
+    steps = {b[0] - a[0] for a, b in zip(boxes, boxes[1:])}
+    assert len(widths) == 1 and len(steps) == 1 and steps.pop() > 0, boxes  # one box, moving a column a waypoint
+
+
 def _index_rows(page: str) -> dict[str, dict[str, str]]:
     rows = {}
     for row in re.findall(r"<tr><td>(.*?)</tr>", page, flags=re.S):
