@@ -167,6 +167,45 @@ class Throughput(Callback):
         module.log("train/samples_per_s", self._samples / max(now - self._start, 1e-9), prog_bar=True)
 
 
+class TrainingClock(Callback):
+    """Logs `val/train_seconds` at every validation: the wall seconds of the fit so far, validation excluded,
+    counted on across resumes (the callback's state is in the checkpoint), so that validation metrics can be
+    drawn against training time."""
+
+    def __init__(self) -> None:
+        self._earlier = 0.0  # seconds of the fits that a resume continues
+        self._start: float | None = None
+        self._validating = 0.0
+        self._validation_start: float | None = None
+
+    @property
+    def seconds(self) -> float:
+        if self._start is None:
+            return self._earlier
+        return self._earlier + time.perf_counter() - self._start - self._validating
+
+    def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        self._start, self._validating = time.perf_counter(), 0.0
+
+    def on_validation_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        self._validation_start = time.perf_counter()
+
+    def on_validation_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        if self._start is not None:  # within a fit
+            module.log("val/train_seconds", self.seconds - (time.perf_counter() - self._validation_start))
+
+    def on_validation_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        if self._validation_start is not None:
+            self._validating += time.perf_counter() - self._validation_start
+            self._validation_start = None
+
+    def state_dict(self) -> dict[str, float]:
+        return {"seconds": self.seconds}
+
+    def load_state_dict(self, state_dict: dict[str, float]) -> None:
+        self._earlier = float(state_dict["seconds"])
+
+
 class LastCheckpoint(ModelCheckpoint):
     """`last.ckpt`: every `every_n_steps`, at every epoch's end, and after the batch on which max_steps or
     max_time stops the run, so that the final state is a resumable checkpoint too (one saved after `fit`
@@ -371,7 +410,7 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
                            enable_version_counter=False)
     distributed = _world_size(section) > 1
     callbacks: list[Callback] = [
-        data.position, Throughput(), LearningRateMonitor(logging_interval="step"), last, best,
+        data.position, Throughput(), TrainingClock(), LearningRateMonitor(logging_interval="step"), last, best,
     ]
     if section.progress_bar:
         callbacks.append(TQDMProgressBar(refresh_rate=1))

@@ -40,14 +40,18 @@ def _config(tmp_path: Path, data: Path, name: str, *overrides: str):
     ])
 
 
-def _losses(run_dir: Path) -> dict[int, float]:
-    """step -> logged training loss, from the run's metrics.csv files (one per start or resume)."""
-    losses = {}
+def _logged(run_dir: Path, key: str) -> dict[int, float]:
+    """step -> logged `key`, from the run's metrics.csv files (one per start or resume)."""
+    values = {}
     for path in sorted((run_dir / "csv").glob("version_*/metrics.csv")):
         with open(path) as file:
-            losses.update({int(row["step"]): float(row["train/loss"]) for row in csv.DictReader(file)
-                           if row.get("train/loss")})
-    return losses
+            values.update({int(row["step"]): float(row[key]) for row in csv.DictReader(file) if row.get(key)})
+    return values
+
+
+def _losses(run_dir: Path) -> dict[int, float]:
+    """step -> logged training loss."""
+    return _logged(run_dir, "train/loss")
 
 
 def _state(path: Path) -> dict:
@@ -122,6 +126,20 @@ def test_resume_mid_epoch_is_exact(tmp_path: Path, sim_dataset: Path):
     events.Reload()
     assert {"train/loss", "val/vehicles_flow_warped_occupancy_auc", "lr-NAdam"} <= set(events.Tags()["scalars"])
     assert len(events.Tags()["images"]) == 1  # one validation scene rendered, at each validation
+
+
+def test_validations_log_the_training_seconds_so_far_across_a_resume(tmp_path: Path, sim_dataset: Path):
+    run = _config(tmp_path, sim_dataset, "clock", "trainer.max_steps=4", "trainer.val_check_interval=2")
+    started = time.monotonic()
+    train(run)
+    first_fit = time.monotonic() - started
+    train(_config(tmp_path, sim_dataset, "clock", "trainer.max_steps=6", "trainer.val_check_interval=2"), resume=True)
+    seconds = _logged(run.run_dir, "val/train_seconds")
+    assert sorted(seconds) == sorted(_logged(run.run_dir, "val/vehicles_flow_warped_occupancy_auc"))
+    assert len(seconds) == 3, seconds  # at steps 2, 4 and, after the resume, 6
+    values = [seconds[step] for step in sorted(seconds)]
+    assert 0 < values[0] < values[1] < values[2], values  # the resumed fit counts on
+    assert values[1] < first_fit
 
 
 def test_checkpoint_loads_for_inference_and_refuses_code(tmp_path: Path, sim_dataset: Path):
