@@ -97,13 +97,15 @@ class Batch:
 
     - targets: None where they were not asked for (prediction);
     - consumers: int64 [B], the `SceneShards` consumer that delivered each sample (training, for exact
-      resume); None elsewhere.
+      resume), and records: int64 [B, 2], where each sample's record is (file index, record index; for
+      prediction in record order): a tagged `SceneShards`' only, else None.
     """
 
     scenario_ids: list[str]
     inputs: ModelInputs
     targets: Targets | None = None
     consumers: torch.Tensor | None = None
+    records: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.scenario_ids)
@@ -132,10 +134,11 @@ def build_sample(scenes: Scene | Sequence[Scene], config: FeatureConfig, with_ta
 
 def collate(items: Sequence[Batch | Tagged]) -> Batch:
     """DataLoader's `collate_fn`: Batches (or the `Tagged` Batches of a tagged SceneShards, whose
-    consumers are kept) joined into one."""
-    consumers = None
+    consumers and record positions are kept) joined into one."""
+    consumers = records = None
     if isinstance(items[0], Tagged):
         consumers = torch.tensor([item.consumer for item in items], dtype=torch.int64)
+        records = torch.tensor([(item.file, item.record) for item in items], dtype=torch.int64)
         items = [item.item for item in items]
     targets = [batch.targets for batch in items]
     return Batch(
@@ -143,6 +146,7 @@ def collate(items: Sequence[Batch | Tagged]) -> Batch:
         inputs=ModelInputs.cat([batch.inputs for batch in items]),
         targets=None if targets[0] is None else Targets.cat(targets),
         consumers=consumers,
+        records=records,
     )
 
 

@@ -107,7 +107,7 @@ def _iterate(
     files: list[str], compression: Compression, config: ConversionConfig | None, policy: ErrorPolicy
 ) -> Iterator[Scene]:
     for path in files:
-        yield from scenes_of_file(path, compression=compression, config=config, policy=policy)
+        yield from (scene for _, scene in scenes_of_file(path, compression=compression, config=config, policy=policy))
 
 
 def scenes_of_file(
@@ -117,9 +117,9 @@ def scenes_of_file(
     config: ConversionConfig | None,
     policy: ErrorPolicy,
     wanted: Callable[[int], bool] | None = None,
-) -> Iterator[Scene]:
-    """The Scenes of one TFRecord file, errors handed to `policy`; records whose index `wanted` rejects
-    are framed (CRC-checked) but not parsed."""
+) -> Iterator[tuple[int, Scene]]:
+    """(record index, Scene) of each record of one TFRecord file, errors handed to `policy`; records whose
+    index `wanted` rejects are framed (CRC-checked) but not parsed."""
     if os.path.getsize(path) == 0:
         # A valid TFRecord file of no records, but as a data shard almost surely a failed copy.
         policy.handle(RecordError("empty file (0 bytes, no records)", path=path), count=False)
@@ -133,7 +133,7 @@ def scenes_of_file(
             except OfmpnetDataError as error:
                 policy.handle(error.locate(path, record.index, record.offset))
                 continue
-            yield scene
+            yield record.index, scene
 
 
 def read_scenes(

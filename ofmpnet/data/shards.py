@@ -33,6 +33,9 @@ from ofmpnet.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
+Located = tuple[int, int, Scene]  # (index of its file in `SceneShards.files`, index of its record there, Scene)
+
+
 class _SharePolicy(ErrorPolicy):
     """Skip policy of one consumer in record mode: logs and counts only the errors of its own records,
     so a corrupt region that every consumer reads past is counted once over all of them."""
@@ -50,7 +53,8 @@ class SceneShards(IterableDataset):
     """The Scenes of record files, each once per epoch over all DataLoader workers and DDP ranks.
 
     - `transform`: applied to each Scene in the worker (e.g. `samples.SampleBuilder`); None yields raw Scenes.
-    - `tagged`: items come as `Tagged(consumer, scenario_id, item)`, for the trainer's exact resume.
+    - `tagged`: items come as `Tagged(consumer, scenario_id, item, file, record)`, for the trainer's exact
+      resume and for putting ranks' predictions back in record order.
     - `scenario_ids`: only these scenes (the others are parsed and passed over), for evaluation and
       prediction; `plan`, which counts records, refuses a selection.
     - `shuffle`: each consumer's file order (or, in record split, the file order) is shuffled per epoch
@@ -221,17 +225,17 @@ class SceneShards(IterableDataset):
         consumer, consumers = self._consumer()
         quota = None if self.quotas is None else self.quotas[consumer]
         done = self.resume_from.get(consumer, 0)
-        def one_pass() -> Iterator[Scene]:
+        def one_pass() -> Iterator[Located]:
             return self._pass(consumer, consumers)
 
         scenes = one_pass() if quota is None else itertools.islice(_endless(one_pass, consumer), quota)
-        for scene in itertools.islice(scenes, done, None):
+        for file, record, scene in itertools.islice(scenes, done, None):
             if self.scenario_ids is not None and scene.scenario_id not in self.scenario_ids:
                 continue
             item = scene if self.transform is None else self.transform(scene)
-            yield Tagged(consumer, scene.scenario_id, item) if self.tagged else item
+            yield Tagged(consumer, scene.scenario_id, item, file, record) if self.tagged else item
 
-    def _pass(self, consumer: int, consumers: int) -> Iterator[Scene]:
+    def _pass(self, consumer: int, consumers: int) -> Iterator[Located]:
         """One pass over this consumer's Scenes, shuffled as configured."""
         scenes = self._scenes(consumer, consumers)
         if self.shuffle_buffer > 1:
@@ -239,7 +243,7 @@ class SceneShards(IterableDataset):
             scenes = _buffer_shuffle(scenes, self.shuffle_buffer, rng)
         return scenes
 
-    def _scenes(self, consumer: int, consumers: int) -> Iterator[Scene]:
+    def _scenes(self, consumer: int, consumers: int) -> Iterator[Located]:
         """This consumer's Scenes, in its epoch file order; logs a summary when done."""
         shares = self.consumer_files(consumers)
         files = list(range(len(self.files))) if shares is None else shares[consumer]
@@ -251,10 +255,10 @@ class SceneShards(IterableDataset):
                 return shares is not None or (index + file) % consumers == consumer
 
             policy = _SharePolicy(owns)
-            for scene in scenes_of_file(self.files[file], compression=self.compression, config=self.conversion,
-                                        policy=policy, wanted=owns):
+            for record, scene in scenes_of_file(self.files[file], compression=self.compression,
+                                                config=self.conversion, policy=policy, wanted=owns):
                 count += 1
-                yield scene
+                yield file, record, scene
             self.skipped += policy.skipped
         level = logging.WARNING if self.skipped else logging.INFO
         logger.log(level, "consumer %d of %d, epoch %d: %d scenes read, %d records skipped (%s split)",
@@ -262,11 +266,14 @@ class SceneShards(IterableDataset):
 
 
 class Tagged(NamedTuple):
-    """An item of a `tagged` SceneShards: which consumer made it, from which scenario."""
+    """An item of a `tagged` SceneShards: which consumer made it, from which scenario, and where its record
+    is: the index of its file in `SceneShards.files` and its index in that file."""
 
     consumer: int
     scenario_id: str
     item: Any
+    file: int
+    record: int
 
 
 def _balanced(files: Iterable[int], counts: Sequence[int], parts: int) -> list[list[int]]:
@@ -281,7 +288,7 @@ def _balanced(files: Iterable[int], counts: Sequence[int], parts: int) -> list[l
     return [sorted(share) for share in shares]
 
 
-def _endless(passes: Callable[[], Iterator[Scene]], consumer: int) -> Iterator[Scene]:
+def _endless(passes: Callable[[], Iterator[Located]], consumer: int) -> Iterator[Located]:
     """Pass after pass of a consumer's Scenes, for as long as the caller takes (a DDP quota to fill)."""
     for repeat in itertools.count():
         if repeat:
@@ -295,9 +302,9 @@ def _endless(passes: Callable[[], Iterator[Scene]], consumer: int) -> Iterator[S
             raise RuntimeError(f"consumer {consumer} has no readable scenes to fill its DDP quota")
 
 
-def _buffer_shuffle(items: Iterator[Scene], size: int, rng: np.random.Generator) -> Iterator[Scene]:
+def _buffer_shuffle(items: Iterator[Located], size: int, rng: np.random.Generator) -> Iterator[Located]:
     """Yields `items` in a random order via a buffer of `size`: each new item replaces a random one out."""
-    buffer: list[Scene] = []
+    buffer: list[Located] = []
     for item in items:
         if len(buffer) < size:
             buffer.append(item)

@@ -142,6 +142,20 @@ def test_a_scenario_id_selection_yields_only_those_scenes_and_cannot_be_planned(
         dataset.plan(batch_size=2, num_workers=0)
 
 
+@pytest.mark.parametrize("layout", ["many_files", "one_file"])
+@pytest.mark.parametrize("world_size, num_workers", [(1, 0), (2, 0), (2, 2)])
+def test_tagged_items_say_where_their_records_are(request: pytest.FixtureRequest, layout: str, world_size: int,
+                                                  num_workers: int):
+    pattern, ids = request.getfixturevalue(layout)
+    per_file = 11 if layout == "one_file" else 2
+    items = []
+    for rank in range(world_size):
+        dataset = SceneShards(pattern, shuffle=True, shuffle_buffer=4, rank=rank, world_size=world_size, tagged=True)
+        items += DataLoader(dataset, batch_size=None, num_workers=num_workers)
+    assert sorted((item.file, item.record) for item in items) == [divmod(i, per_file) for i in range(len(ids))]
+    assert all(item.scenario_id == ids[item.file * per_file + item.record] == item.item.scenario_id for item in items)
+
+
 @pytest.mark.parametrize("world_size, num_workers", [(1, 0), (1, 2), (2, 2)])
 def test_batches_counts_what_a_loader_yields_without_quotas(one_file: tuple[str, list[str]], world_size: int,
                                                            num_workers: int):
