@@ -6,8 +6,8 @@ Protocol: the challenge's. Every scene is scored alone and each metric is averag
 (`MetricsAccumulator`'s default). A per-waypoint value is the mean over the scenes in which that
 waypoint counts for the metric, as `compute_metrics` counts waypoints (see
 `MetricsAccumulator.compute_per_waypoint`); each per-waypoint entry also says over how many scenes.
-Several GPUs: `torchrun --nproc-per-node G -m
-ofmpnet.cli evaluate ...` splits the scenes across them and reduces the metrics' states.
+Several GPUs: `torchrun --nproc-per-node G -m ofmpnet.cli evaluate ...` splits the scenes across them
+and reduces the metrics' states; each row says how many processes scored it (`processes`).
 
 Task config: every model predicts on the grid of its own task (`model.feature_config.task`), and the
 truth is built at that task, so all models of one table must share it; `config`, when given, is
@@ -17,6 +17,7 @@ A result row (`evaluate_models`, `metrics.json` is a list of them), JSON-ready:
 
     {"name": "ofmpnet_swin_t (best)", "model": "ofmpnet_swin_t", "source": "runs/x/best.ckpt",
      <the 7 METRIC_NAMES>: float, <the 3 COUNT_NAMES>: int (summed over scenes), "num_scenes": int,
+     "processes": int (1, or the torchrun world size),
      "per_waypoint": [{<the 7 METRIC_NAMES>: float | None (no scene counts it), <the 3 WAYPOINT_COUNT_NAMES>: int},
                       ...one per waypoint]}
 
@@ -51,6 +52,7 @@ from ofmpnet.inference import (
     model_from_checkpoint,
     model_spec,
     predict,
+    rank_and_world_size,
     sample_batches,
 )
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
@@ -160,7 +162,7 @@ def _score(
     description = ", ".join(candidate.name for candidate in group)
     with tqdm(total=len(scenario_ids) if scenario_ids else None, desc=description, unit="scene",
               disable=not progress) as bar:
-        rank, world_size = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+        rank, world_size = rank_and_world_size()
         for batch in sample_batches(files, features, batch_size=batch_size, num_workers=num_workers,
                                    scenario_ids=scenario_ids, rank=rank, world_size=world_size):
             truth = batch.targets.truth_grids()
@@ -168,8 +170,8 @@ def _score(
                 accumulator.update(truth, predict(candidate.predictor, batch.inputs))
             seen.update(batch.scenario_ids)
             bar.update(len(batch.scenario_ids))
-    if dist.is_initialized():  # every rank reports the whole selection
-        shares: list[set[str] | None] = [None] * dist.get_world_size()
+    if world_size > 1:  # every rank reports the whole selection
+        shares: list[set[str] | None] = [None] * world_size
         dist.all_gather_object(shares, seen)
         seen = set().union(*shares)
     return seen
@@ -236,7 +238,7 @@ def _result_row(candidate: _Candidate, accumulator: MetricsAccumulator) -> dict[
     """The row of one evaluated model."""
     return {
         "name": candidate.name, "model": candidate.model_name, "source": candidate.source,
-        **accumulator.compute(), "num_scenes": accumulator.num_scenes(),
+        **accumulator.compute(), "num_scenes": accumulator.num_scenes(), "processes": rank_and_world_size()[1],
         "per_waypoint": accumulator.compute_per_waypoint(),
     }
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from ofmpnet import models
@@ -132,6 +133,12 @@ def read_scenario_ids(path: str | os.PathLike) -> frozenset[str]:
     return frozenset(lines)
 
 
+def rank_and_world_size() -> tuple[int, int]:
+    """This process's rank and the number of processes: torch.distributed's when it is initialised (under
+    torchrun), else (0, 1)."""
+    return (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+
+
 def sample_batches(
     data: PathSpec,
     config: FeatureConfig,
@@ -142,12 +149,13 @@ def sample_batches(
     with_targets: bool = True,
     rank: int = 0,
     world_size: int = 1,
+    tagged: bool = False,
 ) -> Iterator[Batch]:
     """Batches of every scene of `data` (record paths or globs) in file order, built at `config` in
     `num_workers` DataLoader workers; only the scenes in `scenario_ids` when given; with `world_size` > 1,
-    this rank's share (`SceneShards`' split). Corrupt records are skipped and counted (logged by
-    `SceneShards`)."""
+    this rank's share (`SceneShards`' split); `tagged`: with their `consumers` and `records` (where each
+    scene's record is). Corrupt records are skipped and counted (logged by `SceneShards`)."""
     builder = SampleBuilder(config, with_targets=with_targets)
-    dataset = SceneShards(data, builder, rank=rank, world_size=world_size, scenario_ids=scenario_ids)
+    dataset = SceneShards(data, builder, rank=rank, world_size=world_size, scenario_ids=scenario_ids, tagged=tagged)
     dataset.prepare_for_workers(num_workers)
     yield from DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)

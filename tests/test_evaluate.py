@@ -30,7 +30,7 @@ OFFICIAL_KEYS = (
     "vehicles_observed_auc", "vehicles_occluded_auc", "vehicles_observed_iou", "vehicles_occluded_iou",
     "vehicles_flow_epe", "vehicles_flow_warped_occupancy_auc", "vehicles_flow_warped_occupancy_iou",
 )
-ROW_KEYS = {"name", "model", "source", *OFFICIAL_KEYS, *COUNT_NAMES, "num_scenes", "per_waypoint"}
+ROW_KEYS = {"name", "model", "source", *OFFICIAL_KEYS, *COUNT_NAMES, "num_scenes", "processes", "per_waypoint"}
 WOMD_RECORDS = ("motion_data_one_example.tfrecord", "motion_data_one_scenario.tfrecord")
 
 
@@ -200,15 +200,17 @@ def test_two_torchrun_processes_give_the_single_process_rows(sim_dataset: Path, 
     assert result.returncode == 0, result.stdout + result.stderr
     single = json.loads((tmp_path / "one" / "metrics.json").read_text())
     split = json.loads((tmp_path / "two" / "metrics.json").read_text())
-    assert [row["num_scenes"] for row in split] == [6, 6]
-    # cv is exact whatever the batching; the network's logits move by float rounding with the batch size.
-    for one, two, tolerance in zip(single, split, (1e-4, 1e-9)):
+    assert [row["num_scenes"] for row in split] == [row["num_scenes"] for row in single] == [6, 6]
+    assert [row["processes"] for row in split] == [2, 2] and [row["processes"] for row in single] == [1, 1]
+    # The network's logits move by float rounding with the batch size; cv is exact whatever the batching.
+    for one, two in zip(single, split, strict=True):
+        assert two.keys() == one.keys()
         for name in METRIC_NAMES:
-            assert two[name] == pytest.approx(one[name], rel=tolerance), name
-        for waypoint_one, waypoint_two in zip(one["per_waypoint"], two["per_waypoint"]):
+            assert two[name] == pytest.approx(one[name], rel=0, abs=1e-6), name
+        for waypoint_one, waypoint_two in zip(one["per_waypoint"], two["per_waypoint"], strict=True):
             assert waypoint_two.keys() == waypoint_one.keys()
             for name, value in waypoint_one.items():  # None: no scene defines the metric at that waypoint
-                assert waypoint_two[name] == (None if value is None else pytest.approx(value, rel=tolerance)), name
+                assert waypoint_two[name] == (None if value is None else pytest.approx(value, rel=0, abs=1e-6)), name
 
 
 def test_two_checkpoints_of_one_name_get_their_run_folders_in_their_rows(sim_dataset: Path, small_checkpoint: Path,

@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-
-import torch
-import torch.distributed as dist
 
 from ofmpnet.commands.options import (
     add_data,
@@ -15,10 +11,11 @@ from ofmpnet.commands.options import (
     add_scenario_ids,
     add_task,
     device_of,
+    process_group,
 )
 from ofmpnet.errors import UsageError
 from ofmpnet.evaluate import evaluate_models, format_report, write_results
-from ofmpnet.inference import read_scenario_ids
+from ofmpnet.inference import rank_and_world_size, read_scenario_ids
 
 HELP = "the seven Waymo metrics of models over a data set, as one table"
 
@@ -40,26 +37,16 @@ def run(args: argparse.Namespace) -> int:
     and writes the whole result."""
     if not args.sources:
         raise UsageError("evaluate needs --checkpoint CKPT or --model NAME (each repeatable)")
-    device = device_of(args)
-    distributed = int(os.environ.get("WORLD_SIZE", 1)) > 1
-    if distributed:
-        cuda = torch.device(device).type == "cuda"
-        if cuda:
-            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-            torch.cuda.set_device(device)
-        dist.init_process_group("nccl" if cuda else "gloo")
-    try:
+    with process_group(device_of(args)) as device:
+        first = rank_and_world_size()[0] == 0
         rows = evaluate_models(
             args.sources, args.data, names=args.names, config=args.task, preset=args.preset,
             scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
             batch_size=args.batch_size, num_workers=args.workers, device=device, precision=args.precision,
-            progress=not args.quiet and (not distributed or dist.get_rank() == 0),
+            progress=not args.quiet and first,
         )
-        if not distributed or dist.get_rank() == 0:
+        if first:
             print(format_report(rows))
             if args.out:
                 write_results(rows, args.out)
-    finally:
-        if distributed:
-            dist.destroy_process_group()
     return 0

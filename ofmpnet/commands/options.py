@@ -1,12 +1,16 @@
 """The options that several commands share, declared once: where a model comes from, which data, which
-scenes, which task file, and the runtime (device, workers, batch size, progress)."""
+scenes, which task file, and the runtime (device, workers, batch size, progress); and the process group
+of the commands that torchrun may launch as several processes."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+from collections.abc import Iterator
 
 import torch
+import torch.distributed as dist
 
 from ofmpnet import models
 from ofmpnet.errors import UsageError
@@ -111,3 +115,22 @@ def device_of(args: argparse.Namespace) -> str:
     if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
         raise UsageError(f"--device {args.device}: this machine has CUDA devices 0 to {torch.cuda.device_count() - 1}")
     return args.device
+
+
+@contextlib.contextmanager
+def process_group(device: str) -> Iterator[str]:
+    """Yields the device this process runs on. Launched by torchrun (WORLD_SIZE > 1), it joins the process
+    group for the block (nccl on this process's GPU, LOCAL_RANK, when `device` is CUDA; else gloo) and
+    leaves it after; one process: `device`, and no group."""
+    if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
+        yield device
+        return
+    cuda = torch.device(device).type == "cuda"
+    if cuda:
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+        torch.cuda.set_device(device)
+    dist.init_process_group("nccl" if cuda else "gloo")
+    try:
+        yield device
+    finally:
+        dist.destroy_process_group()
