@@ -30,6 +30,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
+import torch.distributed as dist
 import yaml
 from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError
@@ -37,10 +38,12 @@ from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import expand_paths
-from ofmpnet.errors import SubmissionError
+from ofmpnet.errors import OfmpnetError, SubmissionError
+from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
     Predictor,
     predict,
+    rank_and_world_size,
     sample_batches,
 )
 from ofmpnet.metrics import PRED_KEYS
@@ -226,6 +229,9 @@ def decode_scenario(prediction: submission_pb2.ScenarioPrediction,
 
 # Writing.
 
+_Predictions = list[tuple[int, submission_pb2.ScenarioPrediction]]  # (record index in its file, prediction)
+
+
 def write_submission(
     model: OccupancyFlowModel,
     data: str | os.PathLike | Iterable[str | os.PathLike],
@@ -240,9 +246,14 @@ def write_submission(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Writes OUT/`shard_name(i, K)` for the i-th of the K sorted input files (paths or globs): `metadata`
-    plus the model's predictions of its scenes (only those in `scenario_ids` when given). Each shard is
-    written atomically, so an error leaves complete shards only. Returns a summary: shards, scenarios,
-    requested ids not found (counted, and logged; `check_submission` judges the result)."""
+    plus the model's predictions of its scenes (only those in `scenario_ids` when given), in the file's
+    record order. Each shard is written atomically, so an error leaves complete shards only. Returns a
+    summary: shards, scenarios, requested ids not found (counted, and logged; `check_submission` judges
+    the result).
+
+    Under torchrun (torch.distributed initialised), every rank predicts its share of each file's scenes
+    (`SceneShards`' split) and the first gathers them, file by file, and writes the shards one process
+    would write; every rank returns the same summary and raises the same errors."""
     task = model.feature_config.task
     if task != CHALLENGE_TASK and not allow_any_task:
         differ = ", ".join(f"{name}={getattr(task, name)} (challenge: {getattr(CHALLENGE_TASK, name)})"
@@ -253,37 +264,88 @@ def write_submission(
     predictor = Predictor(model, precision)
     out = Path(out)
     names = [shard_name(i, len(files)) for i in range(len(files))]
-    stale = sorted(path.name for path in out.glob(f"{SHARD_PREFIX}*") if path.name not in names) if out.is_dir() else []
-    if stale:
-        raise SubmissionError(f"{out} holds shards of another submission ({stale[0]}, ...): use an empty folder")
+    rank, world_size = rank_and_world_size()
+    stale = [_stale_shards(out, names) if rank == 0 else None]
+    if world_size > 1:  # the first rank writes the shards: its folder decides, on every rank
+        dist.broadcast_object_list(stale, src=0)
+    if stale[0]:
+        raise SubmissionError(f"{out} holds shards of another submission ({stale[0][0]}, ...): use an empty folder")
     found: set[str] = set()
     written = 0
     with tqdm(total=len(scenario_ids) if scenario_ids else None, desc="predict", unit="scene",
               disable=not progress) as bar:
         for path, name in zip(files, names):
-            submission = submission_pb2.ChallengeSubmission()
-            submission.CopyFrom(metadata)
-            for batch in sample_batches(path, model.feature_config, batch_size=batch_size, num_workers=num_workers,
-                                       scenario_ids=scenario_ids, with_targets=False):
-                grids = {key: value.cpu().numpy() for key, value in predict(predictor, batch.inputs).items()}
-                for j, scenario_id in enumerate(batch.scenario_ids):
-                    submission.scenario_predictions.append(
-                        encode_scenario(scenario_id, {key: value[j] for key, value in grids.items()}))
-                found.update(batch.scenario_ids)
-                written += len(batch.scenario_ids)
-                bar.update(len(batch.scenario_ids))
-            with atomic_path(out / name) as temp:
-                temp.write_bytes(submission.SerializeToString())
+            failure: OfmpnetError | None = None
+            predictions: _Predictions = []
+            try:
+                predictions = _predict_file(predictor, path, model.feature_config, scenario_ids, batch_size,
+                                            num_workers, rank, world_size, bar)
+            except OfmpnetError as error:  # raised below, on every rank
+                failure = error
+            ids = [prediction.scenario_id for _, prediction in predictions]
+            if world_size > 1:
+                own = len(ids)
+                predictions, ids, failure = _merge_ranks(predictions, failure)
+                bar.update(len(ids) - own)
+            if failure is not None:
+                raise failure
+            found.update(ids)
+            written += len(ids)
+            if rank == 0:
+                submission = submission_pb2.ChallengeSubmission()
+                submission.CopyFrom(metadata)
+                ordered = sorted(predictions, key=lambda item: item[0])  # the ranks' shares back in record order
+                submission.scenario_predictions.extend(prediction for _, prediction in ordered)
+                with atomic_path(out / name) as temp:
+                    temp.write_bytes(submission.SerializeToString())
     if not written:  # shards with no scenario would only be rejected by the server
-        for name in names:
-            (out / name).unlink(missing_ok=True)
+        if rank == 0:
+            for name in names:
+                (out / name).unlink(missing_ok=True)
         data_text = files[0] if len(files) == 1 else f"the {len(files)} files from {files[0]} on"
         wanted = f"none of the {len(scenario_ids)} listed scenario ids is" if scenario_ids else "no scene is"
         raise SubmissionError(f"{wanted} in {data_text}: nothing to submit")
     missing = len(scenario_ids - found) if scenario_ids else 0
-    if missing:
+    if missing and rank == 0:
         logger.warning("%d of the %d requested scenario ids are not in the data", missing, len(scenario_ids))
     return {"shards": len(files), "scenarios": written, "missing": missing, "out": str(out)}
+
+
+def _stale_shards(out: Path, names: Sequence[str]) -> list[str]:
+    """The shard files in `out` that are not among `names`: another submission's."""
+    return sorted(path.name for path in out.glob(f"{SHARD_PREFIX}*") if path.name not in names) if out.is_dir() else []
+
+
+def _predict_file(predictor: Predictor, path: str, features: FeatureConfig, scenario_ids: frozenset[str] | None,
+                  batch_size: int, num_workers: int, rank: int, world_size: int, bar: tqdm) -> _Predictions:
+    """This rank's share of the (selected) scenes of one file, predicted and encoded, with their record
+    indices."""
+    predictions: _Predictions = []
+    for batch in sample_batches(path, features, batch_size=batch_size, num_workers=num_workers,
+                               scenario_ids=scenario_ids, with_targets=False, rank=rank, world_size=world_size,
+                               tagged=True):
+        grids = {key: value.cpu().numpy() for key, value in predict(predictor, batch.inputs).items()}
+        for j, scenario_id in enumerate(batch.scenario_ids):
+            predictions.append((int(batch.records[j, 1]),
+                                encode_scenario(scenario_id, {key: value[j] for key, value in grids.items()})))
+        bar.update(len(batch))
+    return predictions
+
+
+def _merge_ranks(predictions: _Predictions, failure: OfmpnetError | None,
+                 ) -> tuple[_Predictions, list[str], OfmpnetError | None]:
+    """One file's predictions of every rank, on the first (the others keep none); and, on every rank, the
+    scenario ids of them all and the error of the first rank that failed, if any (then nothing is gathered)."""
+    world_size = dist.get_world_size()
+    statuses: list[tuple[OfmpnetError | None, list[str]] | None] = [None] * world_size
+    dist.all_gather_object(statuses, (failure, [prediction.scenario_id for _, prediction in predictions]))
+    ids = [scenario_id for _, share in statuses for scenario_id in share]
+    failure = next((error for error, _ in statuses if error is not None), None)
+    if failure is not None:
+        return [], ids, failure
+    shares: list[_Predictions | None] | None = [None] * world_size if dist.get_rank() == 0 else None
+    dist.gather_object(predictions, shares, dst=0)
+    return ([item for share in shares for item in share] if shares is not None else []), ids, None
 
 
 def pack_submission(folder: str | os.PathLike, archive: str | os.PathLike) -> list[str]:

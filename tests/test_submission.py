@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 import tarfile
 import zlib
 from pathlib import Path
@@ -284,6 +287,72 @@ def test_round_trip_loses_only_the_quantisation(sim_dataset, small_checkpoint, t
     for name in METRIC_NAMES:
         assert abs(before[name] - after[name]) <= tolerances.get(name, 0.01), (name, before[name], after[name])
     assert before["num_waypoints_with_flow"] == after["num_waypoints_with_flow"]
+
+
+# Several processes.
+
+def test_two_torchrun_processes_write_the_single_process_submission(sim_dataset, small_checkpoint, tmp_path):
+    # 2 files of 3 scenes, batches of 2: the ranks get 2 and 1 scenes of the first file; the listed ids leave
+    # out the second file's record 1, rank 1's only scene there, and add one that no file holds.
+    files = sorted((sim_dataset / "tf_example" / "validation").glob("*"))
+    scenes = [[scene.scenario_id for scene in read_scenes(path)] for path in files]
+    assert [len(ids) for ids in scenes] == [3, 3]
+    wanted = [*scenes[0], scenes[1][0], scenes[1][2]]
+    (tmp_path / "ids.txt").write_text("\n".join([*wanted, "not-in-the-data"]) + "\n")
+    args = ["predict", "--checkpoint", str(small_checkpoint), "--data", str(files[0].parent / "*"),
+            "--scenario-ids", str(tmp_path / "ids.txt"), "--metadata", str(EXAMPLE_METADATA), "--allow-any-task",
+            "--batch-size", "2", "--device", "cpu", "--quiet"]
+    environment = {**os.environ, "OMP_NUM_THREADS": "1"}  # as torchrun sets it: the same float rounding
+    one = subprocess.run([sys.executable, "-m", "ofmpnet.cli", *args, "--out", str(tmp_path / "one"),
+                          "--archive", str(tmp_path / "one.tar.gz")], env=environment, capture_output=True,
+                         text=True, timeout=300)
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                          "29518", "-m", "ofmpnet.cli", *args, "--out", str(tmp_path / "two"),
+                          "--archive", str(tmp_path / "two.tar.gz")], env=environment, capture_output=True,
+                         text=True, timeout=300)
+    assert two.returncode == 0, two.stdout + two.stderr
+    summaries = [json.loads(line) for line in two.stdout.splitlines() if line.startswith("{")]
+    assert len(summaries) == 1  # printed by the first rank only
+    assert summaries[0] | {"out": None, "archive": None} == json.loads(one.stdout) | {"out": None, "archive": None}
+    assert summaries[0]["scenarios"] == 5 and summaries[0]["missing"] == 1  # over both ranks' scenes
+
+    task = load_model(small_checkpoint).feature_config.task
+    (tmp_path / "wanted.txt").write_text("\n".join(wanted) + "\n")
+    assert main(["submit", "--check", str(tmp_path / "two.tar.gz"), "--scenario-ids", str(tmp_path / "wanted.txt"),
+                 "--task", str(task_yaml(tmp_path / "task.yaml", task))]) == 0
+    for name in (shard_name(0, 2), shard_name(1, 2)):  # the scenes in record order, as one process writes them
+        shard_one, shard_two = (submission_pb2.ChallengeSubmission.FromString((tmp_path / run / name).read_bytes())
+                                for run in ("one", "two"))
+        assert [p.scenario_id for p in shard_two.scenario_predictions] == [
+            p.scenario_id for p in shard_one.scenario_predictions]
+    single, split = read_submission(tmp_path / "one.tar.gz", task), read_submission(tmp_path / "two.tar.gz", task)
+    assert sorted(split) == sorted(single) == sorted(wanted)
+    for scenario_id, grids in single.items():
+        for key, value in grids.items():
+            assert np.array_equal(split[scenario_id][key], value), (scenario_id, key)
+
+
+@pytest.mark.parametrize("case, message", [("stale", "holds shards of another submission"),
+                                           ("nothing listed", "none of the 1 listed scenario ids is in")])
+def test_two_torchrun_processes_refuse_alike(case, message, sim_dataset, tmp_path):
+    (tmp_path / "ids.txt").write_text("not-in-the-data\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    stale = [shard_name(0, 5)] if case == "stale" else []
+    for name in stale:
+        (out / name).write_bytes(b"")
+    args = {"stale": [], "nothing listed": ["--scenario-ids", str(tmp_path / "ids.txt")]}[case]
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29519",
+               "-m", "ofmpnet.cli", "predict", "--model", "cv", "--preset", "small", "--allow-any-task",
+               "--data", str(sim_dataset / "tf_example" / "testing" / "*"), "--out", str(out),
+               "--metadata", str(EXAMPLE_METADATA), "--device", "cpu", "--quiet", *args]
+    result = subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode != 0
+    # Said by each rank: one left waiting in a collective would be stopped by torchrun, saying nothing.
+    assert (result.stdout + result.stderr).count(message) == 2, result.stdout + result.stderr
+    assert sorted(path.name for path in out.iterdir()) == stale
 
 
 # --check finds what is wrong.

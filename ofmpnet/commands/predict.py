@@ -1,4 +1,5 @@
-"""`ofmpnet predict`: a model's predictions of a split as challenge submission shards (`ofmpnet.submission`)."""
+"""`ofmpnet predict`: a model's predictions of a split as challenge submission shards (`ofmpnet.submission`),
+in one process or, launched by torchrun, split over several."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ from ofmpnet.commands.options import (
     add_scenario_ids,
     boolean,
     device_of,
+    process_group,
 )
-from ofmpnet.inference import load_model, read_scenario_ids
+from ofmpnet.inference import load_model, rank_and_world_size, read_scenario_ids
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.submission import (
     METADATA_FIELDS,
@@ -48,18 +50,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Writes the shards (and the archive), prints a JSON summary."""
+    """Writes the shards (and the archive), prints a JSON summary. Launched by torchrun (WORLD_SIZE > 1),
+    every process predicts its share of each file's scenes on its own GPU (or CPU, over gloo) and the first
+    writes the shards one process would write, packs the archive and prints the summary."""
     values = read_metadata_file(args.metadata) if args.metadata else {}
     values.update({name: getattr(args, name) for name in METADATA_FIELDS if getattr(args, name) is not None})
     ids = read_scenario_ids(args.scenario_ids) if args.scenario_ids else None  # input errors before the model loads
-    model = load_model(args.checkpoint or args.model, preset=args.preset, device=device_of(args))
-    if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
-        values["num_model_parameters"] = format_parameter_count(count_parameters(model))
-    metadata = build_metadata(values)
-    summary = write_submission(model, args.data, args.out, metadata, scenario_ids=ids, batch_size=args.batch_size,
-                               num_workers=args.workers, allow_any_task=args.allow_any_task,
-                               precision=args.precision, progress=not args.quiet)
-    if args.archive:
-        pack_submission(args.out, args.archive)
-    print(json.dumps({**summary, "archive": args.archive}))
+    with process_group(device_of(args)) as device:
+        model = load_model(args.checkpoint or args.model, preset=args.preset, device=device)
+        if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
+            values["num_model_parameters"] = format_parameter_count(count_parameters(model))
+        metadata = build_metadata(values)
+        first = rank_and_world_size()[0] == 0
+        summary = write_submission(model, args.data, args.out, metadata, scenario_ids=ids,
+                                   batch_size=args.batch_size, num_workers=args.workers,
+                                   allow_any_task=args.allow_any_task, precision=args.precision,
+                                   progress=not args.quiet and first)
+        if first:
+            if args.archive:
+                pack_submission(args.out, args.archive)
+            print(json.dumps({**summary, "archive": args.archive}))
     return 0
