@@ -13,10 +13,10 @@ temporary folder, then for each preset:
   on simulated scenes rather than random WOMD-sized ones.
 - training steps: the samples of that pass, collated into `--batch-size` batches (built once, moved to
   the device once), drive full optimizer steps of each model: forward, `OccupancyFlowLoss`, backward,
-  gradient-norm clipping at 5 and a NAdam step (the trainer's defaults). CPU: float32 with `--threads`
-  intra-op threads. CUDA (when present): fp32 and bf16 autocast. `--warmup` steps are excluded; the timed
-  steps are bracketed by CUDA synchronisation. `workers_to_keep_up` is how many DataLoader workers (at
-  the measured per-worker rate) would feed that step rate.
+  gradient-norm clipping at 5 and a NAdam step (the trainer's defaults). CPU: float32 and bf16 autocast
+  with `--threads` intra-op threads. CUDA (when present): fp32 and bf16 autocast. `--warmup` steps are
+  excluded; the timed steps are bracketed by CUDA synchronisation. `workers_to_keep_up` is how many
+  DataLoader workers (at the measured per-worker rate) would feed that step rate.
 
 Prints one JSON object: the machine and a list of results. Lightning's own overhead is not measured.
 """
@@ -153,7 +153,7 @@ def main() -> None:
     cuda = args.device != "cpu" and torch.cuda.is_available()
     settings: list[tuple[torch.device, bool, int]] = []  # (device, bf16, timed steps)
     if args.device != "cuda":
-        settings.append((torch.device("cpu"), False, args.steps))
+        settings += [(torch.device("cpu"), False, args.steps), (torch.device("cpu"), True, args.steps)]
     if cuda:
         settings += [(torch.device("cuda"), False, args.cuda_steps), (torch.device("cuda"), True, args.cuda_steps)]
     torch.set_num_threads(args.threads)

@@ -276,3 +276,24 @@ def test_present_skip_starts_as_the_paper_model_and_learns():
     present = crop_to_output(inputs.history_occupancy[:, 0, -1], skipping.feature_config)
     assert torch.allclose(shifted[:, :, 0], 8.0 * present[:, None].expand_as(shifted[:, :, 0]))
     assert torch.equal(shifted[:, :, 1:], torch.zeros_like(shifted[:, :, 1:]))
+
+
+def test_lean_flow_features_give_the_outputs_of_the_norm_formula(monkeypatch):
+    """The speed feature is an elementwise hypot, not a norm over the channel axis (47 ms of a 661 ms paper-size
+    forward here): the same features to float rounding, the same outputs within 1e-5."""
+    from ofmpnet.models import swin
+
+    def norm_features(flow: torch.Tensor) -> torch.Tensor:  # the formula before
+        return torch.cat((flow / swin._FLOW_SCALE_CELLS, torch.log1p(flow.norm(dim=1, keepdim=True))), dim=1)
+
+    flow = torch.randn(2, 2, 64, 64, generator=torch.Generator().manual_seed(0)) * 8
+    torch.testing.assert_close(swin._flow_features(flow), norm_features(flow), rtol=0, atol=1e-6)
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_swin_t", "small").eval()
+    inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        lean = model(inputs)
+        monkeypatch.setattr(swin, "_flow_features", norm_features)
+        before = model(inputs)
+    assert not torch.equal(inputs.history_flow, torch.zeros_like(inputs.history_flow))
+    torch.testing.assert_close(lean, before, rtol=0, atol=1e-5)
