@@ -129,14 +129,16 @@ def test_resume_mid_epoch_is_exact(tmp_path: Path, sim_dataset: Path):
 
 
 def test_validations_log_the_training_seconds_so_far_across_a_resume(tmp_path: Path, sim_dataset: Path):
-    run = _config(tmp_path, sim_dataset, "clock", "trainer.max_steps=4", "trainer.val_check_interval=2")
+    quick = ("data.batch_size=1", "data.val_scenes=1", "trainer.val_check_interval=1",
+             "trainer.checkpoint_every_n_steps=1")
+    run = _config(tmp_path, sim_dataset, "clock", "trainer.max_steps=2", *quick)
     started = time.monotonic()
     train(run)
     first_fit = time.monotonic() - started
-    train(_config(tmp_path, sim_dataset, "clock", "trainer.max_steps=6", "trainer.val_check_interval=2"), resume=True)
+    train(_config(tmp_path, sim_dataset, "clock", "trainer.max_steps=3", *quick), resume=True)
     seconds = _logged(run.run_dir, "val/train_seconds")
     assert sorted(seconds) == sorted(_logged(run.run_dir, "val/vehicles_flow_warped_occupancy_auc"))
-    assert len(seconds) == 3, seconds  # at steps 2, 4 and, after the resume, 6
+    assert len(seconds) == 3, seconds  # after steps 1, 2 and, resumed, 3
     values = [seconds[step] for step in sorted(seconds)]
     assert 0 < values[0] < values[1] < values[2], values  # the resumed fit counts on
     assert values[1] < first_fit
