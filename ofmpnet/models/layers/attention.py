@@ -144,13 +144,15 @@ class WaypointCrossAttention(nn.Module):
     def forward(self, x: torch.Tensor, context: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
         b, k, length, _ = x.shape
         heads = self.num_heads
-        q = self.q(self.norm_q(x)).unflatten(-1, (heads, -1)).transpose(2, 3)  # [B, K, heads, L, d]
+        # 4-D attention, waypoints folded into the batch (CPU's flash kernel and ONNX export want 4-D):
+        # q [B K, heads, L, d], keys and values [B K, heads, N, d], mask [B K, 1, 1, N].
+        q = self.q(self.norm_q(x)).unflatten(-1, (heads, -1)).transpose(2, 3).flatten(0, 1)
         kv = self.kv(self.norm_context(context)[:, None].expand(-1, k, -1, -1))  # [B, K, N, 2 attn_dim]
-        key, value = kv.unflatten(-1, (2, heads, -1)).permute(3, 0, 1, 4, 2, 5)  # [B, K, heads, N, d]
-        mask = safe_key_mask(key_valid)[:, None, None, None, :]
+        key, value = kv.unflatten(-1, (2, heads, -1)).permute(3, 0, 1, 4, 2, 5).flatten(1, 2)
+        mask = safe_key_mask(key_valid).repeat_interleave(k, dim=0)[:, None, None, :]
         attended = F.scaled_dot_product_attention(
             q, key, value, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
-        ).transpose(2, 3).flatten(-2)  # [B, K, L, attn_dim]
+        ).unflatten(0, (b, k)).transpose(2, 3).flatten(-2)  # [B, K, L, attn_dim]
         if self.recurrent is not None:
             sequences = attended.transpose(1, 2).flatten(0, 1)  # [B L, K, attn_dim]: one sequence per token
             attended = self.recurrent(sequences)[0].unflatten(0, (b, length)).transpose(1, 2)

@@ -102,10 +102,13 @@ class WindowAttention(nn.Module):
             x = torch.roll(x, (-self.shift, -self.shift), dims=(1, 2))
         # [B, nW, N, C]
         windows = x.view(b, h // win, win, w // win, win, c).transpose(2, 3).reshape(b, -1, win * win, c)
-        q, k, v = self.qkv(windows).unflatten(-1, (3, heads, -1)).permute(3, 0, 1, 4, 2, 5)  # [B, nW, heads, N, d]
+        num_windows = windows.shape[1]
+        # 4-D attention, windows folded into the heads: CPU's flash kernel (5-D runs the slower math one) and
+        # ONNX export both want it. q, k, v [B, nW heads, N, d]; mask [1, nW heads, N, N].
+        q, k, v = self.qkv(windows).unflatten(-1, (3, heads, -1)).permute(3, 0, 1, 4, 2, 5).flatten(2, 3)
         bias = self.bias_table[self.bias_index].permute(2, 0, 1)  # [heads, N, N]
-        mask = (bias + self.shift_mask).to(q.dtype)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        mask = (bias + self.shift_mask).to(q.dtype).expand(num_windows, -1, -1, -1).flatten(0, 1)[None]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).unflatten(1, (num_windows, heads))
         out = self.proj(
             out.transpose(2, 3).reshape(b, h // win, w // win, win, win, c).transpose(2, 3).reshape(b, h, w, c)
         )
