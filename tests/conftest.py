@@ -4,6 +4,7 @@ data set, simulated worlds and a small checkpoint."""
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -16,6 +17,18 @@ if TYPE_CHECKING:
 WOMD_DIR = Path(
     os.environ.get("OFMPNET_WOMD_SAMPLES", Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "womd")
 ).resolve()
+
+
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """One intra-op thread for a test module (`pytestmark = pytest.mark.usefixtures("one_thread")`): on a
+    shared 2-core machine, two threads spin against other processes."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

@@ -18,15 +18,7 @@ from ofmpnet.models.registry import count_parameters
 from ofmpnet.samples import build_sample
 
 MODELS = models.list_models()
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on a shared 2-core machine, two threads spin against other processes."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _build(name: str) -> torch.nn.Module:
