@@ -12,7 +12,8 @@ The data flows one way: each layer imports only from the layers before it in thi
     samples               Scene -> Batch (inputs and Targets): SampleBuilder, SampleCache, collate
     models/               the zoo: registry, families, blocks in layers/; ModelInputs -> [B, K, 4, H, W]
     losses, metrics       the training loss; Waymo's challenge metrics and METRICS (what each means)
-    inference             models by name or from a checkpoint, and their predictions as grids
+    inference, export     models by name or from a checkpoint, and their predictions as grids; ONNX export
+                          checked in ONNX Runtime
     evaluate, submission, viz
                           tables of models beside each other; challenge submissions; pictures
     run_config, train     a training run: its typed YAML, and Lightning around the model

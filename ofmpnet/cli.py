@@ -20,7 +20,9 @@ from ofmpnet.errors import OfmpnetError, UsageError
 
 # The subcommands in the order `--help` lists them: each module of ofmpnet.commands has HELP,
 # add_arguments(parser) and run(args) -> exit status.
-COMMANDS = ("grids", "metrics", "simulate", "train", "evaluate", "predict", "submit", "visualize", "demo", "models")
+COMMANDS = (
+    "grids", "metrics", "simulate", "train", "evaluate", "predict", "submit", "visualize", "export", "demo", "models",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

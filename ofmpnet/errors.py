@@ -41,3 +41,8 @@ class SubmissionError(OfmpnetError):
 
 class EvaluationError(OfmpnetError):
     """Nothing to evaluate, or models and a config that cannot share one table."""
+
+
+class ExportError(OfmpnetError):
+    """An ONNX export that cannot be made or checked: its optional packages missing (`pip install
+    'ofmpnet[onnx]'`), or an exported graph that ONNX Runtime runs apart from the model."""

@@ -16,7 +16,7 @@ import ofmpnet
 # the ones before it.
 LAYERS = (
     ("errors", "task", "atomic", "reference_math", "protos", "checkpoint"), ("data",), ("grids",),
-    ("extrapolation", "sim"), ("features",), ("samples",), ("models",), ("losses", "metrics"), ("inference",),
+    ("extrapolation", "sim"), ("features",), ("samples",), ("models",), ("losses", "metrics"), ("inference", "export"),
     ("evaluate", "submission", "viz"), ("run_config", "train"), ("commands", "cli"),
 )
 

@@ -49,10 +49,10 @@ def boolean(text: str) -> bool:
     return value
 
 
-def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = False) -> None:
-    """`--checkpoint CKPT` or `--model NAME` (with `--preset`), and the `--precision` it predicts at. One
-    of them, into `args.checkpoint` and
-    `args.model`; `repeatable`: any number of both, in order, into `args.sources`."""
+def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = False, precision: bool = True) -> None:
+    """`--checkpoint CKPT` or `--model NAME` (with `--preset`), and with `precision` the `--precision` it
+    predicts at. One of them, into `args.checkpoint` and `args.model`; `repeatable`: any number of both, in
+    order, into `args.sources`."""
     checkpoint_help = "a checkpoint written by `ofmpnet train`"
     model_help = "a registered model (e.g. cv, the constant-velocity baseline; fresh weights)"
     if repeatable:
@@ -66,8 +66,9 @@ def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = Fals
         source.add_argument("--model", type=registered_model, metavar="NAME", help=model_help)
     parser.add_argument("--preset", choices=PRESETS, default="paper",
                         help="model size of a --model (default: paper, the challenge's 256x256 grid)")
-    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                        help="bf16: bf16 autocast, faster on CPUs with AMX-BF16 and on GPUs (default: fp32)")
+    if precision:
+        parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                            help="bf16: bf16 autocast, faster on CPUs with AMX-BF16 and on GPUs (default: fp32)")
 
 
 def add_data(parser: argparse.ArgumentParser, help: str = "TFRecord files or globs") -> None:
