@@ -4,7 +4,8 @@
                                           [--threads 2] [--repeat 3] [--no-gpu] [--no-compile]
 
 CPU: float32 and bf16 autocast, eager, `--threads` intra-op threads (2 by default, the machine the issue
-measures on). GPU: bf16 autocast, eager and `torch.compile`d. A forward is `inference.Predictor`'s (eval
+measures on), and, where onnxruntime is installed, the forward of the model's ONNX export in ONNX Runtime on
+as many threads. GPU: bf16 autocast, eager and `torch.compile`d. A forward is `inference.Predictor`'s (eval
 mode, inference mode, the precision's autocast), what evaluate, predict and visualize run; a
 training step is forward, `OccupancyFlowLoss`, backward and an AdamW step. Each figure is the best of
 `--repeat` timed runs after warm-up runs, divided by the batch size. Prints JSON, one object per model.
@@ -14,13 +15,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
 import json
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
 from ofmpnet import models
+from ofmpnet.export import export_onnx, onnx_session, run_onnx
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import Predictor
 from ofmpnet.losses import OccupancyFlowLoss
@@ -86,6 +91,18 @@ def measure(
     return {"forward_s_per_sample": forward_s / batch_size, "train_step_s_per_sample": train_s / batch_size}
 
 
+def measure_onnxruntime(name: str, preset: str, batch_size: int, threads: int, repeat: int) -> dict[str, float]:
+    """Forward seconds per sample of one model's ONNX export (`ofmpnet.export`) in ONNX Runtime on the CPU,
+    on `threads` intra-op threads, for the inputs `measure` times torch on."""
+    torch.manual_seed(0)
+    model = models.create(name, preset)
+    inputs = model.example_inputs(batch_size, generator=torch.Generator().manual_seed(1))
+    with tempfile.TemporaryDirectory() as folder:
+        session = onnx_session(export_onnx(model, Path(folder) / f"{name}.onnx", batch_size=batch_size), threads)
+    forward_s = best_seconds(lambda: run_onnx(session, inputs), torch.device("cpu"), repeat, warmup=1)
+    return {"forward_s_per_sample": forward_s / batch_size}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="*", help="models to time (default: all registered)")
@@ -99,6 +116,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gpu = torch.cuda.is_available() and not args.no_gpu
+    onnxruntime = importlib.util.find_spec("onnxruntime") is not None
     results = []
     for name in args.models or models.list_models():
         result: dict[str, object] = {"model": name, "preset": args.preset, "batch_size": args.batch_size}
@@ -107,6 +125,10 @@ def main() -> None:
                 result[f"cpu_{precision}_{args.threads}_threads"] = measure(
                     name, args.preset, args.batch_size, torch.device("cpu"), args.repeat, bf16=precision == "bf16",
                     compile_model=False,
+                )
+            if onnxruntime:
+                result[f"cpu_onnxruntime_{args.threads}_threads"] = measure_onnxruntime(
+                    name, args.preset, args.batch_size, args.threads, args.repeat
                 )
         if gpu:
             cuda = torch.device("cuda")
