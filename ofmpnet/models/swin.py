@@ -121,7 +121,8 @@ def _flow_features(flow: torch.Tensor) -> torch.Tensor:
     The patch embedding's LayerNorm is blind to a patch's overall scale, so (dx, dy) alone would keep
     only the direction of motion; the log magnitude is not proportional to it and keeps the speed.
     """
-    speed = torch.hypot(flow[:, :1], flow[:, 1:])  # elementwise: 16x faster here than a norm over dim 1
+    # Elementwise: ~15x faster here than a norm over dim 1 (and ONNX has no hypot).
+    speed = (flow[:, :1].square() + flow[:, 1:].square()).sqrt()
     return torch.cat((flow / _FLOW_SCALE_CELLS, torch.log1p(speed)), dim=1)
 
 

@@ -279,7 +279,7 @@ def test_present_skip_starts_as_the_paper_model_and_learns():
 
 
 def test_lean_flow_features_give_the_outputs_of_the_norm_formula(monkeypatch):
-    """The speed feature is an elementwise hypot, not a norm over the channel axis (47 ms of a 661 ms paper-size
+    """The speed feature is elementwise, not a norm over the channel axis (47 ms of a 661 ms paper-size
     forward here): the same features to float rounding, the same outputs within 1e-5."""
     from ofmpnet.models import swin
 
