@@ -31,7 +31,7 @@ optimizer:
   lr_gamma: 0.5
 trainer:
   max_epochs: 15
-  precision: auto        # bf16-mixed on GPUs that support it, else fp32 (the original trained in fp32)
+  precision: auto        # bf16-mixed on GPUs that support it (and CPUs where measured faster), else fp32 (the original trained in fp32)
   gradient_clip_val: null  # neither the paper nor the original clips
   log_every_n_steps: 50
   val_check_interval: 5000

@@ -87,8 +87,9 @@ class OptimizerSection:
 
 @dataclasses.dataclass
 class TrainerSection:
-    """Run length, hardware and bookkeeping. `precision: auto` is bf16-mixed on GPUs that support it,
-    else 32-true. `max_time` takes seconds, "90s", "30m", "2h" or Lightning's "DD:HH:MM:SS"."""
+    """Run length, hardware and bookkeeping. `precision: auto` is bf16-mixed on GPUs that support it and on
+    CPUs where bf16 is measured faster at start (`train.cpu_bf16_is_faster`), else 32-true. `max_time` takes
+    seconds, "90s", "30m", "2h" or Lightning's "DD:HH:MM:SS"."""
 
     max_epochs: int = 15
     max_steps: int = -1

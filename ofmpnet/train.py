@@ -2,9 +2,9 @@
 
 Samples are built on the fly in the DataLoader workers (`SceneShards` + `SampleBuilder`), so there is no
 preprocessing. Lightning runs it on CPU, one GPU, several GPUs or nodes (DDP: `torchrun` or SLURM launches
-are detected; see the README), with bf16 autocast where the GPU has it, gradient clipping and a progress
-bar. Logs go to `RUN/tensorboard` and `RUN/csv/version_<n>/metrics.csv` (one version per start or
-resume). Checkpoints:
+are detected; see the README), with bf16 autocast where the GPU has it (or the CPU runs it faster), gradient
+clipping and a progress bar. Logs go to `RUN/tensorboard` and `RUN/csv/version_<n>/metrics.csv` (one version
+per start or resume). Checkpoints:
 
 - `RUN/checkpoints/last.ckpt` every `checkpoint_every_n_steps`, at each epoch's end and when the run
   stops; `best.ckpt` by the validation metric `trainer.monitor` (flow-grounded AUC by default);
@@ -23,6 +23,7 @@ have them off): their draws come from each rank's own stream.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -503,7 +504,8 @@ def _world_size(section: TrainerSection) -> int:
 
 
 def _hardware(accelerator: str, precision: str) -> tuple[str, str]:
-    """The accelerator and precision to use: bf16-mixed where a GPU supports it, for `precision: auto`."""
+    """The accelerator and precision to use. `precision: auto` is bf16-mixed on a GPU that supports it, and
+    on a CPU where a bf16 training step is measured faster than fp32 (`cpu_bf16_is_faster`)."""
     if accelerator == "auto":
         accelerator = "gpu" if torch.cuda.is_available() else "cpu"
     if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
@@ -513,8 +515,39 @@ def _hardware(accelerator: str, precision: str) -> tuple[str, str]:
         raise ConfigError("trainer.accelerator=mps: this machine has no MPS device; use trainer.accelerator=auto "
                           "or cpu")
     if precision == "auto":
-        precision = "bf16-mixed" if accelerator in ("gpu", "cuda") and torch.cuda.is_bf16_supported() else "32-true"
+        if accelerator in ("gpu", "cuda"):
+            precision = "bf16-mixed" if torch.cuda.is_bf16_supported() else "32-true"
+        else:
+            precision = "bf16-mixed" if accelerator == "cpu" and cpu_bf16_is_faster() else "32-true"
+        logger.info("trainer.precision=auto: %s on %s", precision, accelerator)
     return accelerator, precision
+
+
+@functools.cache
+def cpu_bf16_is_faster(margin: float = 0.8) -> bool:
+    """Whether a small convolution-and-linear training step under bf16 autocast takes at most `margin` of
+    its fp32 time on this CPU (best of 3, one to two seconds in all, once a process). CPUs with AMX-BF16 run
+    bf16 faster, those that emulate it slower (a 2-core Xeon without AMX: 0.20 s against fp32's 0.12 s, and
+    the paper-size Swin-T's forward 3.3 s against 1.6 s); torch's own capability flags are private and
+    virtual machines may hide the CPU's, so it is measured rather than looked up."""
+    generator = torch.Generator().manual_seed(0)
+    conv = torch.nn.Conv2d(32, 32, 3, padding=1)
+    linear = torch.nn.Linear(32, 128)
+    images = torch.randn(4, 32, 64, 64, generator=generator)
+
+    def step_seconds(bf16: bool) -> float:
+        best = math.inf
+        for _ in range(4):  # the first is a warm-up
+            start = time.perf_counter()
+            with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+                features = conv(images)
+                loss = linear(features.flatten(2).transpose(1, 2)).float().square().mean()
+            loss.backward()
+            best = min(best, time.perf_counter() - start)
+        return best
+
+    fp32, bf16 = step_seconds(False), step_seconds(True)
+    return bf16 <= margin * fp32
 
 
 def _plain(value: Any) -> Any:

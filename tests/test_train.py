@@ -368,6 +368,18 @@ def test_cpu_ddp_of_a_batchnorm_model_with_sync_batchnorm_is_one_line(tmp_path: 
     assert not (tmp_path / "unext" / "checkpoints").exists()
 
 
+def test_precision_auto_on_the_cpu_is_bf16_only_where_measured_faster(monkeypatch):
+    from ofmpnet import train as training
+
+    for faster, expected in ((True, "bf16-mixed"), (False, "32-true")):
+        monkeypatch.setattr(training, "cpu_bf16_is_faster", lambda faster=faster: faster)
+        assert training._hardware("cpu", "auto") == ("cpu", expected)
+        assert training._hardware("cpu", "32-true") == ("cpu", "32-true")  # an explicit choice stands
+    monkeypatch.undo()
+    measure = training.cpu_bf16_is_faster.__wrapped__  # uncached
+    assert measure(margin=100.0) and not measure(margin=1e-3)  # bf16 within 100x of fp32, never 1000x faster
+
+
 def test_a_fresh_run_refuses_an_earlier_runs_checkpoints_and_overwrite_replaces_them(tmp_path: Path,
                                                                                       sim_dataset: Path, capsys):
     run = _config(tmp_path, sim_dataset, "used", "trainer.max_steps=1")
