@@ -87,11 +87,13 @@ class _FieldInputs(nn.Module):
 
 
 def export_onnx(model: OccupancyFlowModel, path: str | os.PathLike, batch_size: int = 1,
-                dynamic_batch: bool = False) -> Path:
+                dynamic_batch: bool = False, optimize: bool = True) -> Path:
     """Writes `model` (in eval mode; its mode is restored after) as an ONNX graph to `path`, atomically, and
     returns the path. The graph takes batches of `batch_size` scenes, or of any size with `dynamic_batch`
     (traced at a batch of at least 2: torch.export fixes an axis that it sees at size 1). It is written only
-    once onnx.checker passes it and ONNX Runtime agrees with the model within TOLERANCE."""
+    once onnx.checker passes it and ONNX Runtime agrees with the model within TOLERANCE. `optimize=False`
+    skips onnxscript's graph optimisation (about half of the export's time; ONNX Runtime optimises the graph
+    again when it loads it)."""
     onnx = _require("onnx")
     _require("onnxscript")  # the dynamo exporter's translator
     _require("onnxruntime")
@@ -110,7 +112,8 @@ def export_onnx(model: OccupancyFlowModel, path: str | os.PathLike, batch_size: 
             with _quiet_exporter():
                 torch.onnx.export(_FieldInputs(model).eval(), fields, temp, input_names=list(INPUT_NAMES),
                                   output_names=[OUTPUT_NAME], opset_version=OPSET, dynamo=True,
-                                  dynamic_shapes=dynamic_shapes, external_data=False, verbose=False)
+                                  dynamic_shapes=dynamic_shapes, external_data=False, verbose=False,
+                                  optimize=optimize)
             onnx.checker.check_model(str(temp), full_check=True)
             session = onnx_session(temp)
             for check in checks:

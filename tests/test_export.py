@@ -39,7 +39,7 @@ def _dims(value) -> list[int | str]:
 def test_every_registered_model_exports_and_agrees_in_onnxruntime(name, onnx, tmp_path):
     torch.manual_seed(0)
     model = models.create(name, preset="small").eval()
-    path = export_onnx(model, tmp_path / f"{name}.onnx")
+    path = export_onnx(model, tmp_path / f"{name}.onnx", optimize=False)  # half the time; the checkpoint test optimises
     graph = onnx.load(path)
     assert max(opset.version for opset in graph.opset_import if opset.domain in ("", "ai.onnx")) >= 17
     assert [value.name for value in graph.graph.input] == list(INPUT_NAMES)
