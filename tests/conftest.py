@@ -3,8 +3,11 @@ data set, simulated worlds and a small checkpoint."""
 
 from __future__ import annotations
 
+import json
 import os
-from collections.abc import Iterator
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,6 +32,24 @@ def one_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def two_gloo_workers(tmp_path: Path) -> Callable[[str], list[dict]]:
+    """Runs a worker script template in 2 processes (one thread each) and returns each rank's printed JSON.
+    The template gets `{tests}` (this folder, for importing test modules) and `{store}` (a file store for
+    `init_process_group("gloo", init_method=store, rank=int(sys.argv[1]), world_size=2)`)."""
+    def run(template: str) -> list[dict]:
+        script = tmp_path / "worker.py"
+        script.write_text(template.format(tests=str(Path(__file__).parent), store=f"file://{tmp_path / 'store'}"))
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        workers = [subprocess.Popen([sys.executable, str(script), str(rank)], stdout=subprocess.PIPE, env=env,
+                                    text=True) for rank in range(2)]
+        outputs = [worker.communicate(timeout=300)[0] for worker in workers]
+        assert [worker.returncode for worker in workers] == [0, 0]
+        return [json.loads(output) for output in outputs]
+
+    return run
 
 
 @pytest.fixture(scope="session")

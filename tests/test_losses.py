@@ -5,11 +5,7 @@ DDP on two gloo processes the gradient of one process holding the global batch."
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -370,7 +366,7 @@ _DDP_LOSS_WORKER = textwrap.dedent("""
 """)
 
 
-def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_global_batch(tmp_path: Path):
+def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_global_batch(two_gloo_workers):
     """With `over_ranks` each rank's soft-IoU terms are the global batch's, and the gradient that DDP averages
     over the ranks is one process's on the whole batch, with no further scaling: the all-reduce's backward
     sums the ranks' gradients, DDP's average divides the sum back. The flow term gets the global cell counts,
@@ -381,13 +377,7 @@ def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_gl
     single["total"].backward()
     expected = torch.cat([p.grad.flatten() for p in model.parameters()])
     assert single["observed_iou"] > 0 and single["trace_iou"] > 0 and single["flow"] > 0
-    script = tmp_path / "worker.py"
-    script.write_text(_DDP_LOSS_WORKER.format(tests=str(Path(__file__).parent), store=f"file://{tmp_path / 'store'}"))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    workers = [subprocess.Popen([sys.executable, str(script), str(rank)], stdout=subprocess.PIPE, env=env, text=True)
-               for rank in range(2)]
-    outputs = [json.loads(worker.communicate(timeout=300)[0]) for worker in workers]
-    assert [worker.returncode for worker in workers] == [0, 0]
+    outputs = two_gloo_workers(_DDP_LOSS_WORKER)
     for over_ranks in (True, False):
         ranks = [output[str(over_ranks)] for output in outputs]
         grads = [torch.tensor(rank["grad"]) for rank in ranks]

@@ -4,9 +4,6 @@ random small grids, edge cases, the data-set accumulator (also across two gloo p
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -508,14 +505,8 @@ _DDP_WORKER = textwrap.dedent("""
 """)
 
 
-def test_accumulator_across_two_gloo_processes(tmp_path: Path) -> None:
-    script = tmp_path / "worker.py"
-    script.write_text(_DDP_WORKER.format(tests=str(Path(__file__).parent), store=f"file://{tmp_path / 'store'}"))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    workers = [subprocess.Popen([sys.executable, str(script), str(rank)], stdout=subprocess.PIPE, env=env, text=True)
-               for rank in range(2)]
-    outputs = [worker.communicate(timeout=300)[0] for worker in workers]
-    assert [worker.returncode for worker in workers] == [0, 0]
+def test_accumulator_across_two_gloo_processes(two_gloo_workers) -> None:
+    outputs = two_gloo_workers(_DDP_WORKER)
     scenes = _scenes(5, seed=3)
     for pooled in (False, True):
         single = MetricsAccumulator(SMALL, pooled=pooled)
@@ -523,13 +514,13 @@ def test_accumulator_across_two_gloo_processes(tmp_path: Path) -> None:
             single.update(true, pred)
         expected = single.compute()
         for output in outputs:
-            assert json.loads(output)[str(pooled)] == pytest.approx(expected, abs=1e-6)
+            assert output[str(pooled)] == pytest.approx(expected, abs=1e-6)
             if not pooled:
-                assert_waypoints_close(json.loads(output)["per_waypoint"], single.compute_per_waypoint(), 1e-6)
+                assert_waypoints_close(output["per_waypoint"], single.compute_per_waypoint(), 1e-6)
         # Summed over the ranks (every call: no double counting), or this rank's own with sync=False.
         first = _accumulated(scenes[:2], pooled).compute()
-        for rank, output in enumerate(outputs):
-            result, own = json.loads(output), _accumulated(scenes[rank::2], pooled)
+        for rank, result in enumerate(outputs):
+            own = _accumulated(scenes[rank::2], pooled)
             assert result[str(pooled)] == pytest.approx(expected, abs=1e-12)
             assert result[f"{pooled} again"] == result[str(pooled)]
             assert result[f"{pooled} first"] == pytest.approx(first, abs=1e-12)
