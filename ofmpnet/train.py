@@ -23,6 +23,7 @@ have them off): their draws come from each rank's own stream.
 
 from __future__ import annotations
 
+import csv
 import functools
 import itertools
 import logging
@@ -381,6 +382,16 @@ class ShardDataModule(L.LightningDataModule):
         workers = min(section.num_workers, len(dataset.files))
         return ShardLoader(dataset, section.val_batch_size or section.batch_size, workers,
                            section.pin_memory and torch.cuda.is_available(), planned=False)
+
+
+def logged(run_dir: Path, key: str) -> dict[int, float]:
+    """step -> the value of `key` (e.g. "train/loss", "val/train_seconds") that a run logged, from its
+    `csv/version_<n>/metrics.csv` files (one per start or resume; a later one wins a step)."""
+    values = {}
+    for path in sorted((run_dir / "csv").glob("version_*/metrics.csv")):
+        with open(path) as file:
+            values.update({int(row["step"]): float(row[key]) for row in csv.DictReader(file) if row.get(key)})
+    return values
 
 
 def last_checkpoint(run_dir: Path) -> Path:

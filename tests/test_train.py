@@ -4,7 +4,6 @@ checkpoints."""
 
 from __future__ import annotations
 
-import csv
 import os
 import signal
 import socket
@@ -24,7 +23,7 @@ from ofmpnet.cli import main
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.inference import load_model
 from ofmpnet.run_config import load_run_config, max_time_delta
-from ofmpnet.train import OccupancyFlowModule, train
+from ofmpnet.train import OccupancyFlowModule, logged, train
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "configs" / "small.yaml"
@@ -40,18 +39,9 @@ def _config(tmp_path: Path, data: Path, name: str, *overrides: str):
     ])
 
 
-def _logged(run_dir: Path, key: str) -> dict[int, float]:
-    """step -> logged `key`, from the run's metrics.csv files (one per start or resume)."""
-    values = {}
-    for path in sorted((run_dir / "csv").glob("version_*/metrics.csv")):
-        with open(path) as file:
-            values.update({int(row["step"]): float(row[key]) for row in csv.DictReader(file) if row.get(key)})
-    return values
-
-
 def _losses(run_dir: Path) -> dict[int, float]:
     """step -> logged training loss."""
-    return _logged(run_dir, "train/loss")
+    return logged(run_dir, "train/loss")
 
 
 def _state(path: Path) -> dict:
@@ -136,8 +126,8 @@ def test_validations_log_the_training_seconds_so_far_across_a_resume(tmp_path: P
     train(run)
     first_fit = time.monotonic() - started
     train(_config(tmp_path, sim_dataset, "clock", "trainer.max_steps=3", *quick), resume=True)
-    seconds = _logged(run.run_dir, "val/train_seconds")
-    assert sorted(seconds) == sorted(_logged(run.run_dir, "val/vehicles_flow_warped_occupancy_auc"))
+    seconds = logged(run.run_dir, "val/train_seconds")
+    assert sorted(seconds) == sorted(logged(run.run_dir, "val/vehicles_flow_warped_occupancy_auc"))
     assert len(seconds) == 3, seconds  # after steps 1, 2 and, resumed, 3
     values = [seconds[step] for step in sorted(seconds)]
     assert 0 < values[0] < values[1] < values[2], values  # the resumed fit counts on

@@ -19,7 +19,6 @@ single process holds (rank 0 the even ones, rank 1 the odd ones), epoch after ep
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import subprocess
@@ -65,12 +64,10 @@ def drift(start: dict[str, torch.Tensor], single: dict[str, torch.Tensor],
 
 
 def losses(run_dir: Path) -> list[float]:
-    """The logged training loss of each step, from the run's metrics.csv."""
-    by_step = {}
-    for path in sorted((run_dir / "csv").glob("version_*/metrics.csv")):
-        with open(path) as file:
-            by_step.update({int(row["step"]): float(row["train/loss"]) for row in csv.DictReader(file)
-                            if row.get("train/loss")})
+    """The logged training loss of each step, in order."""
+    from ofmpnet.train import logged
+
+    by_step = logged(run_dir, "train/loss")
     return [by_step[step] for step in sorted(by_step)]
 
 

@@ -14,7 +14,6 @@ rounding alone moves the curve, the least that any precision can be asked for.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import subprocess
@@ -37,12 +36,10 @@ def largest_relative(reference: list[float], other: list[float]) -> float:
 
 def samples_per_second(run_dir: Path) -> float:
     """The last `train/samples_per_s` the run logged (its epoch's mean rate)."""
-    rates = []
-    for path in sorted((run_dir / "csv").glob("version_*/metrics.csv")):
-        with open(path) as file:
-            rates += [float(row["train/samples_per_s"]) for row in csv.DictReader(file)
-                      if row.get("train/samples_per_s")]
-    return rates[-1]
+    from ofmpnet.train import logged
+
+    rates = logged(run_dir, "train/samples_per_s")
+    return rates[max(rates)]
 
 
 def main() -> None:

@@ -21,7 +21,6 @@ the same simulated world, scored beside constant velocity on the same validation
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
@@ -40,7 +39,7 @@ from ofmpnet.inference import load_model
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
-from ofmpnet.train import last_checkpoint, train
+from ofmpnet.train import last_checkpoint, logged, train
 
 REPO = Path(__file__).resolve().parents[1]
 CURVE_METRIC = "vehicles_flow_warped_occupancy_auc"
@@ -53,13 +52,8 @@ def learned_models() -> list[str]:
 
 def curve(run_dir: Path) -> list[tuple[float, float]]:
     """(training seconds, validation flow-grounded AUC) of every validation of a run, in order."""
-    points = {}
-    for path in sorted((run_dir / "csv").glob("version_*/metrics.csv")):
-        with open(path) as file:
-            for row in csv.DictReader(file):
-                if row.get(f"val/{CURVE_METRIC}") and row.get("val/train_seconds"):
-                    points[int(row["step"])] = (float(row["val/train_seconds"]), float(row[f"val/{CURVE_METRIC}"]))
-    return [points[step] for step in sorted(points)]
+    seconds, values = logged(run_dir, "val/train_seconds"), logged(run_dir, f"val/{CURVE_METRIC}")
+    return [(seconds[step], values[step]) for step in sorted(seconds.keys() & values.keys())]
 
 
 def plot(curves: dict[str, list[tuple[float, float]]], baseline: float, minutes: float, path: Path) -> None:
