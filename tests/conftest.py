@@ -22,6 +22,18 @@ WOMD_DIR = Path(
 ).resolve()
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist (`make test`), each worker takes its share of the cores for torch's threads and its
+    subprocesses': two workers of two threads each on 2 cores spin against each other."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers:
+        import torch
+
+        threads = max(1, len(os.sched_getaffinity(0)) // workers)
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+        torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def one_thread() -> Iterator[None]:
     """One intra-op thread for a test module (`pytestmark = pytest.mark.usefixtures("one_thread")`): on a

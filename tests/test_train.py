@@ -176,23 +176,26 @@ def test_trains_on_the_real_womd_sample(tmp_path: Path, womd_dir: Path):
 
 
 @pytest.mark.parametrize("config_path", sorted((REPO / "configs" / "womd").glob("*.yaml")), ids=lambda p: p.stem)
-def test_paper_row_config_trains_three_steps_on_the_real_womd_sample(config_path: Path, tmp_path: Path,
-                                                                     womd_dir: Path):
-    """Every paper-row config as it stands (paper size, its loss, optimizer and dropout), on the real sample;
-    the U-Nets of over 100 GMACs a forward at the small preset, the rest of their config kept (three steps of
-    ofmpnet_ulstm at paper size take 4 minutes on 2 cores)."""
+def test_paper_row_config_trains_a_step_on_the_real_womd_sample(config_path: Path, tmp_path: Path, womd_dir: Path):
+    """Every paper-row config as it stands (paper size, its loss, optimizer and dropout) takes a training step
+    on the real sample and checkpoints it; the U-Nets of over 100 GMACs a forward at the small preset, the rest
+    of their config kept (three steps of ofmpnet_ulstm at paper size take 4 minutes on 2 cores)."""
     records = str(womd_dir / "motion_data_one_example.tfrecord")
     slow_models = ("ofmpnet_ulstm", "ofmpnet_ulstm_h", "ofmpnet_r2attu", "ofmpnet_r2attu_h")
     slow = load_run_config(config_path).model.name in slow_models
     run = load_run_config(config_path, [
         f"out_dir={tmp_path}", f"data.train={records}", f"data.val={records}", "data.batch_size=1",
-        "data.num_workers=0", "trainer.max_steps=3", "trainer.log_every_n_steps=1", "trainer.num_images=0",
+        "data.num_workers=0", "trainer.max_steps=1", "trainer.log_every_n_steps=1", "trainer.num_images=0",
         "trainer.progress_bar=false", *(["model.preset=small"] if slow else []),
     ])
+    L.seed_everything(run.seed, verbose=False)  # as the trainer builds the module
+    start = OccupancyFlowModule(run.to_dict()).state_dict()
     train(run)
     losses = _losses(run.run_dir)
-    assert sorted(losses) == [0, 1, 2] and all(0 < value < float("inf") for value in losses.values())
-    assert _state(run.run_dir / "checkpoints" / "last.ckpt")["global_step"] == 3
+    assert sorted(losses) == [0] and 0 < losses[0] < float("inf")
+    state = _state(run.run_dir / "checkpoints" / "last.ckpt")
+    assert state["global_step"] == 1
+    assert any(not torch.equal(value, start[key]) for key, value in state["state_dict"].items()), "nothing moved"
 
 
 def _cli(*args: str, env: dict | None = None, **popen) -> subprocess.Popen:
