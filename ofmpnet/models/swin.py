@@ -49,6 +49,7 @@ from ofmpnet.models.layers.attention import WaypointCrossAttention
 from ofmpnet.models.layers.convlstm import ConvLSTMCell
 from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
 from ofmpnet.models.layers.present import PresentSkip
+from ofmpnet.models.layers.resize import bilinear
 from ofmpnet.models.layers.swin import PatchEmbed, SwinStage
 from ofmpnet.models.layers.trajectory import TrajectoryEncoder
 from ofmpnet.models.registry import register_model
@@ -169,9 +170,7 @@ class SkipProjection(nn.Module):
 
 def _upsample(x: torch.Tensor) -> torch.Tensor:
     """[B, K, C, H, W] -> [B, K, C, 2H, 2W], bilinear."""
-    return F.interpolate(
-        x.flatten(0, 1), scale_factor=2, mode="bilinear", align_corners=False
-    ).unflatten(0, x.shape[:2])
+    return bilinear(x.flatten(0, 1), scale_factor=2).unflatten(0, x.shape[:2])
 
 
 class OutputBranch(nn.Module):

@@ -31,6 +31,7 @@ from ofmpnet.models.base import FRAME_CHANNELS, OccupancyFlowModel, build, grid_
 from ofmpnet.models.layers.convlstm import ConvLSTM
 from ofmpnet.models.layers.heads import ChannelHeads, make_head
 from ofmpnet.models.layers.recurrent_conv import RRCNNBlock
+from ofmpnet.models.layers.resize import bilinear
 from ofmpnet.models.layers.shifted_mlp import TokenStage, UpAdd
 from ofmpnet.models.layers.unet import UNetDecoder, UNetEncoder, conv_bn_relu
 from ofmpnet.models.registry import register_model
@@ -131,7 +132,7 @@ class UNeXt(OccupancyFlowModel):
             skips.append(x)
         for up, skip in zip(reversed(self.up), reversed(skips[:-1])):
             x = up(x, skip)
-        x = F.interpolate(self.final(x), size=size, mode="bilinear", align_corners=False)
+        x = bilinear(self.final(x), size)
         return self.head(x)
 
 

@@ -1,14 +1,20 @@
 """Blocks of `ofmpnet.models.layers` moved out of the model files: the recurrent conv (`recurrent_conv`),
-OFPNet's per-channel heads (`heads`) and UNeXt's shift and shifted-MLP block (`shifted_mlp`)."""
+OFPNet's per-channel heads (`heads`), UNeXt's shift and shifted-MLP block (`shifted_mlp`) and the channels_last
+bilinear resizing (`resize`) that every model's decoder uses."""
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
+import torch.nn.functional as F
 
+from ofmpnet import models
 from ofmpnet.features import OUTPUT_CHANNELS
 from ofmpnet.models.layers.heads import ChannelHeads
 from ofmpnet.models.layers.recurrent_conv import RecurrentConv
+from ofmpnet.models.layers.resize import bilinear
 from ofmpnet.models.layers.shifted_mlp import ShiftedMLPBlock, shift_groups
 
 
@@ -70,3 +76,31 @@ def test_shift_groups_moves_each_group_with_zero_fill():
             if 0 <= col - offset < 6:
                 expected[:, col] = x[0, group, :, col - offset]
         assert torch.equal(shifted[0, group], expected)
+
+
+def _interpolate(x: torch.Tensor, size=None, scale_factor=None) -> torch.Tensor:
+    return F.interpolate(x, size=size, scale_factor=scale_factor, mode="bilinear", align_corners=False)
+
+
+@pytest.mark.parametrize("resize", ({"scale_factor": 2}, {"size": (16, 11)}), ids=("2x", "size"))
+def test_bilinear_is_interpolate_computed_in_channels_last(resize):
+    x = torch.randn(2, 5, 9, 7, generator=torch.Generator().manual_seed(0))
+    out = bilinear(x, **resize)
+    assert out.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(out, _interpolate(x, **resize), rtol=0, atol=1e-6)
+
+
+def test_every_model_gives_the_outputs_of_plain_interpolation(monkeypatch):
+    """The channels_last resizing changes no model's output beyond 1e-5 (issue 14: the same weights, fp32)."""
+    torch.manual_seed(0)
+    every = {name: models.create(name, "small").eval() for name in models.list_models()}
+    users = [module for module in list(sys.modules.values())
+             if module.__name__.startswith("ofmpnet.") and getattr(module, "bilinear", None) is bilinear]
+    assert {"ofmpnet.models.swin", "ofmpnet.models.unets"} <= {module.__name__ for module in users}
+    for name, model in every.items():
+        inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
+        with torch.no_grad(), monkeypatch.context() as plain:
+            fast = model(inputs)
+            for module in users:
+                plain.setattr(module, "bilinear", _interpolate)
+            torch.testing.assert_close(fast, model(inputs), rtol=0, atol=1e-5, msg=name)

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ofmpnet.models.layers.resize import bilinear
 from ofmpnet.models.layers.swin import DropPath
 from ofmpnet.models.layers.unet import conv_bn_relu
 
@@ -86,5 +87,5 @@ class UpAdd(nn.Module):
         )
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        x = F.interpolate(self.conv(x), size=skip.shape[-2:], mode="bilinear", align_corners=False) + skip
+        x = bilinear(self.conv(x), skip.shape[-2:]) + skip
         return x if self.tokens is None else self.tokens(x)

@@ -10,6 +10,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ofmpnet.models.layers.resize import bilinear
+
 Block = Callable[[int, int], nn.Module]
 
 
@@ -72,7 +74,7 @@ class DecoderStage(nn.Module):
         self.block = block(skip_channels + out_channels, out_channels)
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        x = self.up(F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False))
+        x = self.up(bilinear(x, skip.shape[-2:]))
         if self.gate is not None:
             skip = self.gate(x, skip)
         return self.block(torch.cat([skip, x], dim=1))
