@@ -144,14 +144,22 @@ class WaypointConv(nn.Module):
 
 
 class TemporalMix(nn.Module):
-    """Residual 3D conv across waypoints: x + ELU(Conv3d over (K, H, W) with kernel (k, 1, 1))."""
+    """Residual 3D conv across waypoints: x + ELU(Conv3d over (K, H, W) with kernel (k, 1, 1)).
+
+    Computed as the equal 2D conv of kernel (k, 1) over [B, C, K, H*W] with the Conv3d's own weights (so
+    checkpoints load unchanged): CPU torch runs that in oneDNN, where the 3D conv of kernel (k, 1, 1) takes a
+    slow fallback (paper size, stride 4, one thread: 58 ms against 169 forward, 224 against 463 with the
+    backward)."""
 
     def __init__(self, channels: int, kernel: int = 3) -> None:
         super().__init__()
         self.conv = nn.Conv3d(channels, channels, (kernel, 1, 1), padding=(kernel // 2, 0, 0))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + F.elu(self.conv(x.transpose(1, 2))).transpose(1, 2)
+        b, k, c, h, w = x.shape
+        mixed = F.conv2d(x.transpose(1, 2).reshape(b, c, k, h * w), self.conv.weight.squeeze(-1), self.conv.bias,
+                         padding=(self.conv.padding[0], 0))
+        return x + F.elu(mixed).view(b, c, k, h, w).transpose(1, 2)
 
 
 class SkipProjection(nn.Module):

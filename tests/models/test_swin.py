@@ -297,3 +297,20 @@ def test_lean_flow_features_give_the_outputs_of_the_norm_formula(monkeypatch):
         before = model(inputs)
     assert not torch.equal(inputs.history_flow, torch.zeros_like(inputs.history_flow))
     torch.testing.assert_close(lean, before, rtol=0, atol=1e-5)
+
+
+def test_temporal_mix_is_its_3d_conv_and_learns_as_it():
+    """TemporalMix computes its Conv3d (kernel (3, 1, 1) across waypoints) as a 2D conv: the same outputs and
+    weight gradients to float rounding."""
+    from ofmpnet.models.swin import TemporalMix
+
+    torch.manual_seed(0)
+    mix = TemporalMix(6)
+    x = torch.randn(2, 8, 6, 5, 7)
+    fast = mix(x)
+    (fast.square().sum()).backward()
+    fast_grad, mix.conv.weight.grad = mix.conv.weight.grad, None
+    conv3d = x + torch.nn.functional.elu(mix.conv(x.transpose(1, 2))).transpose(1, 2)
+    (conv3d.square().sum()).backward()
+    torch.testing.assert_close(fast, conv3d, rtol=0, atol=1e-5)
+    torch.testing.assert_close(fast_grad, mix.conv.weight.grad, rtol=1e-5, atol=1e-5)
