@@ -86,7 +86,8 @@ def _interpolate(x: torch.Tensor, size=None, scale_factor=None) -> torch.Tensor:
 def test_bilinear_is_interpolate_computed_in_channels_last(resize):
     x = torch.randn(2, 5, 9, 7, generator=torch.Generator().manual_seed(0))
     out = bilinear(x, **resize)
-    assert out.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous(memory_format=torch.channels_last)
+    assert not x.is_contiguous(memory_format=torch.channels_last)
+    assert out.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(out, _interpolate(x, **resize), rtol=0, atol=1e-6)
 
 
