@@ -24,6 +24,7 @@ def test_zoo_table_trains_scores_and_plots_a_model_beside_cv(tmp_path: Path):
     report = json.loads((out / "zoo.json").read_text())
     assert [row["name"] for row in report["rows"]] == ["ofmpnet_unext", "cv"]
     assert all(row["num_scenes"] == 4 for row in report["rows"])
+    assert report["machine"]["cores_used"] == len(os.sched_getaffinity(0))  # those it may run on, not the machine's
     training = report["training"]["ofmpnet_unext"]
     points = report["curves"]["ofmpnet_unext"]
     assert training["steps"] >= 1 and len(points) == training["validations"] >= 1
@@ -31,6 +32,7 @@ def test_zoo_table_trains_scores_and_plots_a_model_beside_cv(tmp_path: Path):
     table = (out / "zoo.md").read_text()
     assert "| ofmpnet_unext |" in table and "| cv |" in table and "**" in table  # best per column in bold
     assert "Against the constant-velocity baseline" in table
+    assert f"{len(os.sched_getaffinity(0))} of {os.cpu_count()} CPU cores" in table
     with Image.open(out / "zoo.png") as image:
         assert image.format == "PNG" and image.size[0] > 400
     assert not list(out.glob(".*")), "no temporary files may be left behind"

@@ -131,12 +131,14 @@ def main() -> None:
                        "parameters": count_parameters(load_model(path))}
                 for name, path in zip(runs, checkpoints)}
     command = " ".join(shlex.quote(part) for part in ["tools/zoo_table.py", *sys.argv[1:]])
-    machine = {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+    machine = {"cpu_count": os.cpu_count(), "cores_used": len(os.sched_getaffinity(0)),
+               "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                "python": platform.python_version(), "processor": platform.processor() or platform.machine()}
 
     lines = [f"# The zoo: {args.minutes:g} minutes of training each on the synthetic world (seed {args.seed})", "",
              f"`{command}`; {args.train_scenes} training scenes; scored on {args.val_scenes} validation scenes; "
-             f"{machine['cpu_count']} CPU cores, torch {machine['torch']}.", "", format_table(rows),
+             f"{machine['cores_used']} of {machine['cpu_count']} CPU cores, {machine['torch_threads']} torch threads, "
+             f"torch {machine['torch']}.", "", format_table(rows),
              "| model | steps | in-training validations | parameters |", "| --- | ---: | ---: | ---: |"]
     lines += [f"| {name} | {entry['steps']} | {entry['validations']} | {entry['parameters']:,} |"
               for name, entry in training.items()]
