@@ -157,8 +157,9 @@ class TemporalMix(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, k, c, h, w = x.shape
-        mixed = F.conv2d(x.transpose(1, 2).reshape(b, c, k, h * w), self.conv.weight.squeeze(-1), self.conv.bias,
-                         padding=(self.conv.padding[0], 0))
+        # contiguous, not reshape: from a channels_last input reshape's layout gives batch-dependent rounding
+        mixed = F.conv2d(x.transpose(1, 2).contiguous().view(b, c, k, h * w), self.conv.weight.squeeze(-1),
+                         self.conv.bias, padding=(self.conv.padding[0], 0))
         return x + F.elu(mixed).view(b, c, k, h, w).transpose(1, 2)
 
 
