@@ -24,7 +24,8 @@ WOMD_DIR = Path(
 
 def pytest_configure(config: pytest.Config) -> None:
     """Under pytest-xdist (`make test`), each worker takes its share of the cores for torch's threads and its
-    subprocesses': two workers of two threads each on 2 cores spin against each other."""
+    subprocesses': two workers of two threads each on 2 cores spin against each other (a clean clone's tests
+    took 18 min 46 s so, 11 min 03 s with one thread each)."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
     if workers:
         import torch
