@@ -14,7 +14,6 @@ training step is forward, `OccupancyFlowLoss`, backward and an AdamW step. Each 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib.util
 import json
 import tempfile
@@ -59,6 +58,22 @@ def best_seconds(run: Callable[[], object], device: torch.device, repeat: int, w
     return min(timed() for _ in range(repeat))
 
 
+def training_step(model: Callable[[ModelInputs], torch.Tensor], inputs: ModelInputs, targets: Targets,
+                  loss_fn: OccupancyFlowLoss, optimiser: torch.optim.Optimizer, bf16: bool) -> Callable[[], None]:
+    """One training step as a call: forward (under bf16 autocast with `bf16`), the loss's total, backward and
+    an optimiser step."""
+    device_type = inputs.history_flow.device.type
+
+    def step() -> None:
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
+            loss = loss_fn(model(inputs), targets)["total"]
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+
+    return step
+
+
 def measure(
     name: str, preset: str, batch_size: int, device: torch.device, repeat: int, bf16: bool, compile_model: bool,
 ) -> dict[str, float]:
@@ -70,7 +85,6 @@ def measure(
     loss_fn = OccupancyFlowLoss()
     optimiser = torch.optim.AdamW(model.parameters(), lr=1e-4)
     step_model = torch.compile(model) if compile_model else model
-    autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     warmup = 3 if compile_model else 1
 
     predictor = Predictor(model, "bf16" if bf16 else "fp32", compile=compile_model)
@@ -78,16 +92,9 @@ def measure(
     def forward() -> None:
         predictor(inputs)
 
-    def train_step() -> None:
-        with autocast():
-            loss = loss_fn(step_model(inputs), targets)["total"]
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
-
     forward_s = best_seconds(forward, device, repeat, warmup)
     model.train()
-    train_s = best_seconds(train_step, device, repeat, warmup)
+    train_s = best_seconds(training_step(step_model, inputs, targets, loss_fn, optimiser, bf16), device, repeat, warmup)
     return {"forward_s_per_sample": forward_s / batch_size, "train_step_s_per_sample": train_s / batch_size}
 
 

@@ -25,7 +25,7 @@ import types
 from pathlib import Path
 
 import torch
-from models import best_seconds, random_targets  # benchmarks/models.py, this script's neighbour
+from models import best_seconds, random_targets, training_step  # benchmarks/models.py, this script's neighbour
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_ROW = REPO / "configs" / "womd" / "ofmpnet_swin_t.yaml"
@@ -150,14 +150,8 @@ def measure_ours(repeat: int) -> dict[str, float]:
     result["bf16_max_flow_difference_cells"] = float((bf16[:, :, 2:] - fp32[:, :, 2:]).abs().max())
     model.train()
     for precision in ("fp32", "bf16"):
-        def train_step(bf16: bool = precision == "bf16") -> None:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                loss = criterion(model(inputs), targets)["total"]
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-
-        result[f"train_step_{precision}_s"] = best_seconds(train_step, CPU, repeat, warmup=1)
+        step = training_step(model, inputs, targets, criterion, optimizer, bf16=precision == "bf16")
+        result[f"train_step_{precision}_s"] = best_seconds(step, CPU, repeat, warmup=1)
     return result
 
 
