@@ -11,7 +11,9 @@ ModelInputs from Scenes lives here too (`build_inputs`), in the SDC frame of the
   transformed into the SDC frame;
 - agents: validity from the valid flags (the SDC at the origin is an agent); observed agents are those
   inside the output grid at some history step, nearest first; approaching ones come from outside and
-  get closer over the history.
+  get closer over the history;
+- constant velocity: the constant-velocity baseline's prediction (`ofmpnet.extrapolation`), rendered from
+  the current states as Waymo renders the truth, so a model can start from it and learn its residual.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 import torch
 
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.extrapolation import constant_velocity_prediction
 from ofmpnet.grids import SceneBatch, SdcFrame, build_grids, stack_padded
 from ofmpnet.task import TaskConfig
 
@@ -43,6 +46,8 @@ ROAD_MAP_CHANNELS = (
 # Per-step features of `ModelInputs.agents`, in order, in the SDC frame.
 AGENT_FEATURES = ("x", "y", "velocity_x", "velocity_y", "yaw")
 AGENT_TYPE_CHANNELS = ("vehicle", "pedestrian", "cyclist")
+# Channels of `ModelInputs.constant_velocity`, per waypoint.
+CONSTANT_VELOCITY_CHANNELS = ("occupancy", "flow_dx", "flow_dy")
 # Channels of `ModelInputs.history_occupancy`.
 HISTORY_OCCUPANCY_CHANNELS = ("vehicles", "pedestrians_and_cyclists")
 # Output of every model: [B, K, OUTPUT_CHANNELS, H, W].
@@ -97,7 +102,9 @@ class ModelInputs(TensorFields):
     - road_map [B, len(ROAD_MAP_CHANNELS), H, W]: the map raster on the output grid;
     - agents [B, N, T, len(AGENT_FEATURES)]: trajectories, normalised; N = observed + approaching agents;
     - agent_types [B, N, len(AGENT_TYPE_CHANNELS)]: one-hot;
-    - agent_valid [B, N, T] bool: which states exist (padding agents are all False).
+    - agent_valid [B, N, T] bool: which states exist (padding agents are all False);
+    - constant_velocity [B, K, len(CONSTANT_VELOCITY_CHANNELS), H, W]: the constant-velocity prediction on
+      the output grid at the K waypoints: its vehicle occupancy (0 or 1) and backward flow (grid cells).
     """
 
     history_occupancy: torch.Tensor
@@ -106,6 +113,7 @@ class ModelInputs(TensorFields):
     agents: torch.Tensor
     agent_types: torch.Tensor
     agent_valid: torch.Tensor
+    constant_velocity: torch.Tensor
 
     @property
     def batch_size(self) -> int:
@@ -114,7 +122,7 @@ class ModelInputs(TensorFields):
     @classmethod
     def random(cls, config: FeatureConfig, batch_size: int, generator: torch.Generator | None = None) -> ModelInputs:
         """A valid random batch (sparse occupancy, a few valid agents), for tests, benchmarks and export."""
-        t, n = config.num_history_steps, config.num_agents
+        t, n, k = config.num_history_steps, config.num_agents, config.task.num_waypoints
         h_in, w_in = config.input_height_cells, config.input_width_cells
         h, w = config.task.grid_height_cells, config.task.grid_width_cells
 
@@ -122,6 +130,7 @@ class ModelInputs(TensorFields):
             return torch.rand(shape, generator=generator)
 
         valid = rand(batch_size, n, 1) < 0.5
+        boxes = (rand(batch_size, k, 1, h, w) < 0.05).float()  # constant velocity: flow only where a box is
         types = torch.nn.functional.one_hot(
             torch.randint(0, len(AGENT_TYPE_CHANNELS), (batch_size, n), generator=generator), len(AGENT_TYPE_CHANNELS)
         ).float()
@@ -134,6 +143,7 @@ class ModelInputs(TensorFields):
             agents=torch.randn((batch_size, n, t, len(AGENT_FEATURES)), generator=generator),
             agent_types=types,
             agent_valid=valid.expand(batch_size, n, t).clone(),
+            constant_velocity=torch.cat([boxes, torch.randn((batch_size, k, 2, h, w), generator=generator) * boxes], dim=2),
         )
 
 
@@ -196,7 +206,14 @@ def build_inputs(
         agents=agents,
         agent_types=agent_types,
         agent_valid=agent_valid,
+        constant_velocity=_constant_velocity(scene_list, config.task, device),
     )
+
+
+def _constant_velocity(scenes: list[Scene], task: TaskConfig, device: torch.device | str | None) -> torch.Tensor:
+    """[B, K, 3, H, W]: the constant-velocity prediction's occupancy and flow, waypoint-major."""
+    prediction = constant_velocity_prediction(scenes, task, device)
+    return torch.cat([prediction["observed_occupancy"], prediction["flow"]], dim=-1).permute(0, 1, 4, 2, 3).contiguous()
 
 
 def _history_grids(

@@ -24,10 +24,10 @@ cross-attention LayerNorms use eps 1e-5 (not 1e3); agent validity comes from the
 pedestrian/cyclist history is encoded too; no Python loops over agents or waypoints (except the
 recurrence of the LSTM variant). Beyond it, optional (the small Swin-T config turns both on):
 `present_skip=True` feeds the current occupancy, at full resolution, to every waypoint's observed-occupancy
-logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to that conv's input the current
-vehicles moved on at constant velocity by the history flow to each waypoint, and their flow to the
-output flow, so that the network starts as the constant-velocity prediction and learns its residual
-(`layers.present.PresentSkip`).
+logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to that conv's input the
+constant-velocity prediction of every waypoint (`ModelInputs.constant_velocity`), and its flow, spread
+around its boxes, to the output flow, so that the network starts as the constant-velocity prediction
+and learns its residual (`layers.present.PresentSkip`).
 
 This file holds the architecture and its registered builders. The generic blocks (Swin stages, attention,
 deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers`; `SwinEncoder` (wired to
