@@ -143,7 +143,9 @@ class ModelInputs(TensorFields):
             agents=torch.randn((batch_size, n, t, len(AGENT_FEATURES)), generator=generator),
             agent_types=types,
             agent_valid=valid.expand(batch_size, n, t).clone(),
-            constant_velocity=torch.cat([boxes, torch.randn((batch_size, k, 2, h, w), generator=generator) * boxes], dim=2),
+            constant_velocity=torch.cat(
+                [boxes, torch.randn((batch_size, k, 2, h, w), generator=generator) * boxes], dim=2
+            ),
         )
 
 

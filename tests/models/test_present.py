@@ -10,8 +10,8 @@ from ofmpnet import models
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.errors import ConfigError
 from ofmpnet.extrapolation import constant_velocity_prediction
-from ofmpnet.models.base import small_feature_config
 from ofmpnet.features import build_inputs
+from ofmpnet.models.base import small_feature_config
 from ofmpnet.models.layers.present import FLOW_SPREAD_CELLS, spread_flow
 
 H, W = 32, 40
@@ -35,7 +35,8 @@ def test_a_box_flow_spreads_to_its_neighbourhood_and_no_farther():
 
 def test_between_two_boxes_a_free_cell_takes_the_mean_of_the_nearer_flows():
     left, right = _box(10, 4, 1, 1), _box(10, 8, 1, 1)
-    flow = torch.tensor([2.0, 0.0]).view(1, 2, 1, 1) * left[:, None] + torch.tensor([0.0, 4.0]).view(1, 2, 1, 1) * right[:, None]
+    flow = (torch.tensor([2.0, 0.0]).view(1, 2, 1, 1) * left[:, None]
+            + torch.tensor([0.0, 4.0]).view(1, 2, 1, 1) * right[:, None])
     spread = spread_flow(flow, left + right, 3)
     assert spread[0, :, 10, 5].tolist() == [2.0, 0.0]  # one cell from the left box, three from the right
     assert spread[0, :, 10, 6].tolist() == [1.0, 2.0]  # two from each
