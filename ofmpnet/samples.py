@@ -164,7 +164,7 @@ class SampleBuilder:
 
 # Fields `SampleCache` bit-packs (0/1 values); the others stay float32. zlib then shrinks the mostly-zero
 # flows far below float16 or int8 (which would not be exact: flows have fractional cells): a challenge-config
-# sample is ~22 KB against 38 MB of float32, and reads back bit for bit in ~10 ms.
+# sample of a simulated scene is 34-47 KB against 42 MB of float32, and reads back bit for bit in ~10 ms.
 _CACHE_FORMAT = 3
 _PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "agent_valid", "observed", "occluded",
                             "flow_origin"})

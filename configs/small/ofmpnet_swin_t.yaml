@@ -12,5 +12,5 @@ model:
 loss:
   # Beyond the paper: soft-IoU terms, and the flow term doubled against them.
   observed_iou_weight: 400
-  trace_iou_weight: 100
+  trace_iou_weight: 300
   flow_weight: 2
