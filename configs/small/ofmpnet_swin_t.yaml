@@ -10,7 +10,9 @@ model:
     present_skip: true
     extrapolated_skip: true
 loss:
-  # Beyond the paper: soft-IoU terms, and the flow term doubled against them.
+  # Beyond the paper: soft-IoU terms, and the flow term doubled against them. The flow-grounded one at
+  # 300, not 100: on demo world seed 0 that took its soft IoU from 0.6154 to 0.6277 (cv 0.5724), the
+  # other metrics within 0.007 (docs/demo.md has every run).
   observed_iou_weight: 400
   trace_iou_weight: 300
   flow_weight: 2
