@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,7 @@ def _demo(folder: Path, seed: int, **model: float) -> Path:
 
 def _run(*folders: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "tools/demo_margins.py", "--json", *map(str, folders)], cwd=REPO,
-                          env={"PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
 
 
 def test_margins_are_measured_against_cv_and_a_miss_fails(tmp_path: Path):
