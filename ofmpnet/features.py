@@ -130,7 +130,6 @@ class ModelInputs(TensorFields):
             return torch.rand(shape, generator=generator)
 
         valid = rand(batch_size, n, 1) < 0.5
-        boxes = (rand(batch_size, k, 1, h, w) < 0.05).float()  # constant velocity: flow only where a box is
         types = torch.nn.functional.one_hot(
             torch.randint(0, len(AGENT_TYPE_CHANNELS), (batch_size, n), generator=generator), len(AGENT_TYPE_CHANNELS)
         ).float()
@@ -143,10 +142,15 @@ class ModelInputs(TensorFields):
             agents=torch.randn((batch_size, n, t, len(AGENT_FEATURES)), generator=generator),
             agent_types=types,
             agent_valid=valid.expand(batch_size, n, t).clone(),
-            constant_velocity=torch.cat(
-                [boxes, torch.randn((batch_size, k, 2, h, w), generator=generator) * boxes], dim=2
-            ),
+            constant_velocity=_random_constant_velocity(batch_size, k, h, w, generator),
         )
+
+
+def _random_constant_velocity(b: int, k: int, h: int, w: int, generator: torch.Generator | None) -> torch.Tensor:
+    """[B, K, 3, H, W]: sparse boxes with random flow on them (none elsewhere). Drawn after the other fields,
+    so that those stay what they were before this field existed."""
+    boxes = (torch.rand((b, k, 1, h, w), generator=generator) < 0.05).float()
+    return torch.cat([boxes, torch.randn((b, k, 2, h, w), generator=generator) * boxes], dim=2)
 
 
 # --- The builder: Scenes -> ModelInputs ------------------------------------------------------------
