@@ -53,10 +53,14 @@ class AttentionGate(nn.Module):
 
     def __init__(self, gate_channels: int, skip_channels: int, inner_channels: int) -> None:
         super().__init__()
-        self.gate = nn.Sequential(nn.Conv2d(gate_channels, inner_channels, 1), nn.BatchNorm2d(inner_channels))
-        self.skip = nn.Sequential(nn.Conv2d(skip_channels, inner_channels, 1), nn.BatchNorm2d(inner_channels))
+        # No conv biases: the batch norm after each conv cancels a bias, whose gradient is then zero up to
+        # rounding (the model check found one exactly zero).
+        self.gate = nn.Sequential(nn.Conv2d(gate_channels, inner_channels, 1, bias=False),
+                                  nn.BatchNorm2d(inner_channels))
+        self.skip = nn.Sequential(nn.Conv2d(skip_channels, inner_channels, 1, bias=False),
+                                  nn.BatchNorm2d(inner_channels))
         self.weight = nn.Sequential(
-            nn.ReLU(inplace=True), nn.Conv2d(inner_channels, 1, 1), nn.BatchNorm2d(1), nn.Sigmoid()
+            nn.ReLU(inplace=True), nn.Conv2d(inner_channels, 1, 1, bias=False), nn.BatchNorm2d(1), nn.Sigmoid()
         )
 
     def forward(self, gate: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
