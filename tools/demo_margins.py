@@ -19,6 +19,7 @@ from typing import Any
 import yaml
 
 from ofmpnet.evaluate import BASELINE
+from ofmpnet.metrics import METRICS
 
 # Margin over cv that a demo model must reach: metric -> (how it is measured, the least margin).
 # "difference" is model - cv; "reduction" is 1 - model / cv (for EPE, lower is better).
@@ -28,15 +29,8 @@ MARGINS = {
     "vehicles_flow_warped_occupancy_iou": ("difference", 0.05),
     "vehicles_flow_warped_occupancy_auc": ("difference", 0.10),
 }
-METRICS = {
-    "vehicles_observed_auc": "obs AUC",
-    "vehicles_observed_iou": "obs soft IoU",
-    "vehicles_occluded_auc": "occ AUC",
-    "vehicles_occluded_iou": "occ soft IoU",
-    "vehicles_flow_epe": "EPE",
-    "vehicles_flow_warped_occupancy_auc": "FG AUC",
-    "vehicles_flow_warped_occupancy_iou": "FG soft IoU",
-}
+# The seven challenge metrics in the paper's order, by key: their labels (the project's one table of them).
+LABELS = {metric.key: metric.label for metric in METRICS}
 
 
 def margin(metric: str, model: float, baseline: float) -> float:
@@ -62,8 +56,8 @@ def read_run(folder: str | Path) -> dict[str, Any]:
     model = models[0]
     margins = {metric: (value := margin(metric, model[metric], baseline[metric]), value >= least)
                for metric, (_, least) in MARGINS.items()}
-    return {"folder": str(folder), "seed": seed, "model": {m: model[m] for m in METRICS},
-            "cv": {m: baseline[m] for m in METRICS}, "margins": margins}
+    return {"folder": str(folder), "seed": seed, "model": {m: model[m] for m in LABELS},
+            "cv": {m: baseline[m] for m in LABELS}, "margins": margins}
 
 
 def _percent_or_points(metric: str, value: float) -> str:
@@ -72,21 +66,21 @@ def _percent_or_points(metric: str, value: float) -> str:
 
 def format_markdown(runs: list[dict[str, Any]]) -> str:
     """Per run the two rows of metrics and a row of margins; then the margins' mean and range."""
-    lines = ["| run | seed | row | " + " | ".join(METRICS.values()) + " |",
-             "| --- | ---: | --- |" + " ---: |" * len(METRICS)]
+    lines = ["| run | seed | row | " + " | ".join(LABELS.values()) + " |",
+             "| --- | ---: | --- |" + " ---: |" * len(LABELS)]
     for run in runs:
         for row in ("model", "cv"):
-            cells = [f"{run[row][metric]:.4f}" for metric in METRICS]
+            cells = [f"{run[row][metric]:.4f}" for metric in LABELS]
             lines.append(f"| {run['folder']} | {run['seed']} | {row} | " + " | ".join(cells) + " |")
         cells = [(_percent_or_points(metric, run["margins"][metric][0]) + (" met" if run["margins"][metric][1]
-                  else " **missed**")) if metric in MARGINS else "" for metric in METRICS]
+                  else " **missed**")) if metric in MARGINS else "" for metric in LABELS]
         lines.append(f"| {run['folder']} | {run['seed']} | margin | " + " | ".join(cells) + " |")
     lines += ["", "| margin | target | mean | min | max | met in |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for metric, (_, least) in MARGINS.items():
         values = [run["margins"][metric][0] for run in runs]
         met = sum(run["margins"][metric][1] for run in runs)
         shown = [_percent_or_points(metric, v) for v in (least, sum(values) / len(values), min(values), max(values))]
-        lines.append(f"| {METRICS[metric]} | " + " | ".join(shown) + f" | {met} of {len(runs)} |")
+        lines.append(f"| {LABELS[metric]} | " + " | ".join(shown) + f" | {met} of {len(runs)} |")
     return "\n".join(lines)
 
 
