@@ -48,7 +48,7 @@ from ofmpnet.models.base import OccupancyFlowModel, build, output_window
 from ofmpnet.models.layers.attention import WaypointCrossAttention
 from ofmpnet.models.layers.convlstm import ConvLSTMCell
 from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
-from ofmpnet.models.layers.present import PresentSkip
+from ofmpnet.models.layers.present import FLOW_SPREAD_CELLS, PresentSkip
 from ofmpnet.models.layers.resize import bilinear
 from ofmpnet.models.layers.swin import PatchEmbed, SwinStage
 from ofmpnet.models.layers.trajectory import TrajectoryEncoder
@@ -253,6 +253,7 @@ class OFMPNetSwin(OccupancyFlowModel):
         decoder_channels: Sequence[int] = (192, 128, 96, 48),
         recurrent: bool = False, present_skip: bool = False, extrapolated_skip: bool = False, dropout: float = 0.1,
         trajectory_encoder: str = "attention", recurrent_cross_attention: bool = False,
+        flow_spread_cells: int = FLOW_SPREAD_CELLS,
     ) -> None:
         super().__init__(feature_config)
         if len(depths) != 3:
@@ -280,7 +281,7 @@ class OFMPNetSwin(OccupancyFlowModel):
         )
         self.decoder = PyramidDecoder(dim, (flow_channels, skip_4, skip_8), decoder_channels, k, recurrent)
         # Without the extrapolation, zero at the start: the network begins as it would without the skip.
-        self.present = PresentSkip(feature_config, extrapolated_skip) if present_skip else None
+        self.present = PresentSkip(feature_config, extrapolated_skip, flow_spread_cells) if present_skip else None
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         *skips, tokens = self.encoder(inputs)

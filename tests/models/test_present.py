@@ -66,6 +66,20 @@ def test_the_skip_starts_as_the_constant_velocity_prediction():
         models.create("ofmpnet_swin_t", preset="small", extrapolated_skip=True)
 
 
+def test_the_spread_distance_is_a_model_option():
+    model = models.create(
+        "ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True, flow_spread_cells=2
+    )
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
+    _, flow = model.present(inputs)
+    occupancy = inputs.constant_velocity[:, :, 0]
+    assert torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:], occupancy, 2))
+    assert not torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:], occupancy, FLOW_SPREAD_CELLS))
+    with pytest.raises(ConfigError, match="flow_spread_cells must be 0 or more, not -1"):
+        models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
+                      flow_spread_cells=-1)
+
+
 def test_the_extrapolated_variant_passes_every_model_check(check_model):
     torch.manual_seed(0)
     check_model(models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True))

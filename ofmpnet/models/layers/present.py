@@ -12,7 +12,6 @@ flow-grounded metrics multiply by it).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ofmpnet.features import HISTORY_OCCUPANCY_CHANNELS, FeatureConfig, ModelInputs
@@ -21,7 +20,7 @@ from ofmpnet.models.base import crop_to_output
 # The skip's logits are in these units, so that Adam's steps of about lr reach a confident logit in
 # hundreds of steps, not thousands.
 _LOGIT_SCALE = 8.0
-# How far (cells) `PresentSkip` spreads the constant-velocity flow; the decoder learns the rest.
+# How far (cells) `PresentSkip` spreads the constant-velocity flow by default; the decoder learns the rest.
 FLOW_SPREAD_CELLS = 16
 
 
@@ -31,16 +30,25 @@ def spread_flow(flow: torch.Tensor, occupied: torch.Tensor, cells: int) -> torch
     free cell within `cells` cells (Chebyshev) of an occupied one, the mean flow of its nearest filled
     neighbours (one 3x3 ring a step). Cells farther away stay zero."""
     shape = flow.shape
-    flow = flow.reshape(-1, 2, *shape[-2:])
-    filled = (occupied.reshape(-1, 1, *shape[-2:]) > 0).to(flow.dtype)
-    flow = flow * filled
+    height, width = shape[-2:]
+    flow = flow.reshape(-1, 2, height, width)
+    # Channels: flow x, flow y, filled; zero-padded by one cell so that a 3x3 box sum is six shifted adds.
+    # In place, into buffers made once: three times as fast as avg_pool2d a ring on a CPU, and the demo's
+    # 16 rings a forward are on its training step's hot path.
+    padded = flow.new_zeros(flow.shape[0], 3, height + 2, width + 2)
+    state = padded[..., 1:-1, 1:-1]
+    state[:, 2:] = occupied.reshape(-1, 1, height, width) > 0
+    state[:, :2] = flow * state[:, 2:]
+    rows = flow.new_empty(*padded.shape[:-2], height, width + 2)
+    box = torch.empty_like(state)
     for _ in range(cells):
-        total = F.avg_pool2d(flow * filled, 3, stride=1, padding=1)
-        count = F.avg_pool2d(filled, 3, stride=1, padding=1)
-        reached = (count > 0) & (filled == 0)
-        flow = torch.where(reached, total / count.clamp(min=1e-6), flow)
-        filled = torch.maximum(filled, reached.to(flow.dtype))
-    return flow.reshape(shape)
+        torch.add(padded[..., :-2, :], padded[..., 1:-1, :], out=rows).add_(padded[..., 2:, :])
+        torch.add(rows[..., :-2], rows[..., 1:-1], out=box).add_(rows[..., 2:])
+        reached = (box[:, 2:] > 0) & (state[:, 2:] == 0)
+        box[:, :2] /= box[:, 2:].clamp(min=1e-6)
+        box[:, 2:] = 1
+        state.copy_(torch.where(reached, box, state))
+    return state[:, :2].reshape(shape)
 
 
 class PresentSkip(nn.Module):
@@ -52,13 +60,18 @@ class PresentSkip(nn.Module):
     `extrapolated` it starts at zero, so the model begins as its decoder alone. With `extrapolated`, the
     conv also sees the constant-velocity prediction's occupancy at every waypoint
     (`ModelInputs.constant_velocity`) and starts as it (logit +4 where a box is, -8 elsewhere), and that
-    prediction's flow, spread `FLOW_SPREAD_CELLS` around its boxes (`spread_flow`), is added to the flow
+    prediction's flow, spread `flow_spread_cells` around its boxes (`spread_flow`), is added to the flow
     with a per-waypoint gain starting at 1: the model begins as the constant-velocity prediction, with
     a denser flow, and its decoder learns what constant velocity gets wrong.
     """
 
-    def __init__(self, feature_config: FeatureConfig, extrapolated: bool) -> None:
+    def __init__(
+        self, feature_config: FeatureConfig, extrapolated: bool, flow_spread_cells: int = FLOW_SPREAD_CELLS
+    ) -> None:
         super().__init__()
+        if flow_spread_cells < 0:
+            raise ValueError(f"flow_spread_cells must be 0 or more, not {flow_spread_cells}")
+        self.flow_spread_cells = flow_spread_cells
         self.feature_config = feature_config
         self.num_waypoints = feature_config.task.num_waypoints
         k = self.num_waypoints
@@ -80,5 +93,5 @@ class PresentSkip(nn.Module):
         if self.extrapolated:
             occupancy, flow = inputs.constant_velocity.split((1, 2), dim=2)  # CONSTANT_VELOCITY_CHANNELS
             present = torch.cat([present, occupancy[:, :, 0]], dim=1)
-            flow = spread_flow(flow, occupancy[:, :, 0], FLOW_SPREAD_CELLS) * self.flow_gain.view(1, -1, 1, 1, 1)
+            flow = spread_flow(flow, occupancy[:, :, 0], self.flow_spread_cells) * self.flow_gain.view(1, -1, 1, 1, 1)
         return _LOGIT_SCALE * self.logits(present), flow
