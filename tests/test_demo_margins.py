@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 CV = {"vehicles_observed_auc": 0.55, "vehicles_observed_iou": 0.55, "vehicles_occluded_auc": 0.0,
@@ -17,8 +18,9 @@ CV = {"vehicles_observed_auc": 0.55, "vehicles_observed_iou": 0.55, "vehicles_oc
 
 
 def _demo(folder: Path, seed: int, **model: float) -> Path:
-    (folder / "run").mkdir(parents=True)
+    (folder / "run" / "checkpoints").mkdir(parents=True)
     (folder / "run" / "config.yaml").write_text(f"name: run\nseed: {seed}\n")
+    torch.save({"state_dict": {}, "global_step": 10 * seed}, folder / "run" / "checkpoints" / "last.ckpt")
     rows = [{"name": "m (demo)", "model": "ofmpnet_swin_t", **CV, **model}, {"name": "cv", "model": "cv", **CV}]
     (folder / "metrics.json").write_text(json.dumps(rows))
     return folder
@@ -35,7 +37,7 @@ def test_margins_are_measured_against_cv_and_a_miss_fails(tmp_path: Path):
     result = _run(good)
     assert result.returncode == 0, result.stderr
     (run,) = json.loads(result.stdout)
-    assert run["seed"] == 21
+    assert run["seed"] == 21 and run["steps"] == 210
     assert run["margins"]["vehicles_flow_epe"][0] == pytest.approx(1 - 12.5 / 14.0)
     assert run["margins"]["vehicles_observed_iou"][0] == pytest.approx(0.07)
     assert all(met for _, met in run["margins"].values())

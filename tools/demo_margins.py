@@ -3,8 +3,9 @@ on several world seeds, then
 
     PYTHONPATH=. .venv/bin/python tools/demo_margins.py runs/demo_s21 runs/demo_s22 runs/demo_s23
 
-prints a markdown table: per run (its world seed from run/config.yaml) the model's and cv's seven metrics
-and the margins that `MARGINS` asks for, each marked met or not; then the margins' mean and range over the
+prints a markdown table: per run (its world seed from run/config.yaml, and the training steps its 9 minutes
+reached, from run/checkpoints/last.ckpt: a slower or busier machine trains fewer) the model's and cv's seven
+metrics and the margins that `MARGINS` asks for, each marked met or not; then the margins' mean and range over the
 runs. `--json` prints the same as JSON. The exit status is 1 when a margin is missed in some run.
 """
 
@@ -18,6 +19,7 @@ from typing import Any
 
 import yaml
 
+from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.evaluate import BASELINE
 from ofmpnet.metrics import METRICS
 
@@ -40,7 +42,8 @@ def margin(metric: str, model: float, baseline: float) -> float:
 
 
 def read_run(folder: str | Path) -> dict[str, Any]:
-    """A demo folder -> its seed, the model's and cv's metrics, and the margins (metric -> value, met)."""
+    """A demo folder -> its seed, training steps, the model's and cv's metrics, and the margins
+    (metric -> value, met)."""
     folder = Path(folder)
     metrics_path = folder / "metrics.json"
     if not metrics_path.is_file():
@@ -53,10 +56,12 @@ def read_run(folder: str | Path) -> dict[str, Any]:
                          f"{[row['name'] for row in rows]}")
     config_path = folder / "run" / "config.yaml"
     seed = yaml.safe_load(config_path.read_text()).get("seed") if config_path.is_file() else None
+    checkpoint_path = folder / "run" / "checkpoints" / "last.ckpt"
+    steps = read_checkpoint(checkpoint_path)["global_step"] if checkpoint_path.is_file() else None
     model = models[0]
     margins = {metric: (value := margin(metric, model[metric], baseline[metric]), value >= least)
                for metric, (_, least) in MARGINS.items()}
-    return {"folder": str(folder), "seed": seed, "model": {m: model[m] for m in LABELS},
+    return {"folder": str(folder), "seed": seed, "steps": steps, "model": {m: model[m] for m in LABELS},
             "cv": {m: baseline[m] for m in LABELS}, "margins": margins}
 
 
@@ -66,15 +71,15 @@ def _percent_or_points(metric: str, value: float) -> str:
 
 def format_markdown(runs: list[dict[str, Any]]) -> str:
     """Per run the two rows of metrics and a row of margins; then the margins' mean and range."""
-    lines = ["| run | seed | row | " + " | ".join(LABELS.values()) + " |",
-             "| --- | ---: | --- |" + " ---: |" * len(LABELS)]
+    lines = ["| run | seed | steps | row | " + " | ".join(LABELS.values()) + " |",
+             "| --- | ---: | ---: | --- |" + " ---: |" * len(LABELS)]
     for run in runs:
         for row in ("model", "cv"):
             cells = [f"{run[row][metric]:.4f}" for metric in LABELS]
-            lines.append(f"| {run['folder']} | {run['seed']} | {row} | " + " | ".join(cells) + " |")
+            lines.append(f"| {run['folder']} | {run['seed']} | {run['steps']} | {row} | " + " | ".join(cells) + " |")
         cells = [(_percent_or_points(metric, run["margins"][metric][0]) + (" met" if run["margins"][metric][1]
                   else " **missed**")) if metric in MARGINS else "" for metric in LABELS]
-        lines.append(f"| {run['folder']} | {run['seed']} | margin | " + " | ".join(cells) + " |")
+        lines.append(f"| {run['folder']} | {run['seed']} | {run['steps']} | margin | " + " | ".join(cells) + " |")
     lines += ["", "| margin | target | mean | min | max | met in |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for metric, (_, least) in MARGINS.items():
         values = [run["margins"][metric][0] for run in runs]
