@@ -20,8 +20,10 @@ lint: install
 	$(BIN)/ruff check .
 
 # The whole pipeline on this machine in ~15 minutes: simulate, train, evaluate beside constant velocity, render.
+# DEMO_ARGS passes options on, e.g. make demo DEMO_ARGS="--seed 31 --out runs/demo_31".
+DEMO_ARGS ?=
 demo: install
-	$(BIN)/python -m ofmpnet.cli demo
+	$(BIN)/python -m ofmpnet.cli demo $(DEMO_ARGS)
 
 bench: install
 	$(BIN)/python benchmarks/grids.py
