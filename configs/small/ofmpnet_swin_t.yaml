@@ -11,8 +11,10 @@ model:
     extrapolated_skip: true
 loss:
   # Beyond the paper: soft-IoU terms, and the flow term doubled against them. The flow-grounded one at
-  # 300, not 100: on demo world seed 0 that took its soft IoU from 0.6154 to 0.6277 (cv 0.5724), the
-  # other metrics within 0.007 (docs/demo.md has every run).
+  # 1000: against 300, run beside it on demo world seeds 0 and 1, its soft IoU rose by 0.010 and 0.002
+  # (cv's margin +0.052 -> +0.063 and +0.062 -> +0.064), observed soft IoU by 0.005 and 0.017, EPE within
+  # 0.02 and flow-grounded AUC fell by 0.006. Two reruns of one config differ by up to 0.011, so it is a
+  # lean, not a proof (docs/demo.md has every run).
   observed_iou_weight: 400
-  trace_iou_weight: 300
+  trace_iou_weight: 1000
   flow_weight: 2
