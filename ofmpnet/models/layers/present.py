@@ -33,8 +33,8 @@ def spread_flow(flow: torch.Tensor, occupied: torch.Tensor, cells: int) -> torch
     height, width = shape[-2:]
     flow = flow.reshape(-1, 2, height, width)
     # Channels: flow x, flow y, filled; zero-padded by one cell so that a 3x3 box sum is six shifted adds.
-    # In place, into buffers made once: three times as fast as avg_pool2d a ring on a CPU, and the demo's
-    # 16 rings a forward are on its training step's hot path.
+    # In place, into buffers made once: 16 rings on [4, 8] 128x128 grids take 0.35 s on one CPU thread,
+    # against 0.78 s with avg_pool2d (benchmarks/spread.py), on the demo's training step's hot path.
     padded = flow.new_zeros(flow.shape[0], 3, height + 2, width + 2)
     state = padded[..., 1:-1, 1:-1]
     state[:, 2:] = occupied.reshape(-1, 1, height, width) > 0
