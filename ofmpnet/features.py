@@ -119,6 +119,12 @@ class ModelInputs(TensorFields):
     def batch_size(self) -> int:
         return int(self.history_occupancy.shape[0])
 
+    def constant_velocity_parts(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`constant_velocity` split by `CONSTANT_VELOCITY_CHANNELS`: occupancy [B, K, H, W] and flow
+        [B, K, 2, H, W] (views)."""
+        occupancy, flow = self.constant_velocity.split((1, 2), dim=2)
+        return occupancy[:, :, 0], flow
+
     @classmethod
     def random(cls, config: FeatureConfig, batch_size: int, generator: torch.Generator | None = None) -> ModelInputs:
         """A valid random batch (sparse occupancy, a few valid agents), for tests, benchmarks and export."""

@@ -36,12 +36,12 @@ def score(files: list[str], cells: list[int]) -> list[dict]:
     scenes = list(read_scenes(files))
     for start in tqdm(range(0, len(scenes), BATCH), desc="cv spread", unit="batch"):
         sample = build_sample(scenes[start:start + BATCH], config)
-        occupancy, flow = sample.inputs.constant_velocity.split((1, 2), dim=2)
+        occupancy, flow = sample.inputs.constant_velocity_parts()
         truth = sample.targets.truth_grids()
         for radius, accumulator in accumulators.items():
-            spread = spread_flow(flow, occupancy[:, :, 0], radius)
-            accumulator.update(truth, {"observed_occupancy": occupancy.movedim(2, -1),
-                                       "occluded_occupancy": 0 * occupancy.movedim(2, -1),
+            spread = spread_flow(flow, occupancy, radius)
+            accumulator.update(truth, {"observed_occupancy": occupancy[..., None],
+                                       "occluded_occupancy": 0 * occupancy[..., None],
                                        "flow": spread.movedim(2, -1)})
     return [{"name": "cv" if radius == 0 else f"cv, flow spread {radius} cells",
              "model": "cv" if radius == 0 else "cv_spread", **accumulator.compute(),

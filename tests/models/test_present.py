@@ -52,6 +52,9 @@ def test_the_inputs_carry_the_constant_velocity_prediction_of_the_output_grid():
     assert torch.equal(inputs.constant_velocity[:, :, 0], baseline["observed_occupancy"][..., 0])
     assert torch.equal(inputs.constant_velocity[:, :, 1:], baseline["flow"].permute(0, 1, 4, 2, 3))
     assert inputs.constant_velocity[:, :, 0].sum() > 0
+    occupancy, flow = inputs.constant_velocity_parts()
+    assert torch.equal(occupancy, inputs.constant_velocity[:, :, 0])
+    assert torch.equal(flow, inputs.constant_velocity[:, :, 1:])
 
 
 def test_the_skip_starts_as_the_constant_velocity_prediction():

@@ -91,7 +91,7 @@ class PresentSkip(nn.Module):
         present = crop_to_output(inputs.history_occupancy[:, :, -1], self.feature_config)  # [B, 2, H, W]
         flow = None
         if self.extrapolated:
-            occupancy, flow = inputs.constant_velocity.split((1, 2), dim=2)  # CONSTANT_VELOCITY_CHANNELS
-            present = torch.cat([present, occupancy[:, :, 0]], dim=1)
-            flow = spread_flow(flow, occupancy[:, :, 0], self.flow_spread_cells) * self.flow_gain.view(1, -1, 1, 1, 1)
+            occupancy, flow = inputs.constant_velocity_parts()
+            present = torch.cat([present, occupancy], dim=1)
+            flow = spread_flow(flow, occupancy, self.flow_spread_cells) * self.flow_gain.view(1, -1, 1, 1, 1)
         return _LOGIT_SCALE * self.logits(present), flow
