@@ -260,6 +260,9 @@ class OFMPNetSwin(OccupancyFlowModel):
             raise ValueError("the decoder takes skips at strides 4 and 8 and tokens at 16: three stages")
         if extrapolated_skip and not present_skip:
             raise ValueError("extrapolated_skip feeds the present skip: it needs present_skip=True")
+        if flow_spread_cells != FLOW_SPREAD_CELLS and not extrapolated_skip:
+            raise ValueError("flow_spread_cells spreads the flow that extrapolated_skip adds: it needs "
+                             "extrapolated_skip=True")
         k = self.num_waypoints
         self.encoder = SwinEncoder(
             feature_config, embed_dim, depths, num_heads, window, patch_size, mlp_ratio, drop_path

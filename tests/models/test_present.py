@@ -81,6 +81,8 @@ def test_the_spread_distance_is_a_model_option():
     with pytest.raises(ConfigError, match="flow_spread_cells must be 0 or more, not -1"):
         models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
                       flow_spread_cells=-1)
+    with pytest.raises(ConfigError, match="flow_spread_cells spreads the flow that extrapolated_skip adds"):
+        models.create("ofmpnet_swin_t", preset="small", present_skip=True, flow_spread_cells=2)
 
 
 def test_the_extrapolated_variant_passes_every_model_check(check_model):
