@@ -16,7 +16,7 @@ from ofmpnet.models.base import crop_to_output
 from ofmpnet.models.layers.attention import WaypointCrossAttention
 from ofmpnet.models.layers.convlstm import ConvLSTM, ConvLSTMCell
 from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
-from ofmpnet.models.layers.swin import SwinStage, WindowAttention
+from ofmpnet.models.layers.swin import PatchEmbed, SwinStage, WindowAttention
 from ofmpnet.models.layers.trajectory import TEMPORAL_ENCODERS, TrajectoryEncoder
 from ofmpnet.models.registry import count_macs
 from ofmpnet.models.swin import OFMPNetSwin
@@ -297,6 +297,23 @@ def test_lean_flow_features_give_the_outputs_of_the_norm_formula(monkeypatch):
         before = model(inputs)
     assert not torch.equal(inputs.history_flow, torch.zeros_like(inputs.history_flow))
     torch.testing.assert_close(lean, before, rtol=0, atol=1e-5)
+
+
+def test_patch_embedding_in_channels_last_is_the_plain_convolution_and_learns_as_it():
+    """PatchEmbed convolves in channels_last (3x faster here): the outputs and weight gradients of the plain
+    NCHW convolution, permuted, to float rounding; tokens come out contiguous for the LayerNorm."""
+    torch.manual_seed(0)
+    embed = PatchEmbed(22, 16, patch_size=4)
+    x = (torch.rand(2, 22, 64, 64) < 0.1).float()
+    weights = torch.randn(2, 16, 16, 16)
+    tokens = embed(x)
+    (tokens * weights).sum().backward()
+    fast_grad, embed.proj.weight.grad = embed.proj.weight.grad, None
+    plain = embed.norm(torch.nn.functional.conv2d(x, embed.proj.weight, embed.proj.bias, stride=4).permute(0, 2, 3, 1))
+    (plain * weights).sum().backward()
+    assert tokens.shape == (2, 16, 16, 16) and tokens.is_contiguous()
+    torch.testing.assert_close(tokens, plain, rtol=0, atol=1e-5)
+    torch.testing.assert_close(fast_grad, embed.proj.weight.grad, rtol=1e-4, atol=1e-5)  # sums of 512 patches
 
 
 def test_temporal_mix_is_its_3d_conv_and_learns_as_it():
