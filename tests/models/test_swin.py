@@ -204,6 +204,43 @@ def test_shifted_window_mask_keeps_wrapped_regions_apart():
     assert not torch.allclose(out[0, 1, 1], base[0, 1, 1])
 
 
+def _window_attention_one_window_at_a_time(attention: WindowAttention, x: torch.Tensor) -> torch.Tensor:
+    """Swin's attention written out per scene, window and head, for comparison."""
+    win, shift, heads = attention.window, attention.shift, attention.num_heads
+    x = torch.roll(x, (-shift, -shift), dims=(1, 2))
+    out = torch.zeros_like(x)
+    bias = attention.bias_table[attention.bias_index]  # [N, N, heads]
+    for scene in range(x.shape[0]):
+        corners = [(r, c) for r in range(0, x.shape[1], win) for c in range(0, x.shape[2], win)]
+        for index, (row, col) in enumerate(corners):
+            tokens = x[scene, row: row + win, col: col + win].reshape(win * win, -1)
+            q, k, v = attention.qkv(tokens).chunk(3, dim=-1)
+            mixed = []
+            for head, (qh, kh, vh) in enumerate(zip(q.chunk(heads, -1), k.chunk(heads, -1), v.chunk(heads, -1))):
+                scores = qh @ kh.T / qh.shape[-1] ** 0.5 + bias[..., head]
+                scores = scores + attention.shift_mask[index if shift else 0, 0]
+                mixed.append(scores.softmax(-1) @ vh)
+            out[scene, row: row + win, col: col + win] = attention.proj(torch.cat(mixed, -1)).view(win, win, -1)
+    return torch.roll(out, (shift, shift), dims=(1, 2))
+
+
+@pytest.mark.parametrize("shift", [0, 2])
+def test_window_attention_is_swins_attention_window_by_window(shift):
+    """The batched, folded attention (windows in the batch, one broadcast mask) against the plain formula, on
+    two different scenes: outputs and relative-position-bias gradients."""
+    torch.manual_seed(0)
+    attention = WindowAttention(8, 2, (8, 8), window=4, shift=shift)
+    x = torch.randn(2, 8, 8, 8)
+    weights = torch.randn(2, 8, 8, 8)
+    batched = attention(x)
+    (batched * weights).sum().backward()
+    batched_grad, attention.bias_table.grad = attention.bias_table.grad, None
+    plain = _window_attention_one_window_at_a_time(attention, x)
+    (plain * weights).sum().backward()
+    torch.testing.assert_close(batched, plain, rtol=0, atol=1e-5)
+    torch.testing.assert_close(batched_grad, attention.bias_table.grad, rtol=1e-5, atol=1e-5)
+
+
 def test_swin_stage_downsamples():
     stage = SwinStage(16, depth=2, num_heads=2, resolution=(16, 16), window=8)
     merged, features = stage(torch.randn(2, 16, 16, 16))

@@ -104,16 +104,19 @@ class WindowAttention(nn.Module):
             x = torch.roll(x, (-self.shift, -self.shift), dims=(1, 2))
         # [B, nW, N, C]
         windows = x.view(b, h // win, win, w // win, win, c).transpose(2, 3).reshape(b, -1, win * win, c)
-        num_windows = windows.shape[1]
-        # 4-D attention, windows folded into the heads: CPU's flash kernel (5-D runs the slower math one) and
-        # ONNX export both want it. q, k, v [B, nW heads, N, d]; mask [1, nW heads, N, N].
-        q, k, v = self.qkv(windows).unflatten(-1, (3, heads, -1)).permute(3, 0, 1, 4, 2, 5).flatten(2, 3)
+        # 4-D attention, windows folded into the batch: CPU's flash kernel (5-D runs the slower math one) and
+        # ONNX export both want it. q, k, v [B nW, heads, N, d] are views; the mask [nW or 1, heads, N, N] is
+        # broadcast, not copied, unless shifted windows of B > 1 scenes need it per scene.
+        q, k, v = self.qkv(windows).unflatten(-1, (3, heads, -1)).permute(3, 0, 1, 4, 2, 5).flatten(1, 2)
         bias = self.bias_table[self.bias_index].permute(2, 0, 1)  # [heads, N, N]
-        mask = (bias + self.shift_mask).to(q.dtype).expand(num_windows, -1, -1, -1).flatten(0, 1)[None]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).unflatten(1, (num_windows, heads))
-        out = self.proj(
-            out.transpose(2, 3).reshape(b, h // win, w // win, win, win, c).transpose(2, 3).reshape(b, h, w, c)
-        )
+        mask = (bias + self.shift_mask).to(q.dtype)
+        if self.shift:
+            mask = mask.expand(b, -1, -1, -1, -1).flatten(0, 1)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        # A copy, not reshape: torch.export's attention claims other strides than it returns, and its
+        # reshape then fails as a view (the copy is the one reshape makes in eager).
+        out = out.transpose(1, 2).clone(memory_format=torch.contiguous_format)
+        out = self.proj(out.view(b, h // win, w // win, win, win, c).transpose(2, 3).reshape(b, h, w, c))
         if self.shift:
             out = torch.roll(out, (self.shift, self.shift), dims=(1, 2))
         return out
