@@ -13,6 +13,11 @@ unused, and torchvision does not import beside this torch), sklearn where absent
 compiled from the same .proto files. Ours is `configs/womd/ofmpnet_swin_t.yaml`'s model, loss and optimizer;
 its forward is `inference.Predictor`'s. Inputs are random, of each side's own shapes, with sparse occupancy.
 Each figure is the best of `--repeat` runs after a warm-up run (`models.best_seconds`). Prints one JSON object.
+
+It also prints our compute floor: the GFLOP of our forward and training step (`torch.utils.flop_counter`:
+matmuls, convolutions and attention, forward and backward) over this machine's float32 GEMM rate (the best of
+`--repeat` 4096^3 matmuls at the same threads), the time no fp32 kernel can beat, and the fraction of it we
+reach. It says whether a target is out of fp32's reach on this machine without removing computation.
 """
 
 from __future__ import annotations
@@ -155,6 +160,31 @@ def measure_ours(repeat: int) -> dict[str, float]:
     return result
 
 
+def measure_compute_floor(repeat: int) -> dict[str, float]:
+    """GFLOP of our paper-row forward and training step, this machine's fp32 GEMM GFLOPS, and the seconds that
+    rate needs for each: the floor of any fp32 implementation of the same computation."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from ofmpnet.run_config import load_run_config
+    from ofmpnet.train import OccupancyFlowModule
+
+    module = OccupancyFlowModule(load_run_config(PAPER_ROW).to_dict())
+    model, criterion = module.model.train(), module.criterion
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
+    targets = random_targets(model, 1, CPU)
+    with FlopCounterMode(display=False) as forward_counter:
+        output = model(inputs)
+    with FlopCounterMode(display=False) as backward_counter:
+        criterion(output, targets)["total"].backward()
+    forward, backward = forward_counter.get_total_flops(), backward_counter.get_total_flops()
+    a, b = torch.randn(4096, 4096), torch.randn(4096, 4096)
+    gemm_s = best_seconds(lambda: a @ b, CPU, repeat, warmup=1)
+    rate = 2 * 4096 ** 3 / gemm_s
+    return {"forward_gflop": forward / 1e9, "train_step_gflop": (forward + backward) / 1e9,
+            "fp32_gemm_gflops": rate / 1e9, "forward_floor_s": forward / rate,
+            "train_step_floor_s": (forward + backward) / rate}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--original", type=Path, required=True, help="a checkout of YoushaaMurhij/OFMPNet")
@@ -163,12 +193,17 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     original, ours = measure_original(args.original, args.repeat), measure_ours(args.repeat)
+    floor = measure_compute_floor(args.repeat)
+    floor["forward_fp32_fraction_of_floor"] = floor["forward_floor_s"] / ours["forward_fp32_s"]
+    floor["train_step_fp32_fraction_of_floor"] = floor["train_step_floor_s"] / ours["train_step_fp32_s"]
     base = original["forward_fp32_s"]
     print(json.dumps({
-        "threads": args.threads, "batch_size": 1, "original": original, "ours": ours,
+        "threads": args.threads, "batch_size": 1, "original": original, "ours": ours, "compute_floor": floor,
         "speedup": {"forward_fp32": base / ours["forward_fp32_s"], "forward_bf16": base / ours["forward_bf16_s"],
                     "train_step_fp32": original["train_step_fp32_s"] / ours["train_step_fp32_s"],
-                    "train_step_bf16": original["train_step_fp32_s"] / ours["train_step_bf16_s"]},
+                    "train_step_bf16": original["train_step_fp32_s"] / ours["train_step_bf16_s"],
+                    "forward_fp32_at_floor": base / floor["forward_floor_s"],
+                    "train_step_fp32_at_floor": original["train_step_fp32_s"] / floor["train_step_floor_s"]},
     }, indent=2))
 
 
