@@ -16,8 +16,9 @@ Each figure is the best of `--repeat` runs after a warm-up run (`models.best_sec
 
 It also prints our compute floor: the GFLOP of our forward and training step (`torch.utils.flop_counter`:
 matmuls, convolutions and attention, forward and backward) over this machine's float32 GEMM rate (the best of
-`--repeat` 4096^3 matmuls at the same threads), the time no fp32 kernel can beat, and the fraction of it we
-reach. It says whether a target is out of fp32's reach on this machine without removing computation.
+`--repeat` 4096^3 matmuls at the same threads): the time the same computation would take if all of it ran as
+fast as a large fp32 GEMM does here, and the fraction of that rate we reach. A target beyond that floor is out
+of fp32's reach on this machine without removing computation.
 """
 
 from __future__ import annotations
@@ -162,7 +163,7 @@ def measure_ours(repeat: int) -> dict[str, float]:
 
 def measure_compute_floor(repeat: int) -> dict[str, float]:
     """GFLOP of our paper-row forward and training step, this machine's fp32 GEMM GFLOPS, and the seconds that
-    rate needs for each: the floor of any fp32 implementation of the same computation."""
+    rate needs for each: about the floor of any fp32 implementation of the same computation."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from ofmpnet.run_config import load_run_config
