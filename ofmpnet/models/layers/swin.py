@@ -108,7 +108,8 @@ class WindowAttention(nn.Module):
         # ONNX export both want it. q, k, v [B nW, heads, N, d] are views; the mask [nW or 1, heads, N, N] is
         # broadcast, not copied, unless shifted windows of B > 1 scenes need it per scene.
         q, k, v = self.qkv(windows).unflatten(-1, (3, heads, -1)).permute(3, 0, 1, 4, 2, 5).flatten(1, 2)
-        bias = self.bias_table[self.bias_index].permute(2, 0, 1)  # [heads, N, N]
+        # [heads, N, N], contiguous: else the mask below is laid out heads-last, slower to build and copied again
+        bias = self.bias_table[self.bias_index].permute(2, 0, 1).contiguous()
         mask = (bias + self.shift_mask).to(q.dtype)
         if self.shift:
             mask = mask.expand(b, -1, -1, -1, -1).flatten(0, 1)
