@@ -225,7 +225,8 @@ def build_inputs(
 def _constant_velocity(scenes: list[Scene], task: TaskConfig, device: torch.device | str | None) -> torch.Tensor:
     """[B, K, 3, H, W]: the constant-velocity prediction's occupancy and flow, waypoint-major."""
     prediction = constant_velocity_prediction(scenes, task, device)
-    return torch.cat([prediction["observed_occupancy"], prediction["flow"]], dim=-1).permute(0, 1, 4, 2, 3).contiguous()
+    # One pass: cat writes the channel-major output from the channel-last grids (no cat, then permute copy).
+    return torch.cat([prediction["observed_occupancy"].movedim(-1, 2), prediction["flow"].movedim(-1, 2)], dim=2)
 
 
 def _history_grids(

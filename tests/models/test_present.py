@@ -48,7 +48,7 @@ def test_the_inputs_carry_the_constant_velocity_prediction_of_the_output_grid():
     scene = random_scene(3, num_agents=24)
     inputs = build_inputs(scene, config)
     baseline = constant_velocity_prediction(scene, config.task)
-    assert inputs.constant_velocity.shape == (1, 8, 3, 128, 128)
+    assert inputs.constant_velocity.shape == (1, 8, 3, 128, 128) and inputs.constant_velocity.is_contiguous()
     assert torch.equal(inputs.constant_velocity[:, :, 0], baseline["observed_occupancy"][..., 0])
     assert torch.equal(inputs.constant_velocity[:, :, 1:], baseline["flow"].permute(0, 1, 4, 2, 3))
     assert inputs.constant_velocity[:, :, 0].sum() > 0
