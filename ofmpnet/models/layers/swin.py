@@ -2,8 +2,8 @@
 attention blocks with relative position bias, patch merging, and a stage of blocks.
 
 Tokens are kept as [B, H, W, C] (channels last) between blocks. Windows are attended with
-`scaled_dot_product_attention`, the relative position bias and the shifted-window mask folded into one
-additive mask that is built once per block for its grid (a non-persistent buffer).
+`scaled_dot_product_attention`, windows folded into the batch, with one additive mask: the relative position
+bias plus the shifted-window mask, which is built once per block for its grid (a non-persistent buffer).
 """
 
 from __future__ import annotations
