@@ -29,9 +29,17 @@ import json
 import sys
 import types
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from models import best_seconds, random_targets, training_step  # benchmarks/models.py, this script's neighbour
+
+if TYPE_CHECKING:
+    from ofmpnet.features import ModelInputs
+    from ofmpnet.losses import OccupancyFlowLoss
+    from ofmpnet.models.base import OccupancyFlowModel
+    from ofmpnet.run_config import RunConfig
+    from ofmpnet.samples import Targets
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_ROW = REPO / "configs" / "womd" / "ofmpnet_swin_t.yaml"
@@ -131,19 +139,25 @@ def measure_original(checkout: Path, repeat: int) -> dict[str, float]:
     return {"forward_fp32_s": forward_s, "train_step_fp32_s": best_seconds(train_step, CPU, repeat, warmup=1)}
 
 
-def measure_ours(repeat: int) -> dict[str, float]:
-    """Our paper-row Swin-T: fp32 and bf16 forwards through Predictor, their largest output differences,
-    and fp32 and bf16-mixed training steps with the row's loss and optimizer, seconds."""
-    from ofmpnet.inference import Predictor
-    from ofmpnet.run_config import OPTIMIZERS, load_run_config
+def _our_paper_row() -> tuple[RunConfig, OccupancyFlowModel, OccupancyFlowLoss, ModelInputs, Targets]:
+    """The paper row's run config, its model and loss (seeded), and one example batch's inputs and targets."""
+    from ofmpnet.run_config import load_run_config
     from ofmpnet.train import OccupancyFlowModule
 
     run = load_run_config(PAPER_ROW)
     torch.manual_seed(0)
     module = OccupancyFlowModule(run.to_dict())
-    model, criterion = module.model, module.criterion
-    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
-    targets = random_targets(model, 1, CPU)
+    inputs = module.model.example_inputs(1, generator=torch.Generator().manual_seed(1))
+    return run, module.model, module.criterion, inputs, random_targets(module.model, 1, CPU)
+
+
+def measure_ours(repeat: int) -> dict[str, float]:
+    """Our paper-row Swin-T: fp32 and bf16 forwards through Predictor, their largest output differences,
+    and fp32 and bf16-mixed training steps with the row's loss and optimizer, seconds."""
+    from ofmpnet.inference import Predictor
+    from ofmpnet.run_config import OPTIMIZERS
+
+    run, model, criterion, inputs, targets = _our_paper_row()
     optimizer = OPTIMIZERS[run.optimizer.name](model.parameters(), lr=run.optimizer.lr)
     result: dict[str, float] = {}
     outputs = {}
@@ -166,13 +180,8 @@ def measure_compute_floor(repeat: int) -> dict[str, float]:
     rate needs for each: about the floor of any fp32 implementation of the same computation."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from ofmpnet.run_config import load_run_config
-    from ofmpnet.train import OccupancyFlowModule
-
-    module = OccupancyFlowModule(load_run_config(PAPER_ROW).to_dict())
-    model, criterion = module.model.train(), module.criterion
-    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
-    targets = random_targets(model, 1, CPU)
+    _, model, criterion, inputs, targets = _our_paper_row()
+    model.train()
     with FlopCounterMode(display=False) as forward_counter:
         output = model(inputs)
     with FlopCounterMode(display=False) as backward_counter:

@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
+from models import best_seconds  # benchmarks/models.py, this script's neighbour
 
 from ofmpnet.models.layers.present import spread_flow
 
@@ -36,16 +35,6 @@ def spread_flow_avg_pool(flow: torch.Tensor, occupied: torch.Tensor, cells: int)
     return flow.reshape(shape)
 
 
-def best_seconds(function: Callable[[], torch.Tensor], repeat: int) -> float:
-    function()
-    best = float("inf")
-    for _ in range(max(repeat, 1)):
-        start = time.perf_counter()
-        function()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batch", type=int, default=4, help="scenes (the demo's batch: 4)")
@@ -59,8 +48,9 @@ def main() -> None:
     flow = torch.randn(args.batch, 8, 2, args.size, args.size, generator=generator)
     # About one cell in 30 occupied, as the small grid's boxes are.
     occupied = (torch.rand(args.batch, 8, args.size, args.size, generator=generator) > 0.97).float()
-    ours = best_seconds(lambda: spread_flow(flow, occupied, args.cells), args.repeat)
-    reference = best_seconds(lambda: spread_flow_avg_pool(flow, occupied, args.cells), args.repeat)
+    cpu = torch.device("cpu")
+    ours = best_seconds(lambda: spread_flow(flow, occupied, args.cells), cpu, args.repeat, warmup=1)
+    reference = best_seconds(lambda: spread_flow_avg_pool(flow, occupied, args.cells), cpu, args.repeat, warmup=1)
     difference = (spread_flow(flow, occupied, args.cells) - spread_flow_avg_pool(flow, occupied, args.cells)).abs()
     print(json.dumps({
         "grids": [args.batch, 8, args.size, args.size], "cells": args.cells, "threads": args.threads,

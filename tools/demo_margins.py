@@ -74,12 +74,13 @@ def format_markdown(runs: list[dict[str, Any]]) -> str:
     lines = ["| run | seed | steps | row | " + " | ".join(LABELS.values()) + " |",
              "| --- | ---: | ---: | --- |" + " ---: |" * len(LABELS)]
     for run in runs:
+        run_cells = f"| {run['folder']} | {run['seed']} | {run['steps']} |"
         for row in ("model", "cv"):
             cells = [f"{run[row][metric]:.4f}" for metric in LABELS]
-            lines.append(f"| {run['folder']} | {run['seed']} | {run['steps']} | {row} | " + " | ".join(cells) + " |")
+            lines.append(f"{run_cells} {row} | " + " | ".join(cells) + " |")
         cells = [(_percent_or_points(metric, run["margins"][metric][0]) + (" met" if run["margins"][metric][1]
                   else " **missed**")) if metric in MARGINS else "" for metric in LABELS]
-        lines.append(f"| {run['folder']} | {run['seed']} | {run['steps']} | margin | " + " | ".join(cells) + " |")
+        lines.append(f"{run_cells} margin | " + " | ".join(cells) + " |")
     lines += ["", "| margin | target | mean | min | max | met in |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for metric, (_, least) in MARGINS.items():
         values = [run["margins"][metric][0] for run in runs]
