@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint demo bench protos clean
+.PHONY: install test lint fuzz demo bench protos clean
 
 install: $(STAMP)
 
@@ -18,6 +18,15 @@ test: install
 
 lint: install
 	$(BIN)/ruff check .
+
+# The suite's hypothesis tests replay fixed examples (tests/conftest.py, profile `ci`). This explores instead:
+# FUZZ_ROUNDS runs of every hypothesis test, each with fresh random draws; what fails is kept in .hypothesis/
+# and replayed first next time. Make a failure found here a fixed @example (or fix the code) before it lands.
+FUZZ_ROUNDS ?= 5
+fuzz: install
+	for round in $$(seq $(FUZZ_ROUNDS)); do \
+		HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest -q -n auto --dist loadfile -m hypothesis -p no:cacheprovider || exit 1; \
+	done
 
 # The whole pipeline on this machine in ~15 minutes: simulate, train, evaluate beside constant velocity, render.
 # DEMO_ARGS passes options on, e.g. make demo DEMO_ARGS="--seed 31 --out runs/demo_31".

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 if TYPE_CHECKING:
     from ofmpnet.data import Scene
@@ -20,6 +21,16 @@ if TYPE_CHECKING:
 WOMD_DIR = Path(
     os.environ.get("OFMPNET_WOMD_SAMPLES", Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "womd")
 ).resolve()
+
+# Hypothesis draws the same examples on every run of the suite (`ci`, the default), so that a test passes or
+# fails for the code, never for the draw; `make fuzz` explores with fresh random examples (`explore`), keeps
+# what fails in .hypothesis/ and replays it first next time. A failure found there becomes a fixed example
+# (`@example`) or a fix before it lands. `HYPOTHESIS_PROFILE=explore pytest ...` does the same for any test.
+settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("explore", derandomize=False, deadline=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def pytest_configure(config: pytest.Config) -> None:

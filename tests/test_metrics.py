@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 import torchmetrics
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from torchmetrics.utilities.data import dim_zero_sum
 
@@ -123,9 +123,16 @@ def reference_numpy(true: dict, pred: dict, config: TaskConfig) -> dict:
     return {**{name: float(np.mean(v, dtype=np.float64)) if v else 0.0 for name, v in values.items()}, **counts}
 
 
+# Two float32 computations of one value in other orders differ by a few units in the last place (ulp): at an
+# EPE of 28.77 one ulp is 1.9e-6, more than an absolute 1e-6. So a value passes within `tolerance` or within
+# ROUNDING_ULPS of the reference's float32 value, whichever is larger; a wrong cell moves a metric by far more.
+ROUNDING_ULPS = 16
+
+
 def assert_metrics_close(ours: dict, theirs: dict, tolerance: float = 1e-5) -> None:
     for name in METRIC_NAMES:
-        assert ours[name] == pytest.approx(theirs[name], abs=tolerance), name
+        bound = max(tolerance, ROUNDING_ULPS * float(np.spacing(abs(f32(theirs[name])))))
+        assert ours[name] == pytest.approx(theirs[name], abs=bound), name
     for name in COUNT_NAMES:
         assert ours[name] == theirs[name], name
 
@@ -225,25 +232,30 @@ _values = st.sampled_from([f32(0), f32(-0.0), f32(1), f32(1.5), f32(0.3), *_edge
                            *(np.nextafter(e, f32(2)) for e in _edges), *(np.nextafter(e, f32(0)) for e in _edges[1:])])
 
 
-@st.composite
-def _tiny_case(draw: st.DrawFn) -> tuple[dict, dict]:
-    batch = draw(st.integers(1, 3))
+def _tiny_case_of(batch: int, seed: int, pool: list[np.float32], flow_scale: float) -> tuple[dict, dict]:
+    """Sparse truth and a dense prediction on the TINY grid, their values drawn from `pool`."""
     shape = (batch, TINY.num_waypoints, TINY.grid_height_cells, TINY.grid_width_cells)
-    seed = draw(st.integers(0, 2**32 - 1))
     rng = np.random.default_rng(seed)
-    pool = np.array([draw(_values) for _ in range(8)], f32)
-    sparse = lambda p: (rng.random(shape + (1,)) < p) * pool[rng.integers(0, 8, shape + (1,))]  # noqa: E731
+    values = np.array(pool, f32)
+    sparse = lambda p: (rng.random(shape + (1,)) < p) * values[rng.integers(0, 8, shape + (1,))]  # noqa: E731
     steps = [f32(-0.0), f32(0.5), f32(-1.25), f32(2.7), f32(30)]
     flow = (rng.random(shape + (2,)) < 0.3) * rng.choice(steps, shape + (2,))
     true = {"observed_occupancy": sparse(0.2).astype(f32), "occluded_occupancy": sparse(0.05).astype(f32),
             "flow": flow.astype(f32), "flow_origin_occupancy": sparse(0.2).astype(f32)}
-    pred = {"observed_occupancy": pool[rng.integers(0, 8, shape + (1,))], "occluded_occupancy": sparse(0.5).astype(f32),
-            "flow": rng.normal(0, draw(st.sampled_from([0.5, 3.0, 20.0])), shape + (2,)).astype(f32)}
+    pred = {"observed_occupancy": values[rng.integers(0, 8, shape + (1,))],
+            "occluded_occupancy": sparse(0.5).astype(f32),
+            "flow": rng.normal(0, flow_scale, shape + (2,)).astype(f32)}
     return true, pred
 
 
-@settings(max_examples=60, deadline=None)
-@given(_tiny_case())
+_tiny_cases = st.builds(_tiny_case_of, st.integers(1, 3), st.integers(0, 2**32 - 1),
+                        st.lists(_values, min_size=8, max_size=8), st.sampled_from([0.5, 3.0, 20.0]))
+
+
+@settings(max_examples=60)
+@given(_tiny_cases)
+# The draw that once failed CI: an EPE of 28.7657, 1.27e-6 (0.67 ulp) from the port, past an absolute 1e-6.
+@example(_tiny_case_of(1, 0, [f32(0)] * 7 + [f32(1)], 20.0))
 def test_matches_literal_port_on_edge_values(case: tuple[dict, dict]) -> None:
     true, pred = case  # edge values include occupancy just above 1, which the reference takes as it comes
     ours = compute_metrics(true, pred, TINY, check_probabilities=False)

@@ -7,7 +7,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ofmpnet.data import (
@@ -21,7 +21,7 @@ from ofmpnet.data import (
 from ofmpnet.data.tfrecord import frame_record
 from ofmpnet.protos import map_pb2, scenario_pb2
 
-FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=150)
 
 
 def read_file_bytes(data: bytes, on_error: str) -> int:
@@ -92,7 +92,7 @@ def real_payloads(womd_dir) -> list[bytes]:
     return payloads
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60)
 @given(data=st.data())
 def test_parsers_on_mutated_real_records(real_payloads, data):
     payload = data.draw(st.sampled_from(real_payloads).flatmap(mutations))
