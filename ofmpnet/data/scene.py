@@ -7,6 +7,7 @@ a Scene read from either record format feeds the grids, features and writers the
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import ClassVar
 
 import numpy as np
@@ -25,7 +26,24 @@ TYPE_UNSET, TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER = 0, 1, 2, 3
 
 class SceneError(OfmpnetDataError):
     """A scene's content is missing or inconsistent: an undecodable record, a missing or wrongly sized
-    feature, no SDC or several, non-finite values."""
+    feature, no SDC or several, non-finite values or values no real scene holds."""
+
+
+# What a real scene can hold, checked at valid states, samples and lights only (WOMD pads the rest with -1).
+# Waymo's grids are no guide here: on a coordinate of 1e30 its float32 cell index overflows as ours did, so
+# these bounds are our choice, far outside every WOMD value and inside what float32 and int32 grid math keep
+# exact. WOMD's frame is about 10 km wide (the shared records reach 7,887 m), headings are radians written
+# unwrapped (they reach 7.83 rad), vehicles are under 25 m long and at most ~70 m/s fast.
+MAX_ABS_POSITION_M = 1e6  # an 80 m grid at 3.2 px/m: 3.2e6 cells from the SDC, within int32 and float32's 0.06 m
+MAX_SIZE_M = 1e3  # length, width, height: a box 1 km long covers the whole grid
+MAX_ABS_SPEED_M_S = 1e3  # velocity_x, velocity_y: 8 s at this speed is 8 km, 25,600 cells
+MAX_ABS_ANGLE_RAD = 1e3  # bbox_yaw, vel_yaw: an angle this size keeps float32's 6e-5 rad
+_AGENT_BOUNDS: tuple[tuple[str, float, float], ...] = (
+    *((name, -MAX_ABS_POSITION_M, MAX_ABS_POSITION_M) for name in ("x", "y", "z")),
+    *((name, 0.0, MAX_SIZE_M) for name in ("length", "width", "height")),
+    *((name, -MAX_ABS_SPEED_M_S, MAX_ABS_SPEED_M_S) for name in ("velocity_x", "velocity_y")),
+    *((name, -MAX_ABS_ANGLE_RAD, MAX_ABS_ANGLE_RAD) for name in ("bbox_yaw", "vel_yaw")),
+)
 
 
 @dataclasses.dataclass
@@ -97,7 +115,9 @@ class Scene:
         return int(slots[0])
 
     def validate(self) -> Scene:
-        """Checks shapes, the single SDC and the SDC's current state; returns self so readers can chain it."""
+        """Checks shapes, the single SDC and its current state, and that every valid state, roadgraph sample and
+        light holds finite values within what a real scene can (MAX_ABS_POSITION_M and the bounds beside it);
+        returns self so readers can chain it."""
         num_agents = self.num_agents
         for name in self.AGENT_STEP_FIELDS:
             _expect_shape(self, name, (num_agents, NUM_STEPS))
@@ -124,11 +144,39 @@ class Scene:
         current = [self.x[sdc, CURRENT_STEP], self.y[sdc, CURRENT_STEP], self.bbox_yaw[sdc, CURRENT_STEP]]
         if not np.all(np.isfinite(current)):
             raise SceneError(f"scene {self.scenario_id!r}: the SDC's current x, y or bbox_yaw is not finite")
-        for name in ("x", "y", "bbox_yaw", "length", "width"):
-            values = getattr(self, name)
-            if not np.all(np.isfinite(values[self.valid])):
-                raise SceneError(f"scene {self.scenario_id!r}: field {name!r} is not finite at a valid state")
+
+        def agent(at: tuple[int, ...]) -> str:
+            return f"agent {int(self.agent_id[at[0]])} (slot {at[0]}) at step {at[1]}"
+
+        def sample(at: tuple[int, ...]) -> str:
+            return f"roadgraph sample {at[0]}"
+
+        def light(at: tuple[int, ...]) -> str:
+            return f"traffic light {at[1]} at step {at[0]}"
+
+        for name, low, high in _AGENT_BOUNDS:
+            _expect_within(self, name, self.valid, low, high, agent)
+        _expect_within(self, "roadgraph_xyz", self.roadgraph_valid, -MAX_ABS_POSITION_M, MAX_ABS_POSITION_M, sample)
+        _expect_within(self, "roadgraph_dir", self.roadgraph_valid, -np.inf, np.inf, sample)  # read by no grid
+        for name in ("traffic_light_x", "traffic_light_y", "traffic_light_z"):
+            _expect_within(self, name, self.traffic_light_valid, -MAX_ABS_POSITION_M, MAX_ABS_POSITION_M, light)
         return self
+
+
+def _expect_within(scene: Scene, name: str, valid: np.ndarray, low: float, high: float,
+                   place: Callable[[tuple[int, ...]], str]) -> None:
+    """Raises a SceneError naming the field and `place` (the agent, sample or light) of the first valid value
+    that is not finite or lies outside [low, high]."""
+    values = getattr(scene, name)
+    within = (np.isfinite(values) & (values >= low) & (values <= high)).reshape(valid.shape + (-1,)).all(axis=-1)
+    bad = np.argwhere(valid & ~within)
+    if not len(bad):
+        return
+    where = tuple(int(i) for i in bad[0])
+    value = np.ravel(values[where])
+    problem = "is not finite" if not np.all(np.isfinite(value)) else f"lies outside [{low:g}, {high:g}]"
+    shown = ", ".join(f"{v:.7g}" for v in value)
+    raise SceneError(f"scene {scene.scenario_id!r}: field {name!r} of {place(where)} {problem}: {shown}")
 
 
 def _expect_shape(scene: Scene, name: str, shape: tuple[int, ...]) -> None:

@@ -1,4 +1,5 @@
-"""Builders of synthetic Scenes and Scenarios for the data-layer tests (session fixtures returning functions)."""
+"""Builders of synthetic Scenes and Scenarios for the data-layer tests (session fixtures returning functions),
+and the real motion tf.Example's payload."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from ofmpnet.data import Scene
+from ofmpnet.data import Scene, TFRecordReader
 from ofmpnet.data.scene import NUM_STEPS
 from ofmpnet.protos import scenario_pb2
 
@@ -88,3 +89,10 @@ def make_scene() -> Callable[..., Scene]:
 @pytest.fixture(scope="session")
 def make_scenario() -> Callable[..., scenario_pb2.Scenario]:
     return build_scenario
+
+
+@pytest.fixture(scope="module")
+def real_payload(womd_dir) -> bytes:
+    """The serialized tf.Example of ../shared's one real motion record."""
+    (record,) = TFRecordReader(womd_dir / "motion_data_one_example.tfrecord")
+    return record.data

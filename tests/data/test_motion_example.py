@@ -8,16 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from ofmpnet.data import SceneError, TFRecordReader, example_to_scene, scene_to_example
+from ofmpnet.data import SceneError, example_to_scene, scene_to_example
 from ofmpnet.data.example import FEATURES, REQUIRED_FEATURES
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS
 from ofmpnet.protos import example_pb2
-
-
-@pytest.fixture(scope="module")
-def real_payload(womd_dir) -> bytes:
-    (record,) = TFRecordReader(womd_dir / "motion_data_one_example.tfrecord")
-    return record.data
 
 
 def assert_scenes_equal(a, b):
