@@ -40,33 +40,36 @@ import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 
-from ofmpnet.errors import ConfigError
 from ofmpnet.samples import Targets
+from ofmpnet.task import check_fields, one_of, within
 
 _EPS = 1e-6  # probability clamp of the trace cross-entropy
 TRACE_MODES = ("per_waypoint", "recursive")
+TIME_WEIGHTINGS = ("linear", "none")
 
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """Weights of the loss terms (the paper's lambdas) and the focal loss's parameters."""
+    """Weights of the loss terms (the paper's lambdas) and the focal loss's parameters.
 
-    observed_weight: float = 1000.0
-    occluded_weight: float = 1000.0
-    flow_weight: float = 1.0
-    trace_weight: float = 1000.0
-    observed_iou_weight: float = 0.0
-    trace_iou_weight: float = 0.0
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    time_weighting: str = "linear"  # "linear" (the Swin-T-WL row's time weights) or "none"
-    trace: str = "per_waypoint"  # "per_waypoint" (Waymo's metric warps so) or "recursive" (the paper's formula)
+    Bounds: weights in [0, 10^6] (the paper rows use up to 1000), focal alpha in [0, 1], gamma in [0, 10].
+    """
+
+    observed_weight: float = within(0, 1e6, default=1000.0)
+    occluded_weight: float = within(0, 1e6, default=1000.0)
+    flow_weight: float = within(0, 1e6, default=1.0)
+    trace_weight: float = within(0, 1e6, default=1000.0)
+    observed_iou_weight: float = within(0, 1e6, default=0.0)
+    trace_iou_weight: float = within(0, 1e6, default=0.0)
+    focal_alpha: float = within(0, 1, default=0.25)
+    focal_gamma: float = within(0, 10, default=2.0)
+    # "linear" (the Swin-T-WL row's time weights) or "none"
+    time_weighting: str = one_of(TIME_WEIGHTINGS, default="linear")
+    # "per_waypoint" (Waymo's metric warps so) or "recursive" (the paper's formula)
+    trace: str = one_of(TRACE_MODES, default="per_waypoint")
 
     def __post_init__(self) -> None:
-        if self.time_weighting not in ("linear", "none"):
-            raise ConfigError(f"time_weighting must be 'linear' or 'none', got {self.time_weighting!r}")
-        if self.trace not in TRACE_MODES:
-            raise ConfigError(f"trace must be one of {', '.join(TRACE_MODES)}, got {self.trace!r}")
+        check_fields(self)
 
     def time_weights(self, num_waypoints: int, device: torch.device | None = None) -> torch.Tensor:
         """[K] weights of the flow loss per waypoint, mean 1."""

@@ -6,6 +6,11 @@ against typed sections so that a misspelt key is an error, not a silently ignore
 A file may name a base with `extends: <path relative to it>`; its keys are merged over the base's, section
 by section. Data paths are record files or globs; `data.root` names a folder in WOMD's layout, whose
 `tf_example/training/*` and `tf_example/validation/*` are the default train and validation sets.
+
+Every field has a type and, where a value can be absurd, bounds that no sensible run needs to exceed (each
+section's docstring lists them). A wrong type, a value out of bounds or an unknown key is a `FieldError`
+(a `ConfigError`) that names the file (or the override) that set it, the field's dotted path (`optimizer.lr`)
+and what it must be.
 """
 
 from __future__ import annotations
@@ -14,7 +19,6 @@ import dataclasses
 import datetime
 import os
 import re
-import types
 import typing
 from pathlib import Path
 from typing import Any
@@ -22,37 +26,69 @@ from typing import Any
 import torch
 import yaml
 
+from ofmpnet import models
 from ofmpnet.data.errors import OfmpnetDataError
 from ofmpnet.data.io import expand_paths
 from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
 from ofmpnet.metrics import METRIC_BY_KEY
+from ofmpnet.models.base import PRESETS
+from ofmpnet.task import FieldError, check_fields, config_from_mapping, one_of, within
 
 _MONITOR = "vehicles_flow_warped_occupancy_auc"
 PRECISIONS = ("auto", "32-true", "bf16-mixed", "16-mixed", "bf16-true", "64-true")
+ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps")
+MAX_TIME = datetime.timedelta(days=365)
+_MAX_TIME_WORDS = "a duration of at most 365 days: seconds, 90s, 30m, 2h, 1d or DD:HH:MM:SS"
+_NO_BOUND = {-1: "no bound"}
+
+
+class _Section:
+    """Base of the run config's sections: checked when built, and again by `RunConfig.validate` (flags may
+    change a section after loading)."""
+
+    def __post_init__(self) -> None:
+        self.check()
+
+    def check(self) -> None:
+        """Raises `FieldError` for the first field whose type or bounds refuse its value."""
+        check_fields(self)
 
 
 @dataclasses.dataclass
-class ModelSection:
-    """Which registered model, at which preset, with which constructor overrides."""
+class ModelSection(_Section):
+    """Which registered model, at which preset, with which constructor overrides (the model checks those)."""
 
     name: str = "ofmpnet_swin_t"
-    preset: str = "paper"
+    preset: str = one_of(PRESETS, default="paper")
     overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def check(self) -> None:
+        super().check()
+        known = models.list_models()
+        if self.name not in known:
+            raise FieldError("name", "a registered model: " + ", ".join(known), self.name)
+        if not all(isinstance(key, str) for key in self.overrides):
+            raise FieldError("overrides", "a mapping of the model's option names", self.overrides)
 
 
 @dataclasses.dataclass
-class DataSection:
-    """Where the scenes are and how they are batched. Paths may be globs; `train`/`val` override `root`."""
+class DataSection(_Section):
+    """Where the scenes are and how they are batched. Paths may be globs; `train`/`val` override `root`.
+
+    Bounds: batches of 1 to 1024 scenes per device, 0 to 256 loader workers, a shuffle buffer of at most 4096
+    raw scenes (~1 MB each), 1 to 10^8 validation scenes per rank.
+    """
 
     root: str | None = None
     train: list[str] | None = None
     val: list[str] | None = None
-    batch_size: int = 4
-    val_batch_size: int | None = None  # default: batch_size
-    num_workers: int = 4
-    shuffle_buffer: int = 64
-    val_scenes: int | None = None  # at most this many validation scenes per rank (None: all)
+    batch_size: int = within(1, 1024, default=4)
+    val_batch_size: int | None = within(1, 1024, default=None)  # default: batch_size
+    num_workers: int = within(0, 256, default=4)
+    shuffle_buffer: int = within(0, 4096, default=64)
+    # at most this many validation scenes per rank (None: all)
+    val_scenes: int | None = within(1, 10**8, default=None)
     pin_memory: bool = True
     cache: str | None = None  # folder of built samples (`SampleCache`), for CPUs that cannot keep up; off by default
 
@@ -74,53 +110,80 @@ OPTIMIZERS = {"nadam": torch.optim.NAdam, "adam": torch.optim.Adam, "adamw": tor
 
 
 @dataclasses.dataclass
-class OptimizerSection:
+class OptimizerSection(_Section):
     """The original code's recipe by default (OFMPNet tools/train.py:138-139): NAdam at 1e-4, halved every
-    3 epochs. The paper states Adam."""
+    3 epochs. The paper states Adam.
 
-    name: str = "nadam"  # a key of OPTIMIZERS
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    lr_step_epochs: int = 3
-    lr_gamma: float = 0.5
+    Bounds: a learning rate in (0, 10], weight decay in [0, 10], a step of 1 to 10^6 epochs, gamma in (0, 1].
+    """
+
+    name: str = one_of(OPTIMIZERS, default="nadam")
+    lr: float = within(0, 10, low_open=True, default=1e-4)
+    weight_decay: float = within(0, 10, default=0.0)
+    lr_step_epochs: int = within(1, 10**6, default=3)
+    lr_gamma: float = within(0, 1, low_open=True, default=0.5)
 
 
 @dataclasses.dataclass
-class TrainerSection:
+class TrainerSection(_Section):
     """Run length, hardware and bookkeeping. `precision: auto` is bf16-mixed on GPUs that support it and on
     CPUs where bf16 is measured faster at start (`train.cpu_bf16_is_faster`), else 32-true. `max_time` takes
-    seconds, "90s", "30m", "2h" or Lightning's "DD:HH:MM:SS"."""
+    seconds, "90s", "30m", "2h" or Lightning's "DD:HH:MM:SS".
 
-    max_epochs: int = 15
-    max_steps: int = -1
+    Bounds: 1 to 10^6 epochs and 1 to 10^9 steps (-1: no bound), at most 365 days, 1 to 1024 devices a node
+    (a count, "auto" or ids like "0,1"), 1 to 10^4 nodes, a clipping norm in [0, 10^6], step intervals of 1
+    to 10^9 steps (validation: or a fraction of an epoch in (0, 1]), 0 to 100 images.
+    """
+
+    max_epochs: int = within(1, 10**6, special=_NO_BOUND, default=15)
+    max_steps: int = within(1, 10**9, special=_NO_BOUND, default=-1)
     max_time: str | int | float | None = None
-    accelerator: str = "auto"
+    accelerator: str = one_of(ACCELERATORS, default="auto")
     devices: int | str = "auto"
-    num_nodes: int = 1
-    precision: str = "auto"
-    gradient_clip_val: float | None = 5.0
-    log_every_n_steps: int = 50
-    val_every_n_epochs: int = 1
+    num_nodes: int = within(1, 10**4, default=1)
+    precision: str = one_of(PRECISIONS, default="auto")
+    gradient_clip_val: float | None = within(0, 1e6, default=5.0)
+    log_every_n_steps: int = within(1, 10**9, default=50)
+    val_every_n_epochs: int = within(1, 10**6, default=1)
     val_check_interval: int | float | None = None  # steps (int, across epochs) or fraction of an epoch
-    checkpoint_every_n_steps: int = 500
-    on_nonfinite_loss: str = "raise"  # raise, or skip the step (and count it)
-    monitor: str = _MONITOR
-    num_images: int = 2  # validation scenes rendered to TensorBoard at each validation
+    checkpoint_every_n_steps: int = within(1, 10**9, default=500)
+    on_nonfinite_loss: str = one_of(("raise", "skip"), default="raise")  # raise, or skip the step (and count it)
+    monitor: str = one_of(METRIC_BY_KEY, default=_MONITOR)
+    num_images: int = within(0, 100, default=2)  # validation scenes rendered to TensorBoard at each validation
     sync_batchnorm: bool = True  # under DDP, so BatchNorm sees the global batch
     deterministic: bool = False
     progress_bar: bool = True
 
+    def check(self) -> None:
+        super().check()
+        max_time_delta(self.max_time)
+        devices = self.devices
+        if not (
+            1 <= devices <= 1024
+            if isinstance(devices, int)
+            else devices == "auto" or re.fullmatch(r"\d+(,\d+)*,?", devices.replace(" ", ""))
+        ):
+            raise FieldError("devices", "a count in [1, 1024], auto or device ids like '0,1'", devices)
+        interval = self.val_check_interval
+        if not (interval is None or (1 <= interval <= 10**9 if isinstance(interval, int) else 0 < interval <= 1)):
+            raise FieldError(
+                "val_check_interval",
+                "a step count in [1, 1000000000], a fraction of an epoch in (0, 1] or null",
+                interval,
+            )
+
 
 @dataclasses.dataclass
-class RunConfig:
-    """One experiment: everything `ofmpnet train` needs, saved beside its outputs and in its checkpoints."""
+class RunConfig(_Section):
+    """One experiment: everything `ofmpnet train` needs, saved beside its outputs and in its checkpoints.
+    The seed is in [0, 2^32 - 1] (numpy's seeds)."""
 
     name: str = "run"
     out_dir: str = "runs"
-    seed: int = 0
+    seed: int = within(0, 2**32 - 1, default=0)
     model: ModelSection = dataclasses.field(default_factory=ModelSection)
     data: DataSection = dataclasses.field(default_factory=DataSection)
-    loss: dict[str, Any] = dataclasses.field(default_factory=dict)  # LossConfig fields
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
     optimizer: OptimizerSection = dataclasses.field(default_factory=OptimizerSection)
     trainer: TrainerSection = dataclasses.field(default_factory=TrainerSection)
 
@@ -129,38 +192,27 @@ class RunConfig:
         return Path(self.out_dir) / self.name
 
     def loss_config(self) -> LossConfig:
-        return LossConfig(**self.loss)
+        """The loss section (what `OccupancyFlowModule` builds its loss from)."""
+        return self.loss
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     def validate(self) -> None:
-        """Checks values and that every data path matches files, before any work starts."""
-        try:
-            self.loss_config()
-        except TypeError as error:
-            raise ConfigError(f"loss: {error}") from error
-        if self.optimizer.name not in OPTIMIZERS:
-            raise ConfigError(f"optimizer.name must be one of {', '.join(OPTIMIZERS)}, not {self.optimizer.name!r}")
-        if self.trainer.on_nonfinite_loss not in ("raise", "skip"):
-            raise ConfigError(
-                f"trainer.on_nonfinite_loss must be raise or skip, not {self.trainer.on_nonfinite_loss!r}"
-            )
-        if self.trainer.monitor not in METRIC_BY_KEY:
-            raise ConfigError(
-                f"trainer.monitor must be one of {', '.join(METRIC_BY_KEY)}, not {self.trainer.monitor!r}"
-            )
-        if self.trainer.precision not in PRECISIONS:
-            raise ConfigError(
-                f"trainer.precision must be one of {', '.join(PRECISIONS)}, not {self.trainer.precision!r}"
-            )
-        if self.trainer.accelerator not in ("auto", "cpu", "gpu", "cuda", "mps"):
-            raise ConfigError(
-                f"trainer.accelerator must be auto, cpu, gpu, cuda or mps, not {self.trainer.accelerator!r}"
-            )
-        if self.data.batch_size < 1:
-            raise ConfigError(f"data.batch_size must be at least 1, not {self.data.batch_size}")
-        max_time_delta(self.trainer.max_time)
+        """Checks every section again (flags may have changed them since loading) and that every data path
+        matches files, before any work starts."""
+        sections = {
+            "": self,
+            "model": self.model,
+            "data": self.data,
+            "optimizer": self.optimizer,
+            "trainer": self.trainer,
+        }
+        for name, section in sections.items():
+            try:
+                section.check()
+            except FieldError as error:
+                raise error.located(None, name) from None
         for split, paths in (("train", self.data.train_paths()), ("val", self.data.val_paths())):
             if not paths:
                 raise ConfigError(f"data.{split}: no paths (set data.root or data.{split})")
@@ -172,53 +224,98 @@ class RunConfig:
 
 def load_run_config(path: str | os.PathLike, overrides: typing.Sequence[str] = ()) -> RunConfig:
     """The RunConfig of a YAML file (following `extends`), with `key=value` overrides (dotted keys, YAML
-    values: `trainer.max_steps=100`, `data.train=[a/*, b/*]`)."""
-    raw = _read_yaml(Path(path), seen=())
+    values: `trainer.max_steps=100`, `data.train=[a/*, b/*]`). Errors name the file or override at fault."""
+    path = Path(path)
+    raw, origins = _read_yaml(path, seen=())
     for override in overrides:
         key, sep, value = override.partition("=")
+        key = key.strip()
         if not sep or not key:
             raise ConfigError(f"override {override!r} is not key=value")
         # YAML 1.1 reads 1:00:00:00 as a base-60 integer; a duration like that stays text.
-        parsed = value if re.fullmatch(r"\d+(:\d\d)+", value.strip()) else yaml.safe_load(value)
-        _set_dotted(raw, key.strip(), parsed)
-    return run_config_from_dict(raw)
+        try:
+            parsed = value if re.fullmatch(r"\d+(:\d\d)+", value.strip()) else yaml.safe_load(value)
+        except yaml.YAMLError as error:
+            raise ConfigError(f"override {override!r}: the value is not valid YAML: {error}") from error
+        _set_dotted(raw, key, parsed)
+        _claim(origins, key, parsed, f"{path} (override {override})")
+
+    def source(field: str) -> str:
+        """The file (or override) that set `field` or, failing that, its nearest section."""
+        parts = field.split(".")
+        return next(
+            (origins[".".join(parts[:end])] for end in range(len(parts), 0, -1) if ".".join(parts[:end]) in origins),
+            str(path),
+        )
+
+    return config_from_mapping(RunConfig, raw, source)
 
 
-def run_config_from_dict(raw: dict[str, Any]) -> RunConfig:
-    """A RunConfig from its dict form (`RunConfig.to_dict`, or a checkpoint's hyper-parameters), checked."""
-    return _build(RunConfig, raw, "config")
+def run_config_from_dict(raw: dict[str, Any], source: str = "config") -> RunConfig:
+    """A RunConfig from its dict form (`RunConfig.to_dict`, or a checkpoint's hyper-parameters), checked;
+    errors name `source`."""
+    return config_from_mapping(RunConfig, raw, lambda _: source)
 
 
 def max_time_delta(value: str | int | float | None) -> datetime.timedelta | None:
-    """`trainer.max_time` as a timedelta (None: no bound)."""
+    """`trainer.max_time` as a timedelta (None: no bound); `FieldError` for anything but a duration in
+    (0, 365 days]."""
     if value is None:
         return None
     text = str(value).strip()
+    seconds = None
     if match := re.fullmatch(r"(\d+(?:\.\d+)?)\s*([smhd]?)", text):
-        unit = {"": 1, "s": 1, "m": 60, "h": 3600, "d": 86400}[match.group(2)]
-        return datetime.timedelta(seconds=float(match.group(1)) * unit)
-    if match := re.fullmatch(r"(\d+):(\d\d):(\d\d):(\d\d)", text):
-        days, hours, minutes, seconds = map(int, match.groups())
-        return datetime.timedelta(days=days, hours=hours, minutes=minutes, seconds=seconds)
-    raise ConfigError(f"trainer.max_time {value!r}: use seconds, 90s, 30m, 2h, 1d or DD:HH:MM:SS")
+        seconds = float(match.group(1)) * {"": 1, "s": 1, "m": 60, "h": 3600, "d": 86400}[match.group(2)]
+    elif match := re.fullmatch(r"(\d+):(\d\d):(\d\d):(\d\d)", text):
+        days, hours, minutes, rest = map(int, match.groups())
+        seconds = ((days * 24 + hours) * 60 + minutes) * 60 + rest
+    if seconds is None or not 0 < seconds <= MAX_TIME.total_seconds():
+        raise FieldError("max_time", _MAX_TIME_WORDS, value)
+    return datetime.timedelta(seconds=seconds)
 
 
-def _read_yaml(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+def _read_yaml(
+    path: Path, seen: tuple[Path, ...], via: tuple[Path, str] | None = None
+) -> tuple[dict[str, Any], dict[str, str]]:
+    """A config file's mapping merged over its bases', and the file that set each section and key (by
+    dotted path). `via`: the file that extends this one, and how it names it."""
     resolved = path.resolve()
     if resolved in seen:
         raise ConfigError(f"{path}: `extends` loops back to itself")
+    which = f"{via[0]} extends {via[1]!r}, which" if via else None
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except OSError as error:
-        raise ConfigError(f"cannot read config {path}: {error.strerror or error}") from error
+    except (OSError, UnicodeDecodeError) as error:
+        reason = (error.strerror or error) if isinstance(error, OSError) else "is not UTF-8 text"
+        raise ConfigError(
+            f"{which} cannot be read: {reason}" if which else f"cannot read config {path}: {reason}"
+        ) from error
     except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {error}") from error
+        raise ConfigError(
+            f"{which} is not valid YAML: {error}" if which else f"{path}: not valid YAML: {error}"
+        ) from error
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level")
+        raise ConfigError(
+            f"{which} holds no mapping at the top level" if which else f"{path}: expected a mapping at the top level"
+        )
     base = data.pop("extends", None)
+    origins: dict[str, str] = {}
+    for key, value in data.items():
+        _claim(origins, str(key), value, str(path))
     if base is None:
-        return data
-    return _merge(_read_yaml(path.parent / base, seen + (resolved,)), data)
+        return data, origins
+    if not isinstance(base, str):
+        raise FieldError("extends", "the path of a config, relative to this one", base, str(path))
+    base_data, base_origins = _read_yaml(path.parent / base, seen + (resolved,), (path, base))
+    return _merge(base_data, data), {**base_origins, **origins}
+
+
+def _claim(origins: dict[str, str], key: str, value: Any, source: str) -> None:
+    """Records `source` as the setter of dotted `key` and of everything under it."""
+    origins[key] = source
+    if isinstance(value, dict):
+        for child, inner in value.items():
+            _claim(origins, f"{key}.{child}", inner, source)
 
 
 def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
@@ -238,48 +335,3 @@ def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
         if not isinstance(node, dict):
             raise ConfigError(f"override {key}: {part} is not a section")
     node[last] = value
-
-
-def _build(cls: type, raw: Any, where: str) -> Any:
-    """A `cls` dataclass from a mapping, recursively; unknown keys and wrong types name their place."""
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {raw!r}")
-    hints = typing.get_type_hints(cls)
-    fields = {field.name for field in dataclasses.fields(cls)}
-    unknown = sorted(set(raw) - fields)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
-    values = {}
-    for name, value in raw.items():
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint):
-            values[name] = _build(hint, value, f"{where}.{name}")
-        else:
-            values[name] = _coerce(value, hint, f"{where}.{name}")
-    return cls(**values)
-
-
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """`value` checked against a field's type hint (str | None, list[str] | None, int | str, ...); a
-    single path where a list is expected becomes a list of one."""
-    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
-    if value is None and type(None) in options:
-        return None
-    for option in options:
-        origin = typing.get_origin(option) or option
-        if origin is list:
-            if isinstance(value, str):
-                return [value]
-            if isinstance(value, list) and all(isinstance(item, str) for item in value):
-                return value
-        elif origin is dict and isinstance(value, dict):
-            return value
-        elif origin is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        elif origin is float and isinstance(value, str) and re.fullmatch(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+", value):
-            return float(value)  # YAML 1.1 reads 1e-4 (no dot) as a string
-        elif origin is int and isinstance(value, int) and not isinstance(value, bool):
-            return value
-        elif origin in (str, bool) and isinstance(value, origin):
-            return value
-    raise ConfigError(f"{where}: {value!r} is not a {hint}")
