@@ -44,3 +44,44 @@ def test_bad_configs_raise_naming_the_problem(tmp_path):
         TaskConfig(num_waypoints=7)
     with pytest.raises(ConfigError, match="pixels_per_meter"):
         TaskConfig(pixels_per_meter=0.0)
+
+
+def test_wrong_types_and_absurd_values_name_the_file_and_the_field(tmp_path):
+    path = tmp_path / "x.yaml"
+    path.write_text("task:\n  num_waypoints: eight\n")
+    expected = "field 'task.num_waypoints' must be an integer in [1, 1000], got 'eight' (a string)"
+    assert str(_error(path)) == f"{path}: {expected}"
+    for text, expected in [
+        ("num_waypoints: 0", "field 'num_waypoints' must be an integer in [1, 1000], got 0 (an integer)"),
+        (
+            "grid_width_cells: 1000000",
+            "field 'grid_width_cells' must be an integer in [1, 2048], got 1000000 (an integer)",
+        ),
+        (
+            "agent_points_per_side_width: -16",
+            "field 'agent_points_per_side_width' must be an integer in [1, 256], got -16 (an integer)",
+        ),
+        ("pixels_per_meter: .nan", "field 'pixels_per_meter' must be a number in (0, 100], got nan (a number)"),
+        (
+            "normalize_sdc_yaw: yes please",
+            "field 'normalize_sdc_yaw' must be true or false, got 'yes please' (a string)",
+        ),
+        ("num_waypoints: 7", "field 'num_future_steps' must be a multiple of num_waypoints=7, got 80 (an integer)"),
+    ]:
+        path.write_text(text + "\n")
+        assert str(_error(path)) == f"{path}: {expected}"
+    path.write_text("task:\n  num_waypoints: 4\nmodel: {}\n")
+    assert str(_error(path)) == f"{path}: unknown key(s) 'model' beside 'task'"
+    path.write_text("task: 8\n")
+    assert str(_error(path)).startswith(f"{path}: field 'task' must be a mapping of its keys (agent_points_per_side")
+    textproto = tmp_path / "x.textproto"
+    textproto.write_text("grid_height_cells: 1000000\n")
+    assert str(_error(textproto)) == (
+        f"{textproto}: field 'grid_height_cells' must be an integer in [1, 2048], got 1000000 (an integer)"
+    )
+
+
+def _error(path) -> ConfigError:
+    with pytest.raises(ConfigError) as caught:
+        TaskConfig.load(path)
+    return caught.value
