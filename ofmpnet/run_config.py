@@ -229,16 +229,16 @@ def load_run_config(path: str | os.PathLike, overrides: typing.Sequence[str] = (
     raw, origins = _read_yaml(path, seen=())
     for override in overrides:
         key, sep, value = override.partition("=")
-        key = key.strip()
+        key, setter = key.strip(), f"{path} (override {override})"
         if not sep or not key:
-            raise ConfigError(f"override {override!r} is not key=value")
+            raise ConfigError(f"{setter}: not key=value")
         # YAML 1.1 reads 1:00:00:00 as a base-60 integer; a duration like that stays text.
         try:
             parsed = value if re.fullmatch(r"\d+(:\d\d)+", value.strip()) else yaml.safe_load(value)
         except yaml.YAMLError as error:
-            raise ConfigError(f"override {override!r}: the value is not valid YAML: {error}") from error
-        _set_dotted(raw, key, parsed)
-        _claim(origins, key, parsed, f"{path} (override {override})")
+            raise ConfigError(f"{setter}: the value is not valid YAML: {error}") from error
+        _set_dotted(raw, key, parsed, setter)
+        _claim(origins, key, parsed, setter)
 
     def source(field: str) -> str:
         """The file (or override) that set `field` or, failing that, its nearest section."""
@@ -327,11 +327,12 @@ def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
-def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
+def _set_dotted(raw: dict[str, Any], key: str, value: Any, setter: str) -> None:
+    """Sets dotted `key` of `raw` to `value`, making the sections on the way; `setter` names the override."""
     *parents, last = key.split(".")
     node = raw
-    for part in parents:
+    for depth, part in enumerate(parents, 1):
         node = node.setdefault(part, {})
         if not isinstance(node, dict):
-            raise ConfigError(f"override {key}: {part} is not a section")
+            raise ConfigError(f"{setter}: '{'.'.join(parents[:depth])}' is not a section")
     node[last] = value

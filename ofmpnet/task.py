@@ -129,7 +129,11 @@ def expected_words(hint: Any, bounds: Bounds | None = None) -> str:
     """A field's type (and bounds) in words: "an integer in [1, 1024] or null"."""
     words = []
     for option in _options(hint):
-        kind = _KIND_WORDS.get(typing.get_origin(option) or option, "a mapping")
+        kind = (
+            f"a {option.__name__}"
+            if dataclasses.is_dataclass(option)
+            else _KIND_WORDS[typing.get_origin(option) or option]
+        )
         applies = bounds is not None and (option is str if bounds.choices else option in (int, float))
         words.append(bounds.describe(kind) if applies else kind)
     return " or ".join(words)

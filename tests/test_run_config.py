@@ -99,6 +99,11 @@ def test_a_mistake_names_the_file_or_override_that_made_it(tmp_path: Path):
         f"{tmp_path / 'top.yaml'} (override data.batch_size=0): field 'data.batch_size' must be an integer in "
         "[1, 1024], got 0 (an integer)"
     )
+    assert (
+        _error(SMALL, ["data.batch_size.x=1"]) == f"{SMALL} (override data.batch_size.x=1): 'data.batch_size' "
+        "is not a section"
+    )
+    assert _error(SMALL, ["batch_size"]) == f"{SMALL} (override batch_size): not key=value"
     (tmp_path / "top.yaml").write_text("extends: base.yaml\noptimizer: null\n")
     assert _error(tmp_path / "top.yaml").startswith(f"{tmp_path / 'top.yaml'}: field 'optimizer' must be a mapping")
 
