@@ -60,7 +60,9 @@ def values() -> st.SearchStrategy[Any]:
         st.sampled_from(ABSURD_TEXTS),
         st.text(alphabet="abcxyz_019.-", max_size=6),
     )
-    return st.one_of(scalar, st.lists(scalar, max_size=3), st.dictionaries(st.sampled_from("abc"), scalar, max_size=2))
+    return st.one_of(
+        scalar, st.lists(scalar, max_size=3), st.dictionaries(st.sampled_from(("key_a", "key_b")), scalar, max_size=2)
+    )
 
 
 def places(tree: dict[str, Any], prefix: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], Any]]:
@@ -94,6 +96,8 @@ def mutated(draw: st.DrawFn, tree: dict[str, Any]) -> tuple[dict[str, Any], list
         else:
             parent[path[-1]] = draw(values())
         touched.append(".".join(path))
+        if isinstance(parent.get(path[-1]), dict):  # a mapping put in: its keys are new, as a model's options
+            touched += [f"{touched[-1]}.{key}" for key in parent[path[-1]]]
     return tree, touched
 
 
