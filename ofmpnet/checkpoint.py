@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import pickle
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    _check_crcs(path)
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # torch reports truncation and corruption through many exception types
@@ -45,6 +47,20 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise CheckpointError(f"{path} is not a checkpoint (no state_dict)")
     return checkpoint
+
+
+def _check_crcs(path: Path) -> None:
+    """Checks every record of a zip checkpoint (torch.save's format) against its CRC-32, which torch.load does
+    not: a bit flipped in a tensor's bytes would otherwise load as different weights. About 10 ms for 6 MB."""
+    if not zipfile.is_zipfile(path):
+        return  # not torch.save's zip format; torch.load judges it
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as error:
+        raise CheckpointError(f"checkpoint {path} is unreadable (truncated, corrupt, or not a checkpoint)") from error
+    if damaged is not None:
+        raise CheckpointError(f"checkpoint {path} is corrupt: its record {damaged!r} fails its CRC check")
 
 
 _PLAIN_TYPES = (type(None), bool, int, float, str, bytes, torch.Tensor, torch.dtype, torch.device)

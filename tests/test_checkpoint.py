@@ -60,3 +60,58 @@ def test_a_pickled_object_is_refused_as_code_not_called_corrupt(tmp_path: Path):
     refusal = r"refusing to load .*hostile.ckpt: it holds a pickled pathlib\.\w*Path, which could run code"
     with pytest.raises(CheckpointError, match=refusal):
         read_checkpoint(hostile)
+
+
+def test_a_flipped_bit_in_the_weights_fails_its_crc(tmp_path: Path):
+    path = tmp_path / "flipped.ckpt"
+    write_checkpoint({"state_dict": {"w": torch.ones(10_000)}}, path)
+    damaged = bytearray(path.read_bytes())
+    damaged[damaged.find(torch.ones(100).numpy().tobytes()) + 5] ^= 0x10  # inside w's storage
+    path.write_bytes(bytes(damaged))
+    with pytest.raises(CheckpointError, match=r"flipped.ckpt is corrupt: its record '.*data/0' fails its CRC check"):
+        read_checkpoint(path)
+
+
+def small_model_checkpoint(edit) -> dict:
+    from ofmpnet import models
+
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_unext", preset="small")
+    state = {f"model.{key}": value for key, value in model.state_dict().items()}
+    checkpoint = {"state_dict": state, "hyper_parameters": {"model": {"name": "ofmpnet_unext", "preset": "small"}}}
+    edit(checkpoint)
+    return checkpoint
+
+
+WEIGHT = "model.conv_stages.0.0.weight"
+WEIGHT_CASES = {
+    "half": (lambda c: c["state_dict"].update({WEIGHT: c["state_dict"][WEIGHT].half()}), None),
+    "integers": (lambda c: c["state_dict"].update({WEIGHT: c["state_dict"][WEIGHT].long()}),
+                 rf"\['{WEIGHT}'\] is torch.int64; model UNeXt holds torch.float32 there"),
+    "nan": (lambda c: c["state_dict"][WEIGHT].view(-1).__setitem__(0, float("nan")),
+            rf"\['{WEIGHT}'\] holds NaN or inf \(saved from a run that diverged\?\)"),
+    "shape": (lambda c: c["state_dict"].update({WEIGHT: c["state_dict"][WEIGHT][None]}),
+              rf"\['{WEIGHT}'\] is \[1, \d+, \d+, 3, 3\]; model UNeXt holds \[\d+, \d+, 3, 3\] there"),
+    "not a tensor": (lambda c: c["state_dict"].update({WEIGHT: [1.0]}), rf"\['{WEIGHT}'\] is a list, not a tensor"),
+    "missing": (lambda c: c["state_dict"].pop(WEIGHT), r"do not fit model UNeXt: 1 \(conv_stages.0.0.weight\) "
+                r"missing, 0 unexpected \(another model's\?\)"),
+    "another model's": (lambda c: c["hyper_parameters"]["model"].update(name="ofmpnet_swin_t"),
+                        r"do not fit model OFMPNetSwin: \d+ \(.*, \.\.\.\) missing, \d+ \(.*\) unexpected"),
+    "overrides": (lambda c: c["hyper_parameters"]["model"].update(overrides="wide"),
+                  r"\['overrides'\] must map option names to values \(it is a str\)"),
+    "hyper_parameters": (lambda c: c.update(hyper_parameters=[1]), r"does not name its model"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(WEIGHT_CASES))
+def test_weights_that_do_not_fit_are_named(tmp_path: Path, case: str):
+    from ofmpnet.inference import load_model
+
+    edit, message = WEIGHT_CASES[case]
+    path = tmp_path / "edited.ckpt"
+    torch.save(small_model_checkpoint(edit), path)
+    if message is None:  # a half-precision copy of float weights loads as the model's float32
+        assert load_model(path).conv_stages[0][0].weight.dtype == torch.float32
+    else:
+        with pytest.raises(CheckpointError, match=rf"edited.ckpt.*{message}"):
+            load_model(path)
