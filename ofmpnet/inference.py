@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import reprlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -37,10 +38,18 @@ STATE_PREFIX = "model."  # the LightningModule's attribute that holds the model
 
 def model_spec(checkpoint: dict[str, Any], path: str | os.PathLike) -> dict[str, Any]:
     """The `{"name", "preset", "overrides"}` entry of a checkpoint, checked; errors name the file."""
-    spec = (checkpoint.get("hyper_parameters") or {}).get("model")
+    hyper_parameters = checkpoint.get("hyper_parameters")
+    spec = hyper_parameters.get("model") if isinstance(hyper_parameters, dict) else None
     if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
         raise CheckpointError(f"{path} does not name its model (hyper_parameters['model']['name'])")
-    return {"name": spec["name"], "preset": spec.get("preset", "paper"), "overrides": dict(spec.get("overrides") or {})}
+    preset, overrides = spec.get("preset", "paper"), spec.get("overrides") or {}
+    if not isinstance(preset, str):
+        raise CheckpointError(f"{path}: hyper_parameters['model']['preset'] must be a preset name, not "
+                              f"{reprlib.repr(preset)}")
+    if not isinstance(overrides, dict) or not all(isinstance(key, str) for key in overrides):
+        raise CheckpointError(f"{path}: hyper_parameters['model']['overrides'] must map option names to values "
+                              f"(it is a {type(overrides).__name__})")
+    return {"name": spec["name"], "preset": preset, "overrides": dict(overrides)}
 
 
 def is_model_name(source: str | os.PathLike) -> bool:
@@ -60,13 +69,44 @@ def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -
         raise CheckpointError(f"{path} names model {spec['name']!r} with options {sorted(spec['overrides'])} that it "
                               f"does not take ({error.__cause__}); hyper_parameters['model'] must name the model "
                               f"that was trained") from error
-    state = {key[len(STATE_PREFIX):]: value for key, value in checkpoint["state_dict"].items()
-             if key.startswith(STATE_PREFIX)}
     try:
-        model.load_state_dict(state)
+        model.load_state_dict(_model_weights(checkpoint["state_dict"], model, path))
     except RuntimeError as error:
         raise CheckpointError(f"weights in {path} do not fit model {spec['name']!r}: {error}") from error
     return model
+
+
+def _model_weights(state: Any, model: OccupancyFlowModel, path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """The model's tensors in a checkpoint's state dict (keys under STATE_PREFIX, the prefix dropped), checked
+    to be `model`'s keys and shapes, of its kind of dtype (a half-precision copy of float weights loads;
+    integers for floats or the reverse do not, nor does anything complex) and finite; errors name the file."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: state_dict is a {type(state).__name__}, not a dict of tensors")
+    expected = model.state_dict()
+    weights = {key[len(STATE_PREFIX):]: value for key, value in state.items()
+               if isinstance(key, str) and key.startswith(STATE_PREFIX)}  # Lightning may keep other tensors
+    missing, unexpected = sorted(expected.keys() - weights.keys()), sorted(weights.keys() - expected.keys())
+    if missing or unexpected:
+        raise CheckpointError(f"weights in {path} do not fit model {type(model).__name__}: "
+                              f"{_some(missing)} missing, {_some(unexpected)} unexpected (another model's?)")
+    for name, value in weights.items():
+        where, wanted = f"{path}: state_dict[{STATE_PREFIX + name!r}]", expected[name]
+        if not isinstance(value, torch.Tensor):
+            raise CheckpointError(f"{where} is a {type(value).__name__}, not a tensor")
+        if value.is_complex() or value.is_floating_point() != wanted.is_floating_point():
+            raise CheckpointError(f"{where} is {value.dtype}; model {type(model).__name__} holds {wanted.dtype} there")
+        if value.shape != wanted.shape:
+            raise CheckpointError(f"{where} is {list(value.shape)}; model {type(model).__name__} holds "
+                                  f"{list(wanted.shape)} there")
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise CheckpointError(f"{where} holds NaN or inf (saved from a run that diverged?)")
+    return weights
+
+
+def _some(names: list[str], shown: int = 3) -> str:
+    """`names` counted, the first few named: '2 (a, b)', '0'."""
+    listed = ", ".join(names[:shown]) + (", ..." if len(names) > shown else "")
+    return f"{len(names)} ({listed})" if names else "0"
 
 
 def load_model(source: str | os.PathLike, *, preset: str = "paper",
