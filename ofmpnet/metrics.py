@@ -274,24 +274,41 @@ def metrics_of_files(
         config = TaskConfig.load(config)
     true = _read_npz(truth_path, {waypoint_key(key): key for key in TRUE_KEYS})
     pred = _read_npz(pred_path, {key: key for key in PRED_KEYS})
-    return compute_metrics(true, pred, config)
+    try:
+        return compute_metrics(true, pred, config)
+    except MetricsError as error:  # it names the array as true[...] or pred[...]: name the files too
+        raise MetricsError(f"{truth_path} (true) against {pred_path} (pred): {error}") from error
 
 
 def _read_npz(path: str | os.PathLike, keys: dict[str, str]) -> dict[str, np.ndarray]:
-    """The arrays stored in `path` under the keys of `keys`, named by its values."""
+    """The arrays stored in `path` under the keys of `keys`, named by its values; every member is checked
+    against its CRC-32 first (numpy does not always: a flip in a header can make it read less than the whole
+    member, and a flip in the data would give other values)."""
     try:
-        arrays = np.load(Path(path))
-    except (OSError, ValueError) as error:
+        loaded = np.load(Path(path))
+    except Exception as error:  # numpy reports a damaged file through many exception types
         raise MetricsError(f"{path}: not a readable npz file: {error}") from error
-    if not isinstance(arrays, np.lib.npyio.NpzFile):
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
         raise MetricsError(f"{path}: not an npz file")
-    with arrays:
+    with loaded as arrays:
         missing = [key for key in keys if key not in arrays.files]
         if missing:
             found = ", ".join(arrays.files[:6]) or "none"
             raise MetricsError(f"{path}: missing array(s) {missing} (it holds {found}; a truth file holds "
                                f"`ofmpnet grids`' {waypoint_key('*')} keys, a prediction file the short keys)")
-        return {name: arrays[key] for key, name in keys.items()}
+        try:
+            damaged = arrays.zip.testzip()
+        except Exception as error:  # zipfile and zlib report damage through several exception types
+            raise MetricsError(f"{path}: not a readable npz file: {error}") from error
+        if damaged is not None:
+            raise MetricsError(f"{path}: its member {damaged!r} fails its CRC check (a damaged copy?)")
+        read = {}
+        for key, name in keys.items():
+            try:
+                read[name] = arrays[key]
+            except Exception as error:  # numpy's header parser, too, fails in many ways
+                raise MetricsError(f"{path}: array {key!r} cannot be read: {error}") from error
+        return read
 
 
 @torch.no_grad()
@@ -397,6 +414,7 @@ class _ChunkKernel:
         # buckets, whose integer indices a NaN would corrupt. First the flows and the origin:
         self._epe_sums(t["flow"], flow, out=out.epe_sums)
         _check_finite(out.epe_sums.sum() + flow.sum() + origin.sum(), *inputs)
+        _check_epe(out.epe_sums, flow)
         self._warp(origin, flow)  # into `grounded`
         # The flow-grounded prediction clip(pred obs + occ, 0, 1) * warped origin, and its truth.
         grounded.mul_(torch.add(p["observed_occupancy"], p["occluded_occupancy"], out=true_obs).clamp_(0, 1))
@@ -550,6 +568,10 @@ def _as_grids(
     for key, channels in keys.items():
         if key not in grids:
             raise MetricsError(f"{role}[{key!r}] is missing (need {sorted(keys)}){_grids_hint(grids, keys)}")
+        dtype = getattr(grids[key], "dtype", None)
+        if dtype is not None and (torch.is_complex(grids[key]) if isinstance(dtype, torch.dtype)
+                                  else np.dtype(dtype).kind not in "biuf"):
+            raise MetricsError(f"{role}[{key!r}] holds {dtype} values; occupancy and flow are real numbers")
         try:
             value = torch.as_tensor(grids[key], dtype=torch.float32, device=device)
         except (TypeError, ValueError, RuntimeError) as error:
@@ -590,6 +612,14 @@ def _check_probabilities(occupancy: torch.Tensor, role: str, key: str) -> None:
                 else "occupancy is 0 or 1")
         raise MetricsError(f"{role}[{key!r}] holds values in [{low.item():.4g}, {high.item():.4g}], outside [0, 1]: "
                            f"{what}")
+
+
+def _check_epe(epe_sums: torch.Tensor, flow: torch.Tensor) -> None:
+    """Raises when finite but huge predicted flows overflow the float32 end-point errors (Waymo's reference
+    would report an infinite EPE), rather than return an infinite metric."""
+    if not bool(torch.isfinite(epe_sums).all()):
+        raise MetricsError(f"pred['flow'] holds flows up to {flow.abs().max().item():.3g} cells, so large that "
+                           f"their end-point error overflows float32 (the grid is {flow.shape[-2]} cells wide)")
 
 
 def _check_finite(total: torch.Tensor, true: dict[str, torch.Tensor], pred: dict[str, torch.Tensor]) -> None:

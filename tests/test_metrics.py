@@ -345,10 +345,15 @@ def test_non_finite_input_is_a_clear_error(role: str, key: str, value: float) ->
         compute_metrics(true, pred, SMALL)
 
 
-def test_huge_finite_flow_is_no_error() -> None:
+def test_huge_finite_flow_scores_as_the_reference_until_its_epe_overflows() -> None:
     true, pred = random_scene(np.random.default_rng(2), SMALL)
-    pred["flow"] = np.full_like(pred["flow"], f32(3e38))
+    pred["flow"] = np.full_like(pred["flow"], f32(1e15))  # squares to 1e30: finite in float32
     assert_metrics_close(compute_metrics(true, pred, SMALL), reference_numpy(true, pred, SMALL), 1e-6)
+    pred["flow"] = np.full_like(pred["flow"], f32(3e38))  # the reference's EPE is inf: ours refuses
+    assert not np.isfinite(reference_numpy(true, pred, SMALL)["vehicles_flow_epe"])
+    with pytest.raises(MetricsError, match=r"pred\['flow'\] holds flows up to 3e\+38 cells, so large that their "
+                                           r"end-point error overflows float32"):
+        compute_metrics(true, pred, SMALL)
 
 
 def test_bad_inputs_name_the_key() -> None:
