@@ -6,11 +6,11 @@ fails."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import math
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -22,23 +22,13 @@ from ofmpnet import models
 from ofmpnet.errors import CheckpointError
 from ofmpnet.inference import load_model
 
+if TYPE_CHECKING:
+    from conftest import FuzzOutcomes
+
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@dataclasses.dataclass
-class Outcomes:
-    loaded: int = 0
-    errors: int = 0
-
-
-OUTCOMES: dict[str, Outcomes] = {}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def report_outcomes():
-    yield
-    for name, outcome in OUTCOMES.items():
-        print(f"\n{name}: {outcome.loaded} loaded, {outcome.errors} clear errors, 0 failures")
 
 
 class CheckpointBytes(bytes):
@@ -62,9 +52,8 @@ class Foreign:
     """A class no checkpoint may hold (reading one must not import and call it)."""
 
 
-def load_or_refuse(write, test: str) -> dict[str, torch.Tensor] | None:
+def load_or_refuse(write, outcomes: FuzzOutcomes, test: str) -> dict[str, torch.Tensor] | None:
     """Writes a checkpoint with `write(path)` and loads it with `load_model`; returns the loaded weights."""
-    outcome = OUTCOMES.setdefault(test, Outcomes())
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "fuzzed.ckpt"
         write(path)
@@ -72,18 +61,18 @@ def load_or_refuse(write, test: str) -> dict[str, torch.Tensor] | None:
             model = load_model(path)
         except CheckpointError as error:
             assert str(path) in str(error), f"the error does not name the file: {error}"
-            outcome.errors += 1
+            outcomes.count(test, "clear errors")
             return None
     weights = model.state_dict()
     for name, tensor in weights.items():
         assert not tensor.is_floating_point() or torch.isfinite(tensor).all(), f"{name} is not finite"
-    outcome.loaded += 1
+    outcomes.count(test, "loaded")
     return weights
 
 
 @settings(max_examples=60)
 @given(data=st.data())
-def test_checkpoints_damaged_in_their_bytes(small_checkpoint, checkpoint_bytes, data):
+def test_checkpoints_damaged_in_their_bytes(small_checkpoint, checkpoint_bytes, fuzz_outcomes, data):
     size = len(checkpoint_bytes)
     flips = st.lists(st.tuples(st.integers(0, size - 1), st.integers(1, 255)), min_size=1, max_size=8)
 
@@ -99,7 +88,7 @@ def test_checkpoints_damaged_in_their_bytes(small_checkpoint, checkpoint_bytes, 
         st.tuples(st.integers(0, size), st.binary(min_size=1, max_size=64)).map(
             lambda t: checkpoint_bytes[: t[0]] + t[1] + checkpoint_bytes[t[0]:]),
     ))
-    weights = load_or_refuse(lambda path: path.write_bytes(payload), "bytes")
+    weights = load_or_refuse(lambda path: path.write_bytes(payload), fuzz_outcomes, "bytes")
     if weights is not None:  # the damage missed the content (a timestamp, say): the weights are the same
         original = load_model(small_checkpoint).state_dict()
         assert all(torch.equal(weights[name], tensor) for name, tensor in original.items())
@@ -159,7 +148,7 @@ def edit_content(checkpoint: dict, other_state: dict, data: st.DataObject) -> No
 
 @settings(max_examples=80)
 @given(data=st.data())
-def test_checkpoints_damaged_in_their_content(small_checkpoint, other_model_state, data):
+def test_checkpoints_damaged_in_their_content(small_checkpoint, other_model_state, fuzz_outcomes, data):
     checkpoint = torch.load(small_checkpoint, weights_only=True)
     edit_content(checkpoint, other_model_state, data)
-    load_or_refuse(lambda path: torch.save(checkpoint, path), "content")
+    load_or_refuse(lambda path: torch.save(checkpoint, path), fuzz_outcomes, "content")

@@ -4,12 +4,12 @@ returns finite metrics or raises a MetricsError naming the file and the array; a
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import math
 import tempfile
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -20,26 +20,16 @@ from ofmpnet.errors import MetricsError
 from ofmpnet.metrics import metrics_of_files
 from ofmpnet.task import TaskConfig
 
+if TYPE_CHECKING:
+    from conftest import FuzzOutcomes
+
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 TRUE_KEYS = [f"waypoint/vehicles/{name}" for name in
              ("observed_occupancy", "occluded_occupancy", "flow", "flow_origin_occupancy")]
 
 
-@dataclasses.dataclass
-class Outcomes:
-    scored: int = 0
-    errors: int = 0
-
-
-OUTCOMES: dict[str, Outcomes] = {}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def report_outcomes():
-    yield
-    for name, outcome in OUTCOMES.items():
-        print(f"\n{name}: {outcome.scored} scored, {outcome.errors} clear errors, 0 failures")
 
 
 class Arrays(dict):
@@ -71,9 +61,9 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return buffer.getvalue()
 
 
-def score_or_refuse(truth: bytes, prediction: bytes, task: TaskConfig, test: str) -> dict[str, float] | None:
+def score_or_refuse(truth: bytes, prediction: bytes, task: TaskConfig, outcomes: FuzzOutcomes,
+                    test: str) -> dict[str, float] | None:
     """The metrics of the two files, finite, or None after a MetricsError that names one of them."""
-    outcome = OUTCOMES.setdefault(test, Outcomes())
     with tempfile.TemporaryDirectory() as folder:
         truth_path, prediction_path = Path(folder) / "truth.npz", Path(folder) / "pred.npz"
         truth_path.write_bytes(truth)
@@ -83,10 +73,10 @@ def score_or_refuse(truth: bytes, prediction: bytes, task: TaskConfig, test: str
         except MetricsError as error:
             message = str(error)
             assert str(truth_path) in message or str(prediction_path) in message, f"no file named: {message}"
-            outcome.errors += 1
+            outcomes.count(test, "clear errors")
             return None
     assert all(math.isfinite(value) for value in metrics.values()), metrics
-    outcome.scored += 1
+    outcomes.count(test, "scored")
     return metrics
 
 
@@ -123,14 +113,15 @@ def compressed_truth(truth_and_prediction) -> bytes:
 
 @settings(max_examples=60)
 @given(data=st.data())
-def test_npz_files_damaged_in_their_bytes(truth_and_prediction, compressed_truth, small_task, base_metrics, data):
+def test_npz_files_damaged_in_their_bytes(truth_and_prediction, compressed_truth, small_task, base_metrics,
+                                          fuzz_outcomes, data):
     truth, prediction = npz_bytes(truth_and_prediction[0]), npz_bytes(truth_and_prediction[1])
     which = data.draw(st.sampled_from(["truth", "compressed truth", "prediction"]))
     if which == "prediction":
         prediction = data.draw(damaged_bytes(prediction))
     else:
         truth = data.draw(damaged_bytes(compressed_truth if which == "compressed truth" else truth))
-    metrics = score_or_refuse(truth, prediction, small_task, "bytes")
+    metrics = score_or_refuse(truth, prediction, small_task, fuzz_outcomes, "bytes")
     if metrics is not None:  # damage that every check let through must not have changed a value
         assert metrics == base_metrics, (metrics, base_metrics)
 
@@ -171,15 +162,16 @@ def edit_arrays(arrays: dict[str, np.ndarray], data: st.DataObject) -> None:
 
 @settings(max_examples=100)
 @given(data=st.data())
-def test_npz_files_damaged_in_their_arrays(truth_and_prediction, small_task, data):
+def test_npz_files_damaged_in_their_arrays(truth_and_prediction, small_task, fuzz_outcomes, data):
     truth, prediction = (dict(arrays) for arrays in truth_and_prediction)
     for _ in range(data.draw(st.integers(1, 2))):
         edit_arrays(data.draw(st.sampled_from([prediction, truth])), data)
-    score_or_refuse(npz_bytes(truth), npz_bytes(prediction), small_task, "arrays")
+    score_or_refuse(npz_bytes(truth), npz_bytes(prediction), small_task, fuzz_outcomes, "arrays")
 
 
-def test_the_undamaged_files_score(truth_and_prediction, small_task, tmp_path):
+def test_the_undamaged_files_score(truth_and_prediction, small_task, fuzz_outcomes):
     """The base case of both fuzz tests scores, so that what they refuse is refused for the damage."""
-    score_or_refuse(npz_bytes(truth_and_prediction[0]), npz_bytes(truth_and_prediction[1]), small_task, "base")
-    assert OUTCOMES["base"].scored == 1
+    score_or_refuse(npz_bytes(truth_and_prediction[0]), npz_bytes(truth_and_prediction[1]), small_task, fuzz_outcomes,
+                    "base")
+    assert fuzz_outcomes["base"] == {"scored": 1}
     assert zipfile.is_zipfile(io.BytesIO(npz_bytes(truth_and_prediction[0])))

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import torch
@@ -27,6 +28,10 @@ from ofmpnet.protos import example_pb2, scenario_pb2
 from ofmpnet.samples import build_sample
 from ofmpnet.task import TaskConfig
 
+if TYPE_CHECKING:
+    from conftest import FuzzOutcomes
+
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 TASK = TaskConfig()
@@ -42,16 +47,6 @@ HOSTILE_FLOATS = st.one_of(
 HOSTILE_INTS = st.one_of(st.sampled_from([-1, 0, 1, 2**31, -(2**31) - 1, 2**63 - 1, -(2**63)]), st.integers(-5, 300))
 HOSTILE_INT32S = st.one_of(st.sampled_from([-1, 0, 1, 2**31 - 1, -(2**31)]), st.integers(-5, 300))
 
-
-@dataclasses.dataclass
-class Outcomes:
-    """How the cases of one test ended, printed at the end of the module (`pytest -s`) for the issue's note."""
-
-    built: int = 0
-    errors: int = 0
-
-
-OUTCOMES: dict[str, Outcomes] = {}
 
 
 class RealRecords(dict):
@@ -70,16 +65,9 @@ def real_records(womd_dir) -> RealRecords:
     return payloads
 
 
-@pytest.fixture(scope="module", autouse=True)
-def report_outcomes():
-    yield
-    for name, outcome in OUTCOMES.items():
-        print(f"\n{name}: {outcome.built} built, {outcome.errors} clear errors, 0 failures")
 
-
-def read_grid_and_build(payloads: list[bytes], test: str) -> None:
+def read_grid_and_build(payloads: list[bytes], outcomes: FuzzOutcomes, test: str) -> None:
     """Frames the payloads into one file and takes them through reading, grids and samples."""
-    outcome = OUTCOMES.setdefault(test, Outcomes())
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "fuzzed.tfrecord"
         path.write_bytes(b"".join(frame_record(payload) for payload in payloads))
@@ -87,11 +75,11 @@ def read_grid_and_build(payloads: list[bytes], test: str) -> None:
             scenes = list(read_scenes(path))
         except OfmpnetError as error:
             assert str(path) in str(error), f"the error does not name the file: {error}"
-            outcome.errors += 1
+            outcomes.count(test, "clear errors")
             return
     for scene in scenes:
         grid_and_build(scene)
-    outcome.built += 1
+    outcomes.count(test, "built")
 
 
 def grid_and_build(scene: Scene) -> None:
@@ -130,10 +118,10 @@ def byte_mutations(payload: bytes, other: bytes) -> st.SearchStrategy[bytes]:
 
 @settings(max_examples=100)
 @given(data=st.data())
-def test_records_damaged_in_their_bytes(real_records, data):
+def test_records_damaged_in_their_bytes(real_records, fuzz_outcomes, data):
     kind = data.draw(st.sampled_from(FORMATS))
     payload = data.draw(byte_mutations(real_records[kind], real_records[FORMATS[kind == "example"]]))
-    read_grid_and_build([payload], "bytes")
+    read_grid_and_build([payload], fuzz_outcomes, "bytes")
 
 
 def edit_example(example: example_pb2.Example, data: st.DataObject) -> None:
@@ -214,7 +202,7 @@ def edit_scenario(scenario: scenario_pb2.Scenario, data: st.DataObject) -> None:
 
 @settings(max_examples=100)
 @given(data=st.data())
-def test_records_damaged_in_their_structure(real_records, data):
+def test_records_damaged_in_their_structure(real_records, fuzz_outcomes, data):
     kind = data.draw(st.sampled_from(FORMATS))
     if kind == "example":
         message = example_pb2.Example.FromString(real_records[kind])
@@ -224,7 +212,7 @@ def test_records_damaged_in_their_structure(real_records, data):
         edit = edit_scenario
     for _ in range(data.draw(st.integers(1, 3))):
         edit(message, data)
-    read_grid_and_build([message.SerializeToString(), real_records[kind]], "structure")
+    read_grid_and_build([message.SerializeToString(), real_records[kind]], fuzz_outcomes, "structure")
 
 
 @pytest.fixture(scope="module")
