@@ -19,6 +19,7 @@ The data flows one way: each layer imports only from the layers before it in thi
     run_config, train     a training run: its typed YAML, and Lightning around the model
     commands/, cli        one module per `ofmpnet` subcommand, and the entry point that answers errors
 
-`atomic` (files written atomically) and `reference_math` (TensorFlow's float32 sine and cosine) serve
-every layer; `protos/` holds the generated Waymo protobuf modules.
+`atomic` (files written atomically), `signals` (SIGINT and SIGTERM as exceptions, or deferred to a
+step's end) and `reference_math` (TensorFlow's float32 sine and cosine) serve every layer;
+`protos/` holds the generated Waymo protobuf modules.
 """

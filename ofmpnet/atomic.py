@@ -1,18 +1,41 @@
-"""Atomic file output: write to a temporary file beside the target, then rename it into place."""
+"""Atomic file output: write to a temporary file beside the target, then rename it into place.
+
+A write that fails for want of room (disk full, `ulimit -f`, quota) is a `WriteError` naming the file; an
+interrupt (`ofmpnet.signals`) on the way removes the temporary file like any other failure.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from ofmpnet.errors import WriteError
+
+# What a write fails with when there is no room for it.
+NO_ROOM = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
+def _no_room(error: BaseException) -> OSError | None:
+    """The OSError of a full disk or a file-size limit behind `error` (itself, or what it was raised from or
+    while handling: torch's writers wrap the OSError of a failed write in a RuntimeError)."""
+    seen: set[int] = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, OSError) and error.errno in NO_ROOM:
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[Path]:
     """Yields a temporary path in the target's folder; renames it to `path` only if the block succeeds,
-    so readers never see a half-written file, and a failure leaves nothing behind.
+    so readers never see a half-written file, and a failure (an interrupt too) leaves nothing behind. A
+    write that finds no room is a WriteError naming `path`.
 
     `durable` flushes the file to disk before the rename (and the folder after it), so that a power loss
     cannot leave `path` pointing at data that never reached the disk; it costs an fsync, worth it for
@@ -31,6 +54,11 @@ def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[P
         os.replace(temp, target)
         if durable and os.name == "posix":  # folders cannot be opened for fsync on Windows
             _fsync(target.parent)
+    except Exception as error:
+        full = _no_room(error)
+        if full is None:
+            raise
+        raise WriteError(f"cannot write {target}: {full.strerror}") from error
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temp)

@@ -1,9 +1,11 @@
 """`ofmpnet` command line: one subcommand per module of `ofmpnet.commands` (`ofmpnet <command> --help`).
 
 Errors of the user's making (`OfmpnetError`, `OSError`) end in one line on stderr and exit status 2 (a
-usage mistake as argparse's do: the usage line, then the message); anything else is a bug and shows its
-traceback. `--debug`, before or after the subcommand, shows the traceback of any error. A reader that
-closes the pipe early (`| head`) ends the command quietly.
+usage mistake as argparse's do: the usage line, then the message), and so does a DataLoader worker that
+died; anything else is a bug and shows its traceback. SIGINT (Ctrl-C) and SIGTERM stop a command with one
+line and exit status 130 or 143, leaving no half-written file (`train` first saves its step). `--debug`,
+before or after the subcommand, shows the traceback of any error. A reader that closes the pipe early
+(`| head`) ends the command quietly.
 """
 
 from __future__ import annotations
@@ -12,11 +14,13 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from importlib.metadata import version
 
 from ofmpnet.errors import OfmpnetError, UsageError
+from ofmpnet.signals import raising_signals
 
 # The subcommands in the order `--help` lists them: each module of ofmpnet.commands has HELP,
 # add_arguments(parser) and run(args) -> exit status.
@@ -43,10 +47,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    args = build_parser().parse_args(argv)
+    args, unknown = build_parser().parse_known_args(argv)
+    if unknown:  # the subcommand's usage, not the top level's
+        args.parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     debug = getattr(args, "debug", False)
     try:
-        return args.run(args)
+        with raising_signals():
+            return args.run(args)
+    except KeyboardInterrupt as stop:  # signals.Interrupted, or Ctrl-C before the handlers were set
+        if debug:
+            raise
+        print(f"ofmpnet {args.command}: {stop or 'interrupted by SIGINT'}", file=sys.stderr)
+        return getattr(stop, "exit_status", 128 + signal.SIGINT)
     except BrokenPipeError:  # the reader went away (`ofmpnet metrics ... | head`): nothing more to say
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # so that the interpreter's final flush does not fail again
@@ -55,10 +67,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if debug:
             raise
         args.parser.error(str(error))
-    except (OfmpnetError, OSError) as error:
-        if debug:
+    except (OfmpnetError, OSError, RuntimeError) as error:
+        failure = error
+        if isinstance(error, RuntimeError):  # a bug, unless a DataLoader worker died
+            from ofmpnet.inference import worker_error
+
+            failure = worker_error(error)
+        if debug or failure is None:
             raise
-        print(f"ofmpnet {args.command}: error: {error} (--debug shows the traceback)", file=sys.stderr)
+        print(f"ofmpnet {args.command}: error: {failure} (--debug shows the traceback)", file=sys.stderr)
         return 2
 
 

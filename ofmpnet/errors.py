@@ -26,6 +26,15 @@ class OutputExistsError(OfmpnetError):
     command's `--overwrite` (or `--resume`, for training) says what to do instead."""
 
 
+class WriteError(OfmpnetError):
+    """An output file that could not be written for want of room (disk full, file too large, quota); names
+    the file. Nothing half-written is left behind."""
+
+
+class WorkerError(OfmpnetError):
+    """A DataLoader worker process that died (killed, or out of memory): the samples it held are lost."""
+
+
 class CheckpointError(OfmpnetError):
     """A checkpoint file that cannot be read or does not fit the model it is loaded into."""
 

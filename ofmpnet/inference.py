@@ -28,7 +28,7 @@ from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec
 from ofmpnet.data.shards import SceneShards
-from ofmpnet.errors import CheckpointError, ConfigError
+from ofmpnet.errors import CheckpointError, ConfigError, WorkerError
 from ofmpnet.features import FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.samples import Batch, SampleBuilder, collate
@@ -171,6 +171,17 @@ def read_scenario_ids(path: str | os.PathLike) -> frozenset[str]:
     if not lines:
         raise ConfigError(f"scenario-id list {path} is empty")
     return frozenset(lines)
+
+
+def worker_error(error: RuntimeError) -> WorkerError | None:
+    """The WorkerError of torch's RuntimeError for a DataLoader worker that died (raised in the main process
+    wherever it was when it noticed), else None."""
+    message = str(error)
+    if not message.startswith("DataLoader worker"):
+        return None
+    detail = message.split(". Details are lost")[0].rstrip(". ")  # torch's advice to rerun is about bugs
+    return WorkerError(f"a data-loading worker process died ({detail}): killed, or short of memory "
+                       f"(fewer workers use less)")
 
 
 def rank_and_world_size() -> tuple[int, int]:

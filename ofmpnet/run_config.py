@@ -191,10 +191,6 @@ class RunConfig(_Section):
     def run_dir(self) -> Path:
         return Path(self.out_dir) / self.name
 
-    def loss_config(self) -> LossConfig:
-        """The loss section (what `OccupancyFlowModule` builds its loss from)."""
-        return self.loss
-
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

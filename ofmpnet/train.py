@@ -8,6 +8,10 @@ per start or resume). Checkpoints:
 
 - `RUN/checkpoints/last.ckpt` every `checkpoint_every_n_steps`, at each epoch's end and when the run
   stops; `best.ckpt` by the validation metric `trainer.monitor` (flow-grounded AUC by default);
+- SIGINT (Ctrl-C) or SIGTERM (SLURM's notice before it pre-empts a job) stops the run at the end of the step
+  under way (after the validation under way, if one is), with `last.ckpt` saved there: `train` raises
+  `signals.Interrupted` saying so, and `--resume` continues as if nothing had happened. Further signals
+  are ignored (SIGKILL stops at once, keeping the last save);
 - written atomically and durably (`checkpoint.write_checkpoint`), read with `weights_only=True` only;
 - `--resume` continues exactly: model, optimizer, scheduler, step, epoch and the position in the epoch's
   data (how many scenes each data consumer has delivered); random numbers are drawn per step from (seed,
@@ -31,6 +35,7 @@ import math
 import os
 import random
 import shutil
+import signal
 import time
 import warnings
 from pathlib import Path
@@ -50,7 +55,7 @@ from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint, write_checkpoint
 from ofmpnet.data.shards import SceneShards
-from ofmpnet.errors import ConfigError, OutputExistsError
+from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError, WriteError
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
 from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
@@ -63,6 +68,7 @@ from ofmpnet.run_config import (
     run_config_from_dict,
 )
 from ofmpnet.samples import Batch, SampleBuilder, SampleCache, collate
+from ofmpnet.signals import STOP_SIGNALS, DeferredSignals, Interrupted, deferred_signals
 
 logger = logging.getLogger(__name__)
 
@@ -208,23 +214,53 @@ class TrainingClock(Callback):
         self._earlier = float(state_dict["seconds"])
 
 
+class _Signalled(Exception):
+    """Raised out of the fit, once `last.ckpt` holds the step, to stop at once on a stop signal (Lightning
+    answers a KeyboardInterrupt with sys.exit(1), and a `should_stop` with one more validation)."""
+
+    def __init__(self, signum: int, step: int) -> None:
+        super().__init__(signum, step)
+        self.signum = signum
+        self.step = step
+
+
 class LastCheckpoint(ModelCheckpoint):
     """`last.ckpt`: every `every_n_steps`, at every epoch's end, and after the batch on which max_steps or
     max_time stops the run, so that the final state is a resumable checkpoint too (one saved after `fit`
     returns would mark an interrupted epoch as finished); never twice at one step. A ModelCheckpoint so
-    that Lightning runs it after its Timer, which sets `should_stop` for max_time."""
+    that Lightning runs it after its Timer, which sets `should_stop` for max_time. With `signals` (those of
+    a `deferred_signals` block around the fit), a stop signal ends the fit after the step under way, saved:
+    every rank agrees on the step."""
 
     def __init__(self, dirpath: Path, every_n_steps: int) -> None:
         super().__init__(dirpath=dirpath, filename=LAST, save_top_k=0)
         self.path = dirpath / f"{LAST}.ckpt"
         self.every_n_steps = every_n_steps
+        self.signals: DeferredSignals | None = None
         self._saved_step: int | None = None
+
+    def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        if self.signals is not None:  # Lightning's own SIGTERM handler, set by now, would stop mid-validation
+            for signum in STOP_SIGNALS:
+                signal.signal(signum, self.signals)
 
     def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        stopping = trainer.should_stop or 0 < trainer.max_steps <= trainer.global_step
+        signum = self._signalled(trainer)
+        stopping = signum or trainer.should_stop or 0 < trainer.max_steps <= trainer.global_step
         if stopping or trainer.global_step % self.every_n_steps == 0:
             self._save(trainer)
+        if signum:
+            raise _Signalled(signum, trainer.global_step)
+
+    def _signalled(self, trainer: L.Trainer) -> int:
+        """The stop signal received (0 if none); under DDP the largest of the ranks', so that all stop here."""
+        signum = (self.signals.signum or 0) if self.signals is not None else 0
+        if trainer.world_size > 1:
+            agreed = torch.tensor([signum], device=_collective_device())
+            dist.all_reduce(agreed, op=dist.ReduceOp.MAX)
+            signum = int(agreed.item())
+        return signum
 
     def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         self._save(trainer)
@@ -242,7 +278,10 @@ class AtomicCheckpointIO(CheckpointIO):
     """Lightning's checkpoint I/O through `ofmpnet.checkpoint`: atomic durable writes, weights_only reads."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: str | os.PathLike, storage_options: Any = None) -> None:
-        write_checkpoint(checkpoint, path)
+        try:
+            write_checkpoint(checkpoint, path)
+        except RuntimeError as error:  # torch's writer reports a write that failed so, often without the OSError
+            raise WriteError(f"cannot write checkpoint {path} (is the disk full?): {error}") from error
 
     def load_checkpoint(self, path: str | os.PathLike, map_location: Any = None, weights_only: bool | None = None
                         ) -> dict[str, Any]:
@@ -261,7 +300,7 @@ class OccupancyFlowModule(L.LightningModule):
         self.run = run_config_from_dict(config)
         section = self.run.model
         self.model = models.create(section.name, preset=section.preset, **section.overrides)
-        self.criterion = OccupancyFlowLoss(self.run.loss_config())
+        self.criterion = OccupancyFlowLoss(self.run.loss)
         self.task = self.model.feature_config.task
         self.val_metrics = MetricsAccumulator(self.task)
         self.skipped_steps = 0
@@ -482,8 +521,24 @@ def train(run: RunConfig, *, resume: str | os.PathLike | bool = False, overwrite
     if trainer.is_global_zero:
         with atomic_path(run.run_dir / "config.yaml") as temp:
             temp.write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
-    trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
+    last = next(callback for callback in trainer.callbacks if isinstance(callback, LastCheckpoint))
+    with deferred_signals() as last.signals:
+        try:
+            trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
+        except _Signalled as stop:
+            raise Interrupted(stop.signum, f"after step {stop.step}, saved in {last.path}") from None
     return run.run_dir
+
+
+def saved_step(run_dir: Path) -> str:
+    """What a stopped run left to resume from, in words: the step that its `last.ckpt` holds, or none."""
+    path = last_checkpoint(run_dir)
+    try:
+        return f"{path} holds step {read_checkpoint(path)['global_step']}"
+    except FileNotFoundError:
+        return f"no checkpoint was saved ({path} does not exist)"
+    except CheckpointError as error:
+        return str(error)
 
 
 def _clear_earlier_run(run_dir: Path, overwrite: bool) -> None:

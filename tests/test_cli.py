@@ -187,7 +187,7 @@ def test_a_closed_pipe_ends_quietly():
     assert "Broken pipe" not in err and "Traceback" not in err, err
 
 
-@pytest.mark.parametrize("mistake", ["empty id list", "no listed scene", "model option"])
+@pytest.mark.parametrize("mistake", ["empty id list", "no listed scene", "model option", "model value"])
 def test_selection_and_option_mistakes_are_one_line(mistake, tmp_path, capsys, sim_dataset):
     data = str(sim_dataset / "tf_example" / "validation" / "*")
     (tmp_path / "empty.txt").write_text("")
@@ -200,6 +200,10 @@ def test_selection_and_option_mistakes_are_one_line(mistake, tmp_path, capsys, s
                             "no scene to visualize in"),
         "model option": (["train", "--config", str(REPO / "configs" / "small.yaml"), f"data.root={sim_dataset}",
                           f"out_dir={tmp_path}", "model.name=ofmpnet_unext", "model.overrides.no_such_option=1"],
-                         "model 'ofmpnet_unext' cannot be built with {'no_such_option': 1}"),
+                         f"{REPO / 'configs' / 'small.yaml'}: model 'ofmpnet_unext' cannot be built with "
+                         "{'no_such_option': 1}"),
+        "model value": (["train", "--config", str(REPO / "configs" / "small.yaml"), f"data.root={sim_dataset}",
+                         f"out_dir={tmp_path}", "model.name=ofmpnet_swin_t", "model.overrides.embed_dim=-3"],
+                        "cannot be built with {'embed_dim': -3}: Trying to create tensor with negative dimension"),
     }[mistake]
     assert message in _one_line_error(argv, capsys)

@@ -309,7 +309,7 @@ def balance_batches(womd_dir) -> dict[str, tuple[torch.Tensor, Targets, dict[boo
 def test_paper_row_loss_balance_is_the_originals(config_path, balance_batches):
     """Every paper-row config weighs the observed, occluded and flow terms within 2% of the original formula,
     on fixed tensors and on a batch of the real WOMD sample; the ratios are printed."""
-    loss = OccupancyFlowLoss(load_run_config(config_path).loss_config())
+    loss = OccupancyFlowLoss(load_run_config(config_path).loss)
     time_weighted = loss.config.time_weighting == "linear"
     for where, (output, targets, originals) in balance_batches.items():
         ours = loss(output, targets)

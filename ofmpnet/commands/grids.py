@@ -10,7 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
-from ofmpnet.commands.options import add_runtime, add_task, device_of
+from ofmpnet.commands.options import add_runtime, add_task, device_of, records
 from ofmpnet.data import read_scenes
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
 from ofmpnet.task import TaskConfig
@@ -20,7 +20,8 @@ KEY_SETS = {"all": ALL_KEYS, "training": TRAINING_KEYS}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("records", nargs="+", help="TFRecord files or globs (motion tf.Examples or Scenarios)")
+    parser.add_argument("records", nargs="+", type=records,
+                        help="TFRecord files or globs (motion tf.Examples or Scenarios)")
     add_task(parser, "the grids' size and waypoints", required=True)
     parser.add_argument("--out", required=True, help="output folder; writes OUT/<scenario_id>.npz")
     parser.add_argument("--keys", choices=sorted(KEY_SETS), default="all", help="which grids (default: all)")

@@ -8,6 +8,7 @@ import argparse
 import contextlib
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
@@ -45,6 +46,17 @@ def positive_int(text: str) -> int:
     return value
 
 
+def records(text: str) -> str:
+    """argparse type of a record file or glob: a folder is a usage error that suggests the glob of its
+    records (of its validation split, for a data set in WOMD's layout)."""
+    folder = Path(text)
+    if not folder.is_dir():
+        return text
+    split = folder / "tf_example" / "validation"
+    suggestion = split / "*" if split.is_dir() else folder / "*.tfrecord*"
+    raise argparse.ArgumentTypeError(f"{text} is a folder; did you mean '{suggestion}'?")
+
+
 def boolean(text: str) -> bool:
     """argparse type of a true/false flag value."""
     value = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}.get(text.lower())
@@ -77,7 +89,7 @@ def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = Fals
 
 def add_data(parser: argparse.ArgumentParser, help: str = "TFRecord files or globs") -> None:
     """`--data GLOB [GLOB ...]`, required."""
-    parser.add_argument("--data", nargs="+", required=True, metavar="GLOB", help=help)
+    parser.add_argument("--data", nargs="+", required=True, type=records, metavar="GLOB", help=help)
 
 
 def add_scenario_ids(parser: argparse.ArgumentParser, help: str = "only the scenarios listed in FILE") -> None:

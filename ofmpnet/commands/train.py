@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 
 from ofmpnet.run_config import load_run_config
 
@@ -34,17 +35,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-time", default=None, help="stop after this long: 90s, 30m, 2h, DD:HH:MM:SS")
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
     parser.add_argument("--devices", type=_devices, default=None,
-                        help="devices per node: a count, 'auto', or ids like '0,1'")
+                        help="devices per node: a count, 'auto', or device ids like '0,1'")
+
+
+def resume_command(args: argparse.Namespace) -> str:
+    """The command that continues this run from its `last.ckpt`: this one's config, overrides and bounds,
+    with `--resume` (and without `--overwrite`)."""
+    words = ["ofmpnet", "train", "--config", args.config, *args.overrides]
+    for flag, value in (("--max-time", args.max_time), ("--max-steps", args.max_steps), ("--devices", args.devices)):
+        if value is not None:
+            words += [flag, str(value)]
+    return shlex.join([*words, "--resume"])
 
 
 def run(args: argparse.Namespace) -> int:
-    """Trains and prints where the outputs are (on the first process of a multi-process run)."""
-    from ofmpnet.train import train  # Lightning loads only for training
+    """Trains and prints where the outputs are (on the first process of a multi-process run). A stop signal,
+    a checkpoint that cannot be written or a data-loading worker that dies ends it with one line that says
+    what `last.ckpt` holds and the command that resumes from it."""
+    from ofmpnet.errors import ConfigError, WriteError
+    from ofmpnet.inference import worker_error
+    from ofmpnet.signals import Interrupted
+    from ofmpnet.train import saved_step, train  # Lightning loads only for training
 
     run_config = load_run_config(args.config, args.overrides)
-    run_dir = train(run_config, resume=args.resume, overwrite=args.overwrite, max_time=args.max_time,
-                    max_steps=args.max_steps, devices=args.devices)
-    if int(os.environ.get("LOCAL_RANK", 0)) == 0 and int(os.environ.get("NODE_RANK", 0)) == 0:
+    first = int(os.environ.get("LOCAL_RANK", 0)) == 0 and int(os.environ.get("NODE_RANK", 0)) == 0
+    try:
+        run_dir = train(run_config, resume=args.resume, overwrite=args.overwrite, max_time=args.max_time,
+                        max_steps=args.max_steps, devices=args.devices)
+    except Interrupted as stop:
+        if not stop.detail:  # before the first step: nothing new to resume from
+            raise
+        raise Interrupted(stop.signum, f"{stop.detail}: resume with {resume_command(args)}") from None
+    except ConfigError as error:  # found as the run is built (a model that its overrides break, data paths)
+        if str(args.config) in str(error):
+            raise
+        raise ConfigError(f"{args.config}: {error}") from error
+    except (WriteError, RuntimeError) as error:
+        failure = worker_error(error) if isinstance(error, RuntimeError) else error
+        if failure is None:
+            raise
+        raise type(failure)(f"{failure}; {saved_step(run_config.run_dir)}: resume with "
+                            f"{resume_command(args)}") from error
+    if first:
         print(json.dumps({"run": str(run_dir), "checkpoints": str(run_dir / "checkpoints"),
                           "tensorboard": str(run_dir / "tensorboard")}))
     return 0

@@ -59,7 +59,9 @@ def create(name: str, preset: str = "paper", **overrides) -> nn.Module:
         return _BUILDERS[name](preset=preset)
     try:
         return _BUILDERS[name](preset=preset, **overrides)
-    except (TypeError, ValueError) as error:  # an option the model does not take, or a value it refuses
+    # An option the model does not take, or a value it refuses or that breaks it (a negative width is
+    # torch's RuntimeError, zero heads a ZeroDivisionError).
+    except (TypeError, ValueError, RuntimeError, ZeroDivisionError, AssertionError) as error:
         raise ConfigError(f"model {name!r} cannot be built with {overrides}: {error}") from error
 
 

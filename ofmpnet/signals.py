@@ -1,0 +1,88 @@
+"""The signals that stop a command, SIGINT (Ctrl-C) and SIGTERM (`kill`, SLURM's notice before it pre-empts
+a job), as exceptions or as a flag, so that a command stops with one line and its writes clean up.
+
+`raising_signals` makes them raise `Interrupted` (SIGTERM would otherwise end the process without running a
+single `finally`, so `atomic_path` could not remove its temporary file); `deferred_signals` records them
+instead, for work that stops at a boundary of its own (a training step); `quiet_worker` is for the workers
+of a process pool, which leave the decision to their parent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+from collections.abc import Iterator
+from types import FrameType
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, raised in the main thread by `raising_signals`. A KeyboardInterrupt, so that
+    libraries treat it as Ctrl-C; `exit_status` is the shell's 128 + the signal's number."""
+
+    def __init__(self, signum: int, detail: str = "") -> None:
+        super().__init__(signum, detail)
+        self.signum = signum
+        self.detail = detail
+
+    @property
+    def exit_status(self) -> int:
+        return 128 + self.signum
+
+    def __str__(self) -> str:
+        return f"interrupted by {signal.Signals(self.signum).name}" + (f" {self.detail}" if self.detail else "")
+
+
+def _raise_interrupted(signum: int, frame: FrameType | None) -> None:
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def _handlers(handler: signal.Handlers | object) -> Iterator[None]:
+    """`handler` for the stop signals in the block; the previous handlers after it."""
+    previous = {signum: signal.getsignal(signum) for signum in STOP_SIGNALS}
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, handler)
+    try:
+        yield
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old)
+
+
+def raising_signals() -> contextlib.AbstractContextManager[None]:
+    """SIGINT and SIGTERM raise `Interrupted` in the block (in the main thread)."""
+    return _handlers(_raise_interrupted)
+
+
+class DeferredSignals:
+    """The first stop signal received in a `deferred_signals` block: `signum` (None before any). Later ones
+    are ignored, and so are all of them in processes forked in the block (DataLoader workers: the parent
+    stops them)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._pid = os.getpid()
+
+    def __call__(self, signum: int, frame: FrameType | None) -> None:
+        if os.getpid() == self._pid and self.signum is None:
+            self.signum = signum
+
+
+@contextlib.contextmanager
+def deferred_signals() -> Iterator[DeferredSignals]:
+    """SIGINT and SIGTERM are recorded in the yielded DeferredSignals, not raised, in the block: for work
+    that polls it and stops where its state is whole."""
+    received = DeferredSignals()
+    with _handlers(received):
+        yield received
+
+
+def quiet_worker() -> None:
+    """A pool worker's initializer: SIGINT ignored (Ctrl-C reaches every process of the group; the parent
+    decides), SIGTERM (the parent's `terminate`) a quiet exit that still runs `finally` blocks."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
