@@ -21,6 +21,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import lzma
 import os
 import re
 import tarfile
@@ -33,7 +34,8 @@ import numpy as np
 import torch.distributed as dist
 import yaml
 from google.protobuf.descriptor import FieldDescriptor
-from google.protobuf.message import DecodeError
+from google.protobuf.message import DecodeError, Message
+from google.protobuf.unknown_fields import UnknownFieldSet
 from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
@@ -81,6 +83,7 @@ REQUIRED_METADATA = ("account_name", "unique_method_name", "authors", "uses_lida
                      "uses_public_model_pretraining", "num_model_parameters")
 _PARAMETER_COUNT = re.compile(r"\d+[KMBT]")  # the proto's "integer number followed by a multiplier suffix"
 _EXAMPLES = 5  # ids named per kind of problem in a check report
+_MAX_SHARD_BYTES = 2**31 - 1  # protobuf's limit on a serialised message
 
 
 def shard_name(index: int, count: int) -> str:
@@ -120,23 +123,39 @@ def build_metadata(values: Mapping[str, Any]) -> submission_pb2.ChallengeSubmiss
         else:
             setattr(message, name, value)
     problems = metadata_problems(message)
+    missing = _missing_metadata(message)
+    if missing:  # the first problem: say where the fields come from
+        flags = ", ".join("--" + name.replace("_", "-") for name in missing)
+        problems[0] += (f"; give them in the YAML of --metadata (see configs/submission.example.yaml) or as flags "
+                        f"({flags})")
     if problems:
         raise SubmissionError("submission metadata: " + "; ".join(problems))
     return message
 
 
-def metadata_problems(submission: submission_pb2.ChallengeSubmission) -> list[str]:
-    """What makes a shard's metadata invalid: required fields not set (proto2 presence, so an explicit
-    `false` counts as set), a malformed parameter count, public-model pre-training with no model named."""
-    def is_set(name: str) -> bool:  # text and lists: non-empty; flags: present
+def _missing_metadata(submission: submission_pb2.ChallengeSubmission) -> list[str]:
+    """The required fields not set (proto2 presence, so an explicit `false` counts as set; text and lists:
+    non-empty)."""
+    def is_set(name: str) -> bool:
         kind, repeated = METADATA_FIELDS[name]
         return bool(getattr(submission, name)) if repeated or kind is str else submission.HasField(name)
 
-    missing = [name for name in REQUIRED_METADATA if not is_set(name)]
+    return [name for name in REQUIRED_METADATA if not is_set(name)]
+
+
+def metadata_problems(submission: submission_pb2.ChallengeSubmission) -> list[str]:
+    """What makes a shard's metadata invalid: required fields not set, text that is not UTF-8 (a parsed
+    proto2 string holds any bytes), a malformed parameter count, public-model pre-training with no model
+    named."""
+    missing = _missing_metadata(submission)
     problems = [f"required field(s) missing: {', '.join(missing)}"] if missing else []
-    if submission.num_model_parameters and not _PARAMETER_COUNT.fullmatch(submission.num_model_parameters):
-        problems.append(f"num_model_parameters {submission.num_model_parameters!r} is not an integer with a "
-                        "suffix K, M, B or T (e.g. '200K')")
+    undecodable = [name for name, (kind, repeated) in METADATA_FIELDS.items() if kind is str and any(
+        isinstance(value, bytes) for value in (getattr(submission, name) if repeated else [getattr(submission, name)]))]
+    if undecodable:
+        problems.append(f"{', '.join(undecodable)}: not UTF-8 text")
+    count = submission.num_model_parameters
+    if isinstance(count, str) and count and not _PARAMETER_COUNT.fullmatch(count):
+        problems.append(f"num_model_parameters {count!r} is not an integer with a suffix K, M, B or T (e.g. '200K')")
     if submission.uses_public_model_pretraining and not submission.public_model_names:
         problems.append("uses_public_model_pretraining is true but public_model_names is empty")
     return problems
@@ -197,15 +216,19 @@ def encode_scenario(scenario_id: str, grids: Mapping[str, np.ndarray]) -> submis
 def decode_scenario(prediction: submission_pb2.ScenarioPrediction,
                     task: TaskConfig = CHALLENGE_TASK) -> dict[str, np.ndarray]:
     """One ScenarioPrediction -> float32 grids [K, H, W, C] of `task`'s size (`dequantize`d); raises
-    SubmissionError saying what is wrong: no id, the waypoint count, a field missing, not zlib, or a size
-    other than the grid's."""
+    SubmissionError saying what is wrong: no id or one not UTF-8, fields no ScenarioPrediction has, the
+    waypoint count, a field missing, not zlib, bytes after the zlib stream, or a size other than the grid's."""
     if not prediction.scenario_id:
         raise SubmissionError("no scenario_id")
+    if isinstance(prediction.scenario_id, bytes):
+        raise SubmissionError("scenario_id is not UTF-8 text")
+    _refuse_unknown_fields(prediction, "the ScenarioPrediction")
     if len(prediction.waypoints) != task.num_waypoints:
         raise SubmissionError(f"{len(prediction.waypoints)} waypoints, expected {task.num_waypoints}")
     h, w = task.grid_height_cells, task.grid_width_cells
     quantized = {key: np.empty((task.num_waypoints, h, w, PRED_KEYS[key]), _DTYPES[key]) for key in _DTYPES}
     for k, waypoint in enumerate(prediction.waypoints):
+        _refuse_unknown_fields(waypoint, f"waypoint {k}")
         for key, field in SUBMISSION_FIELDS.items():
             size = quantized[key][k].nbytes
             where = f"waypoint {k} {field}"
@@ -223,8 +246,19 @@ def decode_scenario(prediction: submission_pb2.ScenarioPrediction,
                 raise SubmissionError(f"{where}: truncated zlib stream")
             if len(raw) != size:
                 raise SubmissionError(f"{where}: decodes to {len(raw)} bytes, {expected}")
+            if stream.unused_data:
+                raise SubmissionError(f"{where}: {len(stream.unused_data)} bytes after the zlib stream")
             quantized[key][k] = np.frombuffer(raw, _DTYPES[key]).reshape(h, w, -1)
     return dequantize(quantized)
+
+
+def _refuse_unknown_fields(message: Message, what: str) -> None:
+    """Raises SubmissionError when `message` holds fields its type does not have: bytes damaged on the way
+    (a flipped tag moves a field there), or another proto."""
+    unknown = sorted({field.field_number for field in UnknownFieldSet(message)})
+    if unknown:
+        raise SubmissionError(f"{what} holds field number(s) {unknown}, which {message.DESCRIPTOR.name} has not: "
+                              "damaged, or another proto")
 
 
 # Writing.
@@ -365,6 +399,12 @@ def pack_submission(folder: str | os.PathLike, archive: str | os.PathLike) -> li
 
 # Reading and checking.
 
+def _is_gzip(path: str | os.PathLike) -> bool:
+    """Whether a file starts as gzip does."""
+    with open(path, "rb") as file:
+        return file.read(2) == b"\x1f\x8b"
+
+
 def _shard_set_problems(names: Sequence[str]) -> list[str]:
     """What keeps shard names from being one complete set i-of-K, each once, at the top level."""
     if not names:
@@ -372,23 +412,25 @@ def _shard_set_problems(names: Sequence[str]) -> list[str]:
     problems = [f"{name}: not a shard name ({SHARD_PREFIX}-iiiii-of-kkkkk at the archive's top level)"
                 for name in names if not _SHARD_NAME.fullmatch(name)]
     problems += [f"{name}: appears {count} times" for name, count in collections.Counter(names).items() if count > 1]
-    indices = [tuple(map(int, match.groups())) for name in names if (match := _SHARD_NAME.fullmatch(name))]
-    counts = sorted({count for _, count in indices})
-    if len(counts) > 1:
-        problems.append(f"shards of different totals: of {counts}")
-    elif counts:
-        present = {index for index, _ in indices}
-        absent = [shard_name(i, counts[0]) for i in range(counts[0]) if i not in present]
+    indices = {name: tuple(map(int, match.groups())) for name in names if (match := _SHARD_NAME.fullmatch(name))}
+    totals = {count: name for name, (_, count) in sorted(indices.items())}  # a shard of each total
+    if len(totals) > 1:
+        problems.append(f"shards of different totals: {', '.join(sorted(totals.values()))}")
+    elif totals:
+        (total,) = totals
+        present = {index for index, _ in indices.values()}
+        absent = [shard_name(i, total) for i in range(total) if i not in present]
         if absent:
-            problems.append(f"{len(absent)} of {counts[0]} shards missing: {', '.join(absent[:_EXAMPLES])}")
-        if any(index >= counts[0] for index in present):
-            problems.append(f"shard index beyond the total {counts[0]}")
+            problems.append(f"{len(absent)} of {total} shards missing: {', '.join(absent[:_EXAMPLES])}")
+        problems += [f"{name}: shard index beyond the total" for name, (index, _) in indices.items() if index >= total]
     return problems
 
 
-def _members(source: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
-    """(name, bytes) of every file of an archive (names relative to its top, `./` dropped), or of every
-    shard-named file of a folder."""
+def _members(source: str | os.PathLike) -> Iterator[tuple[str, bytes | SubmissionError]]:
+    """(name, bytes) of every file of an archive (names relative to its top, `./` dropped; folders
+    skipped; links, special files and files too large for a shard as (name, the SubmissionError naming
+    it)), or of every shard-named file of a folder. An archive is read to the end of its stream, so that a
+    gzip, bzip2 or xz checksum is checked; raises SubmissionError naming the archive where it cannot be read."""
     source = Path(source)
     if source.is_dir():
         for path in sorted(source.glob(f"{SHARD_PREFIX}*")):
@@ -398,38 +440,76 @@ def _members(source: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
     try:
         with tarfile.open(source, "r:*") as tar:
             for member in tar:
-                if member.isfile():
-                    yield str(PurePosixPath(member.name)), tar.extractfile(member).read()
-    except (tarfile.TarError, EOFError, zlib.error) as error:
+                name = str(PurePosixPath(member.name))
+                if member.isdir():
+                    continue
+                if not member.isfile():
+                    kind = ("a symbolic link" if member.issym() else "a hard link" if member.islnk() else
+                            "a FIFO" if member.isfifo() else "a device" if member.isdev() else "a special file")
+                    yield name, SubmissionError(f"{name}: {kind}, not a regular file")
+                    continue
+                if member.size > _MAX_SHARD_BYTES:
+                    yield name, SubmissionError(f"{name}: declares {member.size} bytes, more than a "
+                                                f"ChallengeSubmission can hold ({_MAX_SHARD_BYTES})")
+                    continue
+                yield name, tar.extractfile(member).read()
+            while tar.fileobj.read(1 << 20):  # the rest of the stream: its end holds the checksum
+                pass
+    except (tarfile.TarError, EOFError, zlib.error, lzma.LZMAError, OSError) as error:  # OSError: bad gzip, bzip2
         raise SubmissionError(f"{source}: not a readable tar archive: {error}") from error
 
 
 def _parse_shard(name: str, payload: bytes) -> submission_pb2.ChallengeSubmission:
+    """The ChallengeSubmission of a shard's bytes; raises SubmissionError naming the shard when they are not
+    one (fields at its top level that it has not included)."""
     submission = submission_pb2.ChallengeSubmission()
     try:
         submission.ParseFromString(payload)
-    except DecodeError as error:
+        _refuse_unknown_fields(submission, "it")
+    except (DecodeError, SubmissionError) as error:
         raise SubmissionError(f"{name}: not a ChallengeSubmission proto: {error}") from error
     return submission
+
+
+def _id_text(scenario_id: str | bytes) -> str:
+    """A parsed scenario id as text: one that is not UTF-8 (which a parsed proto2 string may be) with its
+    undecodable bytes escaped."""
+    return scenario_id if isinstance(scenario_id, str) else scenario_id.decode("utf-8", "backslashreplace")
 
 
 def read_submission(source: str | os.PathLike, task: TaskConfig = CHALLENGE_TASK) -> dict[str, dict[str, np.ndarray]]:
     """Every scenario of a submission archive or shard folder, decoded: scenario id -> float32 grids
     [K, H, W, C] (`decode_scenario`), all in memory (8 MB a scenario at the challenge's size). Raises
     SubmissionError on an unreadable shard, a malformed or a duplicate scenario; `check_submission`
-    reports them all instead, holding one shard at a time."""
+    reports them all instead, holding one shard at a time. Each error names the archive or folder, and the
+    shard, scenario and field at fault."""
     decoded: dict[str, dict[str, np.ndarray]] = {}
+    shards: dict[str, str] = {}  # scenario id -> the shard that holds it
     for name, payload in _members(source):
-        for prediction in _parse_shard(name, payload).scenario_predictions:
-            if prediction.scenario_id in decoded:
-                raise SubmissionError(f"{name}: scenario {prediction.scenario_id} appears twice")
-            try:
-                decoded[prediction.scenario_id] = decode_scenario(prediction, task)
-            except SubmissionError as error:
-                raise SubmissionError(f"{name}: scenario {prediction.scenario_id!r}: {error}") from error
+        try:
+            _read_shard(name, payload, task, decoded, shards)
+        except SubmissionError as error:
+            raise SubmissionError(f"{source}: {error}") from error
     if not decoded:
         raise SubmissionError(f"{source}: no scenario predictions")
     return decoded
+
+
+def _read_shard(name: str, payload: bytes | SubmissionError, task: TaskConfig,
+                decoded: dict[str, dict[str, np.ndarray]], shards: dict[str, str]) -> None:
+    """Decodes one shard's scenarios into `decoded` (and their shard into `shards`); raises SubmissionError
+    naming the shard and the scenario."""
+    if isinstance(payload, SubmissionError):
+        raise payload
+    for prediction in _parse_shard(name, payload).scenario_predictions:
+        scenario_id = _id_text(prediction.scenario_id)
+        if scenario_id in decoded:
+            raise SubmissionError(f"{name}: scenario {scenario_id!r} appears twice (also in {shards[scenario_id]})")
+        try:
+            decoded[scenario_id] = decode_scenario(prediction, task)
+        except SubmissionError as error:
+            raise SubmissionError(f"{name}: scenario {scenario_id!r}: {error}") from error
+        shards[scenario_id] = name
 
 
 @dataclasses.dataclass
@@ -465,7 +545,8 @@ def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | N
                      task: TaskConfig = CHALLENGE_TASK) -> SubmissionReport:
     """Decodes every scenario of an archive (or shard folder) and reports missing and extra scenarios
     (against `scenario_ids`, when given), duplicates, malformed ones (why, by id), and problems of the
-    archive: shard names, unreadable shards, invalid or differing metadata. Holds one shard at a time."""
+    archive: not gzip-compressed, shard names, special files, unreadable shards, invalid or differing
+    metadata. Each problem names the archive or the shard at fault. Holds one shard at a time."""
     report = SubmissionReport()
     seen: collections.Counter[str] = collections.Counter()
     names = []
@@ -474,17 +555,20 @@ def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | N
         for name, payload in _members(source):
             names.append(name)
             try:
+                if isinstance(payload, SubmissionError):
+                    raise payload
                 shard = _parse_shard(name, payload)
             except SubmissionError as error:
                 report.problems.append(str(error))
                 continue
             report.shards += 1
             for prediction in shard.scenario_predictions:
-                seen[prediction.scenario_id] += 1
+                scenario_id = _id_text(prediction.scenario_id)
+                seen[scenario_id] += 1
                 try:
                     decode_scenario(prediction, task)
                 except SubmissionError as error:
-                    report.malformed[prediction.scenario_id] = f"{error} (in {name})"
+                    report.malformed[scenario_id] = f"{error} (in {name})"
             shard.ClearField("scenario_predictions")  # what is left is the metadata
             if reference is None:
                 reference = (name, shard)
@@ -494,6 +578,8 @@ def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | N
     except SubmissionError as error:  # the archive itself is unreadable (from where it broke)
         report.problems.append(str(error))
     report.problems[:0] = _shard_set_problems(names)
+    if Path(source).is_file() and not _is_gzip(source):
+        report.problems.insert(0, f"{source}: not gzip-compressed; the server takes a gzip tar (tar czf)")
     report.scenarios = sum(seen.values())
     report.duplicate = sorted(scenario for scenario, count in seen.items() if count > 1)
     if scenario_ids is not None:

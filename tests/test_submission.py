@@ -4,6 +4,7 @@ and the round trip predict -> archive -> decode -> metrics."""
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 import os
 import subprocess
@@ -138,6 +139,7 @@ def test_metadata_requires_the_fields_the_server_needs():
                  "num_model_parameters"):
         assert name in message
     assert "uses_lidar_data" not in message and "account_name" not in message  # an explicit false is set
+    assert "give them in the YAML of --metadata" in message and "--unique-method-name" in message
     metadata = build_metadata(metadata_values() | {"authors": "Solo Author"})
     assert list(metadata.authors) == ["Solo Author"] and metadata.HasField("uses_camera_data")
     for bad, match in [({"num_model_parameters": "13.2M"}, "suffix"), ({"num_model_parameters": "200"}, "suffix"),
@@ -154,7 +156,10 @@ def test_predict_refuses_incomplete_metadata_and_writes_nothing(sim_dataset, tmp
                  "--out", str(out), "--account-name", "me@example.com", "--uses-lidar-data", "false", "--quiet"])
     assert code == 2
     error = capsys.readouterr().err
-    assert "required field(s) missing" in error and "unique_method_name" in error and "authors" in error
+    assert "required field(s) missing: unique_method_name, authors, uses_camera_data" in error
+    assert ("give them in the YAML of --metadata (see configs/submission.example.yaml) or as flags "
+            "(--unique-method-name, --authors, --uses-camera-data, --uses-public-model-pretraining)") in error
+    assert len(error.strip().splitlines()) == 1  # one line, no traceback
     assert not out.exists()
 
 
@@ -421,6 +426,60 @@ def test_check_reports_problems_of_the_archive(tmp_path):
     (tmp_path / "junk.tar.gz").write_bytes(b"\x1f\x8b not really gzip")
     junk = check_submission(tmp_path / "junk.tar.gz")
     assert not junk.ok and "not a readable tar archive" in junk.problems[-1]
+
+
+def test_check_reports_damage_that_parses(tmp_path):
+    """What the parsers let through and `check` must not: a gzip checksum that fails (tar stops reading
+    before it), links, an archive not gzip-compressed, a member declaring more than a proto holds, fields the
+    proto has not, text that is not UTF-8, bytes after a zlib stream."""
+    name = shard_name(0, 1)
+    folder = write_tiny_shards(tmp_path / "shards", [[encode_scenario("a", tiny_grids(0))]])
+    pack_submission(folder, tmp_path / "good.tar.gz")
+    damaged = bytearray((tmp_path / "good.tar.gz").read_bytes())
+    damaged[-8] ^= 1  # the gzip trailer's CRC-32
+    (tmp_path / "crc.tar.gz").write_bytes(damaged)
+    assert check_submission(tmp_path / "good.tar.gz", task=TINY).ok
+    (problem,) = check_submission(tmp_path / "crc.tar.gz", task=TINY).problems
+    assert problem.startswith(f"{tmp_path / 'crc.tar.gz'}: not a readable tar archive: CRC check failed")
+
+    with tarfile.open(tmp_path / "plain.tar", "w") as tar:
+        tar.add(folder / name, arcname=name)
+        link = tarfile.TarInfo("link")
+        link.type, link.linkname = tarfile.SYMTYPE, name
+        tar.addfile(link)
+    problems = check_submission(tmp_path / "plain.tar", task=TINY).problems
+    assert problems[0] == f"{tmp_path / 'plain.tar'}: not gzip-compressed; the server takes a gzip tar (tar czf)"
+    assert "link: a symbolic link, not a regular file" in problems
+
+    huge = tarfile.TarInfo(name)
+    huge.size = 2**40
+    (tmp_path / "huge.tar.gz").write_bytes(gzip.compress(huge.tobuf(tarfile.GNU_FORMAT) + bytes(1024)))
+    assert check_submission(tmp_path / "huge.tar.gz", task=TINY).problems == [
+        f"{name}: declares {2**40} bytes, more than a ChallengeSubmission can hold ({2**31 - 1})",
+        f"{tmp_path / 'huge.tar.gz'}: not a readable tar archive: unexpected end of data"]
+
+    trailing, unknown = encode_scenario("trailing", tiny_grids(1)), encode_scenario("unknown", tiny_grids(2))
+    trailing.waypoints[2].all_vehicles_flow += b"\x00"
+    unknown.waypoints[0].MergeFromString(b"\x20\x01")  # field 4, a varint
+    folder = write_tiny_shards(tmp_path / "odd", [[trailing, unknown, encode_scenario("scenario-x", tiny_grids(3))],
+                                                  [encode_scenario("b", tiny_grids(4))]])
+    first, second = folder / shard_name(0, 2), folder / shard_name(1, 2)
+    payload = first.read_bytes().replace(b"scenario-x", b"scenario-\xff")
+    first.write_bytes(payload.replace(b"Author One", b"Author\xffOne"))
+    second.write_bytes(second.read_bytes() + b"\x68\x05")  # field 13 of the ChallengeSubmission
+    report = check_submission(folder, task=TINY)
+    assert report.malformed == {
+        "trailing": f"waypoint 2 all_vehicles_flow: 1 bytes after the zlib stream (in {first.name})",
+        "unknown": f"waypoint 0 holds field number(s) [4], which Waypoint has not: damaged, or another proto "
+                   f"(in {first.name})",
+        "scenario-\\xff": f"scenario_id is not UTF-8 text (in {first.name})"}
+    assert report.problems == [
+        f"{first.name}: authors: not UTF-8 text",
+        f"{second.name}: not a ChallengeSubmission proto: it holds field number(s) [13], which ChallengeSubmission "
+        "has not: damaged, or another proto"]
+    json.dumps(report.to_dict())
+    with pytest.raises(SubmissionError, match=rf"^{folder}: {first.name}: scenario 'trailing': waypoint 2"):
+        read_submission(folder, TINY)
 
 
 # Atomic outputs.
