@@ -19,6 +19,7 @@ import tarfile
 import tempfile
 import zlib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -40,6 +41,9 @@ from ofmpnet.submission import (
 )
 from ofmpnet.task import TaskConfig
 
+if TYPE_CHECKING:
+    from conftest import FuzzOutcomes
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 TASK = TaskConfig(grid_height_cells=8, grid_width_cells=6, sdc_y_in_grid=4, sdc_x_in_grid=3)
@@ -47,30 +51,6 @@ IDS = [f"scenario-{i}" for i in range(6)]  # of one length, so that a byte edit 
 NAMES = [shard_name(0, 2), shard_name(1, 2)]
 CONTAINERS = ("gzip", "gzip", "plain", "bzip2", "xz")  # gzip, what the server takes, twice as often
 NOT_GZIP = "not gzip-compressed"  # the one problem of a valid submission packed otherwise
-
-
-@dataclasses.dataclass
-class Outcomes:
-    """How the cases of one test ended: what the check said, and what reading said."""
-
-    passed: int = 0  # checked OK
-    reported: int = 0  # the check named problems
-    decoded: int = 0
-    refused: int = 0  # read_submission raised a SubmissionError
-
-    def __str__(self) -> str:
-        return (f"{self.passed + self.reported} cases: check {self.passed} OK, {self.reported} with problems named; "
-                f"read {self.decoded} decoded, {self.refused} clear errors; 0 failures")
-
-
-OUTCOMES: dict[str, Outcomes] = {}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def report_outcomes():
-    yield
-    for name, outcome in OUTCOMES.items():
-        print(f"\n{name}: {outcome}")
 
 
 class Payload(bytes):
@@ -171,11 +151,10 @@ def names_its_file(problem: str, path: Path, names: list[str]) -> bool:
             or problem.startswith("shards of different totals: "))
 
 
-def check_and_read(path: Path, base: Base, test: str, *, same_as_base: bool) -> bool:
+def check_and_read(path: Path, base: Base, outcomes: FuzzOutcomes, test: str, *, same_as_base: bool) -> bool:
     """Checks and reads `path` against the base's ids; asserts the contract of the module's docstring (with
-    `same_as_base`: an input that checks OK decodes to the base's grids). Returns whether it checked OK, but
-    for not being gzip-compressed."""
-    outcome = OUTCOMES.setdefault(test, Outcomes())
+    `same_as_base`: an input that checks OK decodes to the base's grids) and counts how the case ended.
+    Returns whether it checked OK, but for not being gzip-compressed."""
     report = check_submission(path, frozenset(IDS), TASK)
     json.dumps(report.to_dict())  # what `submit --check` prints
     names = member_names(path)
@@ -189,24 +168,21 @@ def check_and_read(path: Path, base: Base, test: str, *, same_as_base: bool) -> 
     except SubmissionError as error:
         assert str(error).startswith(f"{path}: "), f"names not the archive: {error}"
         assert not passed, f"checked OK but not read: {error}"
-        outcome.refused += 1
-    else:
-        assert not (report.malformed or report.duplicate), report.to_dict()
-        for scenario_id, grids in decoded.items():
-            for key, value in grids.items():
-                assert np.isfinite(value).all(), (scenario_id, key)
-        if passed:
-            assert sorted(decoded) == IDS
-        if passed and same_as_base:  # damage that every check let through must not have changed a value
-            for scenario_id, grids in base.decoded.items():
-                for key, value in grids.items():
-                    assert np.array_equal(decoded[scenario_id][key], value), (scenario_id, key)
-        outcome.decoded += 1
+        outcomes.count(test, "problems named and read refused")
+        return passed
+    assert not (report.malformed or report.duplicate), report.to_dict()
+    for scenario_id, grids in decoded.items():
+        for key, value in grids.items():
+            assert np.isfinite(value).all(), (scenario_id, key)
     if passed:
-        outcome.passed += 1
-    else:
-        outcome.reported += 1
+        assert sorted(decoded) == IDS
+    if passed and same_as_base:  # damage that every check let through must not have changed a value
+        for scenario_id, grids in base.decoded.items():
+            for key, value in grids.items():
+                assert np.array_equal(decoded[scenario_id][key], value), (scenario_id, key)
+    outcomes.count(test, "checked OK and decoded" if passed else "problems named and decoded")
     return passed
+
 
 
 def write_folder(folder: Path, shards: dict[str, bytes]) -> Path:
@@ -241,35 +217,35 @@ EMPTY_ARCHIVES = [b"", tar_bytes([]), gzip.compress(b"", mtime=0), gzip.compress
                   bz2.compress(b""), lzma.compress(tar_bytes([]))]
 
 
-def test_the_undamaged_submission_checks_ok(base, tmp_path):
+def test_the_undamaged_submission_checks_ok(base, fuzz_outcomes, tmp_path):
     """The base case of every test below checks OK and decodes to its grids, in each container."""
     for container in sorted(set(CONTAINERS)):
         path = tmp_path / f"submission.{container}"
         path.write_bytes(compress(tar_bytes(list(base.shards.items())), container))
-        assert check_and_read(path, base, "base", same_as_base=True)
+        assert check_and_read(path, base, fuzz_outcomes, "base", same_as_base=True)
         problems = check_submission(path, frozenset(IDS), TASK).problems
         not_gzip = [f"{path}: {NOT_GZIP}; the server takes a gzip tar (tar czf)"]
         assert problems == ([] if container == "gzip" else not_gzip)
-    check_and_read(write_folder(tmp_path / "shards", base.shards), base, "base", same_as_base=True)
-    assert OUTCOMES["base"].passed == OUTCOMES["base"].decoded == len(set(CONTAINERS)) + 1
+    check_and_read(write_folder(tmp_path / "shards", base.shards), base, fuzz_outcomes, "base", same_as_base=True)
+    assert fuzz_outcomes["base"] == {"checked OK and decoded": len(set(CONTAINERS)) + 1}
 
 
 @settings(max_examples=100)
 @given(data=st.data())
-def test_archives_damaged_in_their_bytes(base, data):
+def test_archives_damaged_in_their_bytes(base, fuzz_outcomes, data):
     container = data.draw(st.sampled_from(CONTAINERS))
     payload = data.draw(damaged_bytes(compress(tar_bytes(list(base.shards.items())), container), EMPTY_ARCHIVES))
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "submission.tar.gz"
         path.write_bytes(payload)
-        passed = check_and_read(path, base, "archive bytes", same_as_base=True)
+        passed = check_and_read(path, base, fuzz_outcomes, "archive bytes", same_as_base=True)
         if passed and container != "plain":  # behind a checksum nothing may change: the shards are the base's
             assert dict(submission._members(path)) == base.shards
 
 
 @settings(max_examples=80)
 @given(data=st.data())
-def test_shards_damaged_in_their_bytes(base, data):
+def test_shards_damaged_in_their_bytes(base, fuzz_outcomes, data):
     name = data.draw(st.sampled_from(NAMES))
     shards = dict(base.shards)
     shards[name] = data.draw(damaged_bytes(shards[name], [b"", b"\x00" * 16, b"\n"]))
@@ -280,7 +256,7 @@ def test_shards_damaged_in_their_bytes(base, data):
             path.write_bytes(compress(tar_bytes(list(shards.items())), "gzip"))
         else:
             path = write_folder(Path(folder) / "shards", shards)
-        check_and_read(path, base, "shard bytes", same_as_base=True)
+        check_and_read(path, base, fuzz_outcomes, "shard bytes", same_as_base=True)
 
 
 # The archive's members.
@@ -322,7 +298,7 @@ def edit_members(members: list[Member], base: Base, data: st.DataObject) -> None
 
 @settings(max_examples=100)
 @given(data=st.data())
-def test_archives_with_members_edited(base, data):
+def test_archives_with_members_edited(base, fuzz_outcomes, data):
     members = list(base.shards.items())
     for _ in range(data.draw(st.integers(1, 3))):
         edit_members(members, base, data)
@@ -330,7 +306,7 @@ def test_archives_with_members_edited(base, data):
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "submission.tar.gz"
         path.write_bytes(compress(tar_bytes(members), container))
-        check_and_read(path, base, "archive members", same_as_base=True)
+        check_and_read(path, base, fuzz_outcomes, "archive members", same_as_base=True)
 
 
 # The shards' protos.
@@ -423,7 +399,7 @@ NOT_UTF8 = [None, b"me@example.com", b"scenario-", b"OFMPNet-SwinT", b"Author On
 
 @settings(max_examples=100)
 @given(data=st.data())
-def test_shards_with_their_protos_edited(base, data):
+def test_shards_with_their_protos_edited(base, fuzz_outcomes, data):
     shards = {name: base.proto(name) for name in NAMES}
     for _ in range(data.draw(st.integers(1, 3))):
         name = data.draw(st.sampled_from(NAMES))
@@ -439,4 +415,4 @@ def test_shards_with_their_protos_edited(base, data):
             path.write_bytes(compress(tar_bytes(list(payloads.items())), "gzip"))
         else:
             path = write_folder(Path(folder) / "shards", payloads)
-        check_and_read(path, base, "shard protos", same_as_base=False)
+        check_and_read(path, base, fuzz_outcomes, "shard protos", same_as_base=False)
