@@ -81,7 +81,7 @@ METADATA_FIELDS = _metadata_fields()
 # server files the result under them).
 REQUIRED_METADATA = ("account_name", "unique_method_name", "authors", "uses_lidar_data", "uses_camera_data",
                      "uses_public_model_pretraining", "num_model_parameters")
-_PARAMETER_COUNT = re.compile(r"\d+[KMBT]")  # the proto's "integer number followed by a multiplier suffix"
+_PARAMETER_COUNT = re.compile(r"[0-9]+[KMBT]")  # the proto's "integer number followed by a multiplier suffix"
 _EXAMPLES = 5  # ids named per kind of problem in a check report
 _MAX_SHARD_BYTES = 2**31 - 1  # protobuf's limit on a serialised message
 

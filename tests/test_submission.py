@@ -143,6 +143,7 @@ def test_metadata_requires_the_fields_the_server_needs():
     metadata = build_metadata(metadata_values() | {"authors": "Solo Author"})
     assert list(metadata.authors) == ["Solo Author"] and metadata.HasField("uses_camera_data")
     for bad, match in [({"num_model_parameters": "13.2M"}, "suffix"), ({"num_model_parameters": "200"}, "suffix"),
+                       ({"num_model_parameters": "\u0661\u0662M"}, "suffix"),  # \d would take Arabic-Indic digits
                        ({"uses_public_model_pretraining": True}, "public_model_names"),
                        ({"uses_lidar_data": "no"}, "true or false"), ({"authors": [1, 2]}, "list of text"),
                        ({"team": "x"}, "unknown")]:
