@@ -85,7 +85,7 @@ def _scene(*agents: tuple[int, np.ndarray, np.ndarray]) -> Scene:
     scene.valid[sdc] = True
     for slot, (kind, x, y) in zip(others, agents):
         scene.agent_type[slot], scene.x[slot], scene.y[slot], scene.valid[slot] = kind, x, y, True
-        scene.bbox_yaw[slot], scene.length[slot], scene.width[slot] = 0.0, 2.0, 2.0
+        scene.bbox_yaw[slot], scene.length[slot], scene.width[slot], scene.height[slot] = 0.0, 2.0, 2.0, 1.5
     scene.roadgraph_valid[:] = False
     scene.traffic_light_valid[:] = False
     return scene.validate()

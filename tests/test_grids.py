@@ -78,7 +78,7 @@ def _two_vehicle_scene() -> tuple:
     scene.agent_type[:2] = TYPE_VEHICLE
     scene.x[sdc], scene.y[sdc], scene.bbox_yaw[sdc] = 0.0, 0.0, np.float32(math.pi / 2)
     scene.x[other], scene.y[other], scene.bbox_yaw[other] = 0.5 * (steps - CURRENT_STEP) - 25.0, 20.0, 0.0
-    scene.length[:2], scene.width[:2] = 4.0, 2.0
+    scene.length[:2], scene.width[:2], scene.height[:2] = 4.0, 2.0, 1.5  # not WOMD's -1 of the steps made valid
     return scene.validate(), other
 
 
