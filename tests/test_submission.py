@@ -334,9 +334,15 @@ def test_two_torchrun_processes_write_the_single_process_submission(sim_dataset,
             p.scenario_id for p in shard_one.scenario_predictions]
     single, split = read_submission(tmp_path / "one.tar.gz", task), read_submission(tmp_path / "two.tar.gz", task)
     assert sorted(split) == sorted(single) == sorted(wanted)
+    # A scene's batch differs between the runs (2 scenes in one process, 1 on a rank), and with it the float
+    # rounding of the convolutions on some CPUs (seen on an AMD EPYC): a value on a quantization boundary can
+    # round one step the other way. Another scene's grids, or a shifted one, would differ in most cells.
     for scenario_id, grids in single.items():
         for key, value in grids.items():
-            assert np.array_equal(split[scenario_id][key], value), (scenario_id, key)
+            step = 1 / 255 if key.endswith("occupancy") else 1
+            apart = np.abs(split[scenario_id][key] - value)
+            assert apart.max() <= step * 1.001 and np.mean(apart > 0) < 1e-3, (scenario_id, key, apart.max(),
+                                                                               np.mean(apart > 0))
 
 
 @pytest.mark.parametrize("case, message", [("stale", "holds shards of another submission"),
