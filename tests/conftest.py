@@ -3,7 +3,6 @@ data set, simulated worlds and a small checkpoint."""
 
 from __future__ import annotations
 
-import collections
 import json
 import os
 import subprocess
@@ -13,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
+from fuzzing import FuzzOutcomes
 from hypothesis import HealthCheck, settings
 
 if TYPE_CHECKING:
@@ -45,20 +45,6 @@ def pytest_configure(config: pytest.Config) -> None:
         threads = max(1, len(os.sched_getaffinity(0)) // workers)
         os.environ["OMP_NUM_THREADS"] = str(threads)
         torch.set_num_threads(threads)
-
-
-class FuzzOutcomes:
-    """How the cases of a fuzz module's tests ended (`count("bytes", "built")`), printed when the module ends
-    (`pytest -s` shows it) for the record; any other ending fails its test, so failures are always 0."""
-
-    def __init__(self) -> None:
-        self.counts: dict[str, collections.Counter[str]] = {}
-
-    def count(self, test: str, outcome: str) -> None:
-        self.counts.setdefault(test, collections.Counter())[outcome] += 1
-
-    def __getitem__(self, test: str) -> collections.Counter[str]:
-        return self.counts[test]
 
 
 @pytest.fixture(scope="module")

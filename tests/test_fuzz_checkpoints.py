@@ -10,21 +10,17 @@ import datetime
 import math
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 import torch
+from fuzzing import FuzzOutcomes, byte_flips
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ofmpnet import models
 from ofmpnet.errors import CheckpointError
 from ofmpnet.inference import load_model
-
-if TYPE_CHECKING:
-    from conftest import FuzzOutcomes
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -74,16 +70,9 @@ def load_or_refuse(write, outcomes: FuzzOutcomes, test: str) -> dict[str, torch.
 @given(data=st.data())
 def test_checkpoints_damaged_in_their_bytes(small_checkpoint, checkpoint_bytes, fuzz_outcomes, data):
     size = len(checkpoint_bytes)
-    flips = st.lists(st.tuples(st.integers(0, size - 1), st.integers(1, 255)), min_size=1, max_size=8)
-
-    def flip(changes: list[tuple[int, int]]) -> bytes:
-        damaged = bytearray(checkpoint_bytes)
-        for position, mask in changes:
-            damaged[position] ^= mask
-        return bytes(damaged)
 
     payload = data.draw(st.one_of(
-        flips.map(flip),
+        byte_flips(checkpoint_bytes, 8),
         st.integers(0, size - 1).map(lambda n: checkpoint_bytes[:n]),
         st.tuples(st.integers(0, size), st.binary(min_size=1, max_size=64)).map(
             lambda t: checkpoint_bytes[: t[0]] + t[1] + checkpoint_bytes[t[0]:]),

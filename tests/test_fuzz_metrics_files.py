@@ -9,20 +9,16 @@ import math
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
+from fuzzing import FuzzOutcomes, byte_flips
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ofmpnet.errors import MetricsError
 from ofmpnet.metrics import metrics_of_files
 from ofmpnet.task import TaskConfig
-
-if TYPE_CHECKING:
-    from conftest import FuzzOutcomes
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -82,15 +78,8 @@ def score_or_refuse(truth: bytes, prediction: bytes, task: TaskConfig, outcomes:
 
 def damaged_bytes(payload: bytes) -> st.SearchStrategy[bytes]:
     size = len(payload)
-    flips = st.lists(st.tuples(st.integers(0, size - 1), st.integers(1, 255)), min_size=1, max_size=4)
 
-    def flip(changes: list[tuple[int, int]]) -> bytes:
-        data = bytearray(payload)
-        for position, mask in changes:
-            data[position] ^= mask
-        return bytes(data)
-
-    return st.one_of(flips.map(flip), st.integers(0, size - 1).map(lambda n: payload[:n]), st.binary(max_size=64),
+    return st.one_of(byte_flips(payload), st.integers(0, size - 1).map(lambda n: payload[:n]), st.binary(max_size=64),
                      st.just(b"PK\x05\x06" + bytes(18)))  # an empty zip
 
 

@@ -11,10 +11,10 @@ import dataclasses
 import math
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import pytest
 import torch
+from fuzzing import FuzzOutcomes, byte_flips
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,10 +27,6 @@ from ofmpnet.grids import TRAINING_KEYS, build_grids
 from ofmpnet.protos import example_pb2, scenario_pb2
 from ofmpnet.samples import build_sample
 from ofmpnet.task import TaskConfig
-
-if TYPE_CHECKING:
-    from conftest import FuzzOutcomes
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -98,16 +94,9 @@ def byte_mutations(payload: bytes, other: bytes) -> st.SearchStrategy[bytes]:
     """`payload` with bytes flipped, inserted or removed, its tail cut, or a piece of `other` spliced in."""
     size = len(payload)
     at = st.integers(0, size)
-    flips = st.lists(st.tuples(st.integers(0, size - 1), st.integers(1, 255)), min_size=1, max_size=4)
-
-    def flip(changes: list[tuple[int, int]]) -> bytes:
-        data = bytearray(payload)
-        for position, mask in changes:
-            data[position] ^= mask
-        return bytes(data)
 
     return st.one_of(
-        flips.map(flip),
+        byte_flips(payload),
         at.map(lambda n: payload[:n]),
         st.tuples(at, st.integers(1, 64)).map(lambda t: payload[: t[0]] + payload[t[0] + t[1]:]),
         st.tuples(at, st.binary(min_size=1, max_size=16)).map(lambda t: payload[: t[0]] + t[1] + payload[t[0]:]),

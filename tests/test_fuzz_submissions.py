@@ -19,11 +19,11 @@ import tarfile
 import tempfile
 import zlib
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 import yaml
+from fuzzing import FuzzOutcomes, byte_flips
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -40,9 +40,6 @@ from ofmpnet.submission import (
     shard_name,
 )
 from ofmpnet.task import TaskConfig
-
-if TYPE_CHECKING:
-    from conftest import FuzzOutcomes
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -199,15 +196,8 @@ def damaged_bytes(payload: bytes, empties: list[bytes]) -> st.SearchStrategy[byt
     size = len(payload)
     if not size:
         return st.one_of(st.binary(max_size=64), st.sampled_from(empties)).map(Payload)
-    flips = st.lists(st.tuples(st.integers(0, size - 1), st.integers(1, 255)), min_size=1, max_size=4)
 
-    def flip(changes: list[tuple[int, int]]) -> bytes:
-        data = bytearray(payload)
-        for position, mask in changes:
-            data[position] ^= mask
-        return bytes(data)
-
-    return st.one_of(flips.map(flip), st.integers(0, size - 1).map(lambda n: payload[:n]),
+    return st.one_of(byte_flips(payload), st.integers(0, size - 1).map(lambda n: payload[:n]),
                      st.tuples(st.integers(0, size), st.binary(min_size=1, max_size=16)).map(
                          lambda t: payload[: t[0]] + t[1] + payload[t[0]:]),
                      st.binary(max_size=64), st.sampled_from(empties)).map(Payload)
