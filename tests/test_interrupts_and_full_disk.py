@@ -169,6 +169,13 @@ def test_a_signal_stops_training_after_the_step_with_a_checkpoint_and_resume_is_
     _assert_same_weights(last, straight_run)
 
 
+# torch words it "(pid 12) is killed by signal: Killed" when its SIGCHLD handler sees the death, "(pid(s) 12)
+# exited unexpectedly" when it notices at the next batch instead (a race, or a handler that an earlier fit in the
+# process removed).
+WORKER_DIED = (r"a data-loading worker process died \(DataLoader worker \(pid(\(s\))? \d+\) (is killed by signal: "
+               r"Killed|exited unexpectedly)\): killed, or short of memory \(fewer workers use less\)")
+
+
 def _loader_workers(pid: int) -> list[int]:
     """The DataLoader workers of process `pid`: its children forked from it (the same command line)."""
     own = Path(f"/proc/{pid}/cmdline").read_bytes()
@@ -196,17 +203,17 @@ def test_a_dead_loader_worker_stops_training_with_one_line_and_resume_is_exact(t
     last = tmp_path / "dead" / "checkpoints" / "last.ckpt"
     deadline = time.monotonic() + 120
     while not last.exists() and time.monotonic() < deadline and process.poll() is None:
-        time.sleep(0.05)
-    os.kill(_loader_workers(process.pid)[0], signal.SIGKILL)
+        time.sleep(0.005)  # the step-2 save seen within milliseconds, a step is ~0.3 s: killed during step 3
+    os.kill(_loader_workers(process.pid)[0], signal.SIGKILL)  # 2 batches fetched ahead at most: saved at 2 or 4
     out, err = process.communicate(timeout=120)
     assert process.returncode == 2, err
     lines = [line for line in err.splitlines() if line.startswith("ofmpnet train:")]
     assert len(lines) == 1 and "Traceback" not in err, err
     step = read_checkpoint(last)["global_step"]
     assert 2 <= step < STEPS
-    assert lines[0].startswith("ofmpnet train: error: a data-loading worker process died (DataLoader worker (pid ")
-    assert lines[0].endswith(f"{last} holds step {step}: resume with {' '.join(['ofmpnet', *args])} --max-steps 50 "
-                             f"--resume (--debug shows the traceback)"), lines[0]
+    resume = f"{last} holds step {step}: resume with {' '.join(['ofmpnet', *args])} --max-steps 50 --resume"
+    assert re.fullmatch(rf"ofmpnet train: error: {WORKER_DIED}; {re.escape(resume)} \(--debug shows the traceback\)",
+                        lines[0]), lines[0]
     _assert_no_temporary_files(tmp_path / "dead")
     assert main([*args, "--max-steps", str(STEPS), "--resume"]) == 0
     _assert_same_weights(last, straight_run)
@@ -226,11 +233,7 @@ def test_a_dead_loader_worker_stops_evaluate_with_one_line(capsys, monkeypatch, 
     line = _one_line(["evaluate", "--model", "cv", "--preset", "small", "--data",
                       str(sim_dataset / "tf_example" / "validation" / "*"), "--batch-size", "1", "--workers", "1",
                       "--quiet"], capsys, 2)
-    # torch words it "(pid 12) is killed by signal: Killed" from its SIGCHLD handler, "(pid(s) 12) exited
-    # unexpectedly" where an earlier fit in this process removed that handler and it notices at the next batch.
-    assert re.fullmatch(r"ofmpnet evaluate: error: a data-loading worker process died \(DataLoader worker \(pid"
-                        r"(\(s\))? \d+\) (is killed by signal: Killed|exited unexpectedly)\): killed, or short of "
-                        r"memory \(fewer workers use less\) \(--debug shows the traceback\)", line), line
+    assert re.fullmatch(rf"ofmpnet evaluate: error: {WORKER_DIED} \(--debug shows the traceback\)", line), line
 
 
 # Every other command: one line, 130 or 143, nothing partial.
