@@ -67,12 +67,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if debug:
             raise
         args.parser.error(str(error))
-    except (OfmpnetError, OSError, RuntimeError) as error:
+    except (OfmpnetError, OSError, RuntimeError, EOFError) as error:
         failure = error
-        if isinstance(error, RuntimeError):  # a bug, unless a DataLoader worker died
+        if not isinstance(error, OfmpnetError):  # a DataLoader worker that died; else an OSError's line, or a bug
             from ofmpnet.inference import worker_error
 
-            failure = worker_error(error)
+            failure = worker_error(error) or (error if isinstance(error, OSError) else None)
         if debug or failure is None:
             raise
         print(f"ofmpnet {args.command}: error: {failure} (--debug shows the traceback)", file=sys.stderr)

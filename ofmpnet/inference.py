@@ -16,6 +16,7 @@ from __future__ import annotations
 import itertools
 import os
 import reprlib
+import traceback
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -173,15 +174,25 @@ def read_scenario_ids(path: str | os.PathLike) -> frozenset[str]:
     return frozenset(lines)
 
 
-def worker_error(error: RuntimeError) -> WorkerError | None:
-    """The WorkerError of torch's RuntimeError for a DataLoader worker that died (raised in the main process
-    wherever it was when it noticed), else None."""
+def worker_error(error: BaseException) -> WorkerError | None:
+    """The WorkerError of an exception by which torch's DataLoader reports a worker that died (raised in the
+    main process wherever it was when it noticed), else None. torch says so in a RuntimeError, from its
+    SIGCHLD handler or at the next batch; or, when the worker died in the middle of handing a batch over and
+    was not reaped yet, the handover's ConnectionResetError or EOFError comes out of the loader as it is."""
     message = str(error)
-    if not message.startswith("DataLoader worker"):
+    if isinstance(error, RuntimeError) and message.startswith("DataLoader worker"):
+        detail = message.split(". Details are lost")[0].rstrip(". ")  # torch's advice to rerun is about bugs
+    elif isinstance(error, (ConnectionResetError, EOFError)) and _raised_in_a_data_loader(error):
+        detail = f"the batch it was handing over was cut off: {type(error).__name__}: {message or 'no data'}"
+    else:
         return None
-    detail = message.split(". Details are lost")[0].rstrip(". ")  # torch's advice to rerun is about bugs
     return WorkerError(f"a data-loading worker process died ({detail}): killed, or short of memory "
                        f"(fewer workers use less)")
+
+
+def _raised_in_a_data_loader(error: BaseException) -> bool:
+    return any(Path(frame.f_code.co_filename).match("torch/utils/data/dataloader.py")
+               for frame, _ in traceback.walk_tb(error.__traceback__))
 
 
 def rank_and_world_size() -> tuple[int, int]:

@@ -21,6 +21,7 @@ from ofmpnet import evaluate
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.cli import main
 from ofmpnet.commands import grids
+from ofmpnet.inference import worker_error
 from ofmpnet.sim import writer
 from ofmpnet.train import OccupancyFlowModule
 
@@ -171,9 +172,35 @@ def test_a_signal_stops_training_after_the_step_with_a_checkpoint_and_resume_is_
 
 # torch words it "(pid 12) is killed by signal: Killed" when its SIGCHLD handler sees the death, "(pid(s) 12)
 # exited unexpectedly" when it notices at the next batch instead (a race, or a handler that an earlier fit in the
-# process removed).
-WORKER_DIED = (r"a data-loading worker process died \(DataLoader worker \(pid(\(s\))? \d+\) (is killed by signal: "
-               r"Killed|exited unexpectedly)\): killed, or short of memory \(fewer workers use less\)")
+# process removed), and lets the ConnectionResetError of a batch cut off mid-handover through as it is.
+WORKER_DIED = (r"a data-loading worker process died \((DataLoader worker \(pid(\(s\))? \d+\) "
+               r"(is killed by signal: Killed|exited unexpectedly)"
+               r"|the batch it was handing over was cut off: (ConnectionResetError|EOFError): [^)]*)"
+               r"\): killed, or short of memory \(fewer workers use less\)")
+
+
+@pytest.mark.parametrize("raised", ["worker killed", "worker gone", "handover cut", "handover ended", "elsewhere"])
+def test_worker_error_tells_a_dead_loader_worker_from_other_errors(raised):
+    def raise_in(filename: str, statement: str) -> BaseException:
+        try:
+            exec(compile(statement, filename, "exec"))
+        except BaseException as error:
+            return error
+        raise AssertionError("nothing raised")
+
+    loader = "/venv/lib/python3.11/site-packages/torch/utils/data/dataloader.py"
+    error = {
+        "worker killed": lambda: RuntimeError("DataLoader worker (pid 7) is killed by signal: Killed. "),
+        "worker gone": lambda: RuntimeError("DataLoader worker (pid(s) 7) exited unexpectedly"),
+        "handover cut": lambda: raise_in(loader, "raise ConnectionResetError(104, 'Connection reset by peer')"),
+        "handover ended": lambda: raise_in(loader, "raise EOFError"),
+        "elsewhere": lambda: raise_in("/somewhere/else.py", "raise ConnectionResetError(104, 'Connection reset')"),
+    }[raised]()
+    found = worker_error(error)
+    if raised == "elsewhere":
+        assert found is None
+    else:
+        assert re.fullmatch(WORKER_DIED, str(found)), str(found)
 
 
 def _loader_workers(pid: int) -> list[int]:

@@ -70,8 +70,8 @@ def run(args: argparse.Namespace) -> int:
         if str(args.config) in str(error):
             raise
         raise ConfigError(f"{args.config}: {error}") from error
-    except (WriteError, RuntimeError) as error:
-        failure = worker_error(error) if isinstance(error, RuntimeError) else error
+    except (WriteError, RuntimeError, OSError, EOFError) as error:
+        failure = error if isinstance(error, WriteError) else worker_error(error)
         if failure is None:
             raise
         raise type(failure)(f"{failure}; {saved_step(run_config.run_dir)}: resume with "
