@@ -19,13 +19,14 @@ from ofmpnet.errors import WriteError
 NO_ROOM = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
-def _no_room(error: BaseException) -> OSError | None:
-    """The OSError of a full disk or a file-size limit behind `error` (itself, or what it was raised from or
-    while handling: torch's writers wrap the OSError of a failed write in a RuntimeError)."""
+def no_room_error(path: str | os.PathLike, error: BaseException) -> WriteError | None:
+    """The WriteError naming `path` when a full disk or a file-size limit is behind `error` (itself, or what
+    it was raised from or while handling: torch's writers wrap the OSError of a failed write in a
+    RuntimeError), else None."""
     seen: set[int] = set()
     while error is not None and id(error) not in seen:
         if isinstance(error, OSError) and error.errno in NO_ROOM:
-            return error
+            return WriteError(f"cannot write {path}: {error.strerror}")
         seen.add(id(error))
         error = error.__cause__ or error.__context__
     return None
@@ -55,10 +56,10 @@ def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[P
         if durable and os.name == "posix":  # folders cannot be opened for fsync on Windows
             _fsync(target.parent)
     except Exception as error:
-        full = _no_room(error)
+        full = no_room_error(target, error)
         if full is None:
             raise
-        raise WriteError(f"cannot write {target}: {full.strerror}") from error
+        raise full from error
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temp)

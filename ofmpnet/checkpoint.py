@@ -17,15 +17,19 @@ from typing import Any
 import torch
 
 from ofmpnet.atomic import atomic_path
-from ofmpnet.errors import CheckpointError
+from ofmpnet.errors import CheckpointError, WriteError
 
 
 def write_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -> None:
-    """Writes `checkpoint` to `path` atomically and durably: a crash or SIGKILL mid-write leaves the previous
-    file intact. It is checked first to hold only what `weights_only` reading accepts."""
+    """Writes `checkpoint` to `path` atomically and durably: a crash, SIGKILL or full disk mid-write leaves the
+    previous file intact (a full disk is a WriteError naming `path`). It is checked first to hold only what
+    `weights_only` reading accepts."""
     check_plain(checkpoint, "checkpoint")
-    with atomic_path(path, durable=True) as temp:
-        torch.save(checkpoint, temp)
+    try:
+        with atomic_path(path, durable=True) as temp:
+            torch.save(checkpoint, temp)
+    except RuntimeError as error:  # torch's writer reports a write that failed so, often without the OSError
+        raise WriteError(f"cannot write checkpoint {path} (is the disk full?): {error}") from error
 
 
 def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict[str, Any]:

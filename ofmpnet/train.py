@@ -55,7 +55,7 @@ from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint, write_checkpoint
 from ofmpnet.data.shards import SceneShards
-from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError, WriteError
+from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
 from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
@@ -278,10 +278,7 @@ class AtomicCheckpointIO(CheckpointIO):
     """Lightning's checkpoint I/O through `ofmpnet.checkpoint`: atomic durable writes, weights_only reads."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: str | os.PathLike, storage_options: Any = None) -> None:
-        try:
-            write_checkpoint(checkpoint, path)
-        except RuntimeError as error:  # torch's writer reports a write that failed so, often without the OSError
-            raise WriteError(f"cannot write checkpoint {path} (is the disk full?): {error}") from error
+        write_checkpoint(checkpoint, path)
 
     def load_checkpoint(self, path: str | os.PathLike, map_location: Any = None, weights_only: bool | None = None
                         ) -> dict[str, Any]:

@@ -22,6 +22,7 @@ from typing import BinaryIO, Literal
 
 import crc32c
 
+from ofmpnet.atomic import no_room_error
 from ofmpnet.data.errors import ErrorPolicy, RecordError
 
 logger = logging.getLogger(__name__)
@@ -241,7 +242,8 @@ def _looks_gzipped(file: BinaryIO) -> bool:
 
 class TFRecordWriter:
     """Writes records to a TFRecord file atomically: into a temporary file beside it, moved into place by
-    `os.replace` only when `close()` succeeds, so a crash or an error never leaves a half-written shard.
+    `os.replace` only when `close()` succeeds, so a crash or an error never leaves a half-written shard. A
+    write that finds no room is a WriteError naming the file, as `atomic_path`'s are.
 
     Use it as a context manager: leaving the block through an exception discards the temporary file.
     `compression="auto"` compresses with GZIP when the path ends in .gz or .gzip.
@@ -270,7 +272,12 @@ class TFRecordWriter:
         """Appends one record."""
         if self._file is None:
             raise ValueError(f"{self.path}: writer is closed")
-        self._stream.write(frame_record(payload))
+        try:
+            self._stream.write(frame_record(payload))
+        except OSError as error:
+            self.abort()
+            raise no_room_error(self.path, error) or RecordError(
+                f"cannot write: {error.strerror or error}", path=self.path) from error
         self.count += 1
 
     def close(self) -> None:
@@ -286,7 +293,8 @@ class TFRecordWriter:
             os.replace(self._temp_path, self.path)
         except OSError as error:
             self.abort()
-            raise RecordError(f"cannot write: {error.strerror or error}", path=self.path) from error
+            raise no_room_error(self.path, error) or RecordError(
+                f"cannot write: {error.strerror or error}", path=self.path) from error
         self._file = None
 
     def abort(self) -> None:
