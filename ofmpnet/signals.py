@@ -3,13 +3,15 @@ a job), as exceptions or as a flag, so that a command stops with one line and it
 
 `raising_signals` makes them raise `Interrupted` (SIGTERM would otherwise end the process without running a
 single `finally`, so `atomic_path` could not remove its temporary file); `deferred_signals` records them
-instead, for work that stops at a boundary of its own (a training step); `quiet_worker` is for the workers
-of a process pool, which leave the decision to their parent.
+instead, for work that stops at a boundary of its own (a training step); `quiet_pool` starts a process pool
+whose workers leave the decision to their parent.
 """
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
+import multiprocessing.pool
 import os
 import signal
 import sys
@@ -79,6 +81,27 @@ def deferred_signals() -> Iterator[DeferredSignals]:
     received = DeferredSignals()
     with _handlers(received):
         yield received
+
+
+@contextlib.contextmanager
+def quiet_pool(processes: int) -> Iterator[multiprocessing.pool.Pool]:
+    """A pool of `processes` spawned workers that leave Ctrl-C to this process (a terminal sends SIGINT to
+    the whole process group) and exit quietly when the pool terminates them (`quiet_worker`). SIGINT is
+    blocked while they start, and a blocked signal stays blocked across fork and exec, so that one arriving
+    while a worker still imports cannot print its traceback there; this process receives it once the pool
+    is up, and the pool stops."""
+    held = hasattr(signal, "pthread_sigmask")  # not on Windows, where there is no process group to signal
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if held else None
+    try:
+        pool = multiprocessing.get_context("spawn").Pool(processes, initializer=quiet_worker)
+    except BaseException:
+        if held:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        raise
+    with pool:
+        if held:  # a SIGINT held back is raised here, inside the block that terminates the pool
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        yield pool
 
 
 def quiet_worker() -> None:

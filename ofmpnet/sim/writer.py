@@ -10,7 +10,6 @@ order gives the same scenes whatever K is, and any number of processes may write
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -18,9 +17,9 @@ from pathlib import Path
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data import TFRecordWriter, scene_to_example
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
-from ofmpnet.errors import ConfigError, OutputExistsError, WriteError
+from ofmpnet.errors import ConfigError, OutputExistsError
 from ofmpnet.protos import map_pb2, scenario_pb2
-from ofmpnet.signals import quiet_worker
+from ofmpnet.signals import quiet_pool
 from ofmpnet.sim.roads import Feature
 from ofmpnet.sim.world import RECIPES, SPLITS, World, generate_worlds, scenario_id
 
@@ -117,12 +116,9 @@ def write_shard(task: tuple[str, int, str, int, int, int, str, str, int]) -> tup
     path = shard_path(out, fmt, split, shard, shards)
     path.parent.mkdir(parents=True, exist_ok=True)
     indices = shard_indices(num_scenes, shard, shards)
-    try:
-        with TFRecordWriter(path) as writer:
-            for scene, world in generate_worlds(seed, split, indices, RECIPES[recipe], batch_size):
-                writer.write(_payload(scene, world, fmt))
-    except OSError as error:  # a record that found no room: the writer has removed its temporary file
-        raise WriteError(f"cannot write {path}: {error.strerror}") from error
+    with TFRecordWriter(path) as writer:
+        for scene, world in generate_worlds(seed, split, indices, RECIPES[recipe], batch_size):
+            writer.write(_payload(scene, world, fmt))
     return str(path), writer.count
 
 
@@ -132,7 +128,7 @@ def _run(tasks: list[tuple], workers: int) -> Iterator[tuple[str, int]]:
     if workers == 1:
         yield from map(write_shard, tasks)
         return
-    with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks)), initializer=quiet_worker) as pool:
+    with quiet_pool(min(workers, len(tasks))) as pool:
         yield from pool.imap_unordered(write_shard, tasks)
 
 
