@@ -459,9 +459,12 @@ def _members(source: str | os.PathLike) -> Iterator[tuple[str, bytes | Submissio
         raise SubmissionError(f"{source}: not a readable tar archive: {error}") from error
 
 
-def _parse_shard(name: str, payload: bytes) -> submission_pb2.ChallengeSubmission:
+def _parse_shard(name: str, payload: bytes | SubmissionError) -> submission_pb2.ChallengeSubmission:
     """The ChallengeSubmission of a shard's bytes; raises SubmissionError naming the shard when they are not
-    one (fields at its top level that it has not included)."""
+    one (fields at its top level that it has not included), or `_members`' error for a member it could not
+    take."""
+    if isinstance(payload, SubmissionError):
+        raise payload
     submission = submission_pb2.ChallengeSubmission()
     try:
         submission.ParseFromString(payload)
@@ -499,8 +502,6 @@ def _read_shard(name: str, payload: bytes | SubmissionError, task: TaskConfig,
                 decoded: dict[str, dict[str, np.ndarray]], shards: dict[str, str]) -> None:
     """Decodes one shard's scenarios into `decoded` (and their shard into `shards`); raises SubmissionError
     naming the shard and the scenario."""
-    if isinstance(payload, SubmissionError):
-        raise payload
     for prediction in _parse_shard(name, payload).scenario_predictions:
         scenario_id = _id_text(prediction.scenario_id)
         if scenario_id in decoded:
@@ -555,8 +556,6 @@ def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | N
         for name, payload in _members(source):
             names.append(name)
             try:
-                if isinstance(payload, SubmissionError):
-                    raise payload
                 shard = _parse_shard(name, payload)
             except SubmissionError as error:
                 report.problems.append(str(error))
