@@ -30,10 +30,10 @@ class SceneError(OfmpnetDataError):
 
 
 # What a real scene can hold, checked at valid states, samples and lights only (WOMD pads the rest with -1).
-# Waymo's grids are no guide here: on a coordinate of 1e30 its float32 cell index overflows as ours did, so
-# these bounds are our choice, far outside every WOMD value and inside what float32 and int32 grid math keep
-# exact. WOMD's frame is about 10 km wide (the shared records reach 7,887 m), headings are radians written
-# unwrapped (they reach 7.83 rad), vehicles are under 25 m long and at most ~70 m/s fast.
+# Waymo's reference checks none of this, so its grids are no guide (ours overflowed their int32 cell index on a
+# coordinate of 1e30): these bounds are our choice, far outside every WOMD value and inside what float32 and
+# int32 grid math keep exact. WOMD's frame is about 10 km wide (the shared records reach 7,887 m), headings
+# are radians written unwrapped (they reach 7.83 rad), vehicles are under 25 m long and at most ~70 m/s fast.
 MAX_ABS_POSITION_M = 1e6  # an 80 m grid at 3.2 px/m: 3.2e6 cells from the SDC, within int32 and float32's 0.06 m
 MAX_SIZE_M = 1e3  # length, width, height: a box 1 km long covers the whole grid
 MAX_ABS_SPEED_M_S = 1e3  # velocity_x, velocity_y: 8 s at this speed is 8 km, 25,600 cells
