@@ -6,13 +6,19 @@ vehicles), the loss is
     lambda_O * (occ(observed) + occ(occluded)) + lambda_F * flow + lambda_W * trace
         + lambda_I * iou(observed) + lambda_T * iou(trace)
 
-- occ: per-cell sigmoid focal loss (alpha, gamma) plus binary cross-entropy, averaged over cells and
-  waypoints, as the original code (core/losses/loss.py:204-223; the paper says cross-entropy);
-- flow: per waypoint k, the L1 error (|dx| + |dy|) averaged over the cells with non-zero true flow
-  (the original divided by half their number, doubling the loss), times a time weight w_k; averaged
-  over waypoints. `time_weighting="linear"` is the time-weighted loss of the paper's Swin-T-WL row:
+- occ: `occupancy_loss="focal_bce"` (the default), per-cell sigmoid focal loss (alpha, gamma) plus binary
+  cross-entropy, as the original code (core/losses/loss.py:204-223); "bce", the binary cross-entropy
+  alone, as the paper writes (ofmpnet.tex:253-257). Averaged over cells and waypoints;
+- flow: the L1 error (|dx| + |dy|) per cell, weighted by a mask and by a time weight w_k. The mask
+  (`flow_mask`): "true_flow" (the default), the cells with non-zero true flow, as the original code
+  (loss.py:306-317); "true_occupancy", the true occupancy of all vehicles (observed + occluded, clipped to
+  1), as the paper writes (ofmpnet.tex:267-270: the weight coefficient O_k), which also counts standing
+  vehicles, whose true flow is 0. The average (`flow_average`): "masked_cells" (the default), per
+  waypoint over the masked cells (the original divided by half their number, doubling the loss), then
+  over waypoints; "grid", over all cells, waypoints and scenes, the paper's 1/(H W T_f) (ofmpnet.tex:
+  284-288). `time_weighting="linear"` is the time-weighted loss of the paper's Swin-T-WL row:
   w_k = k (1-based, the original's k + 1 from 0, loss.py:162), normalised to mean 1; "none" gives w_k = 1.
-  configs/womd.yaml puts the factors that these two changes take out (x2, x4.5) into the weights;
+  configs/womd.yaml puts the factors that the fixes take out (x2, x4.5) into the weights;
 - trace: the true flow-origin occupancy warped by the predicted flow, times the predicted occupancy of
   all vehicles (clip(sigmoid(observed) + sigmoid(occluded), 0, 1), as the metrics do), against the true
   occupancy of all vehicles, binary cross-entropy averaged over cells and waypoints. The prediction is
@@ -22,10 +28,16 @@ vehicles), the loss is
   recursion W_k = F_k o W_{k-1} from W_0 = the current occupancy, so that errors of earlier flows carry;
 - iou (beyond the paper, off by default): 1 - the metrics' soft IoU of the predicted observed occupancy,
   and of the trace's flow-grounded occupancy, each over the batch per waypoint, averaged over the
-  waypoints where prediction or truth is non-empty. The cross-entropies are minimised by calibrated, and
+  waypoints where prediction or truth is non-empty; the trace's grounding follows `trace`, as the trace
+  term's does. The cross-entropies are minimised by calibrated, and
   so blurred, probabilities where a vehicle's place is uncertain; soft IoU rewards committing to one
   place. Under DDP (`over_ranks`, as training passes it) the intersections and unions are summed over the
   ranks first, so that every rank's IoU is the global batch's.
+
+Under DDP the means over cells are the global batch's when every rank holds as many scenes, except the
+flow's mean over masked cells, whose count differs between ranks: training passes the global count
+(`OccupancyFlowLoss.flow_cells`, summed over the ranks). The "grid" average divides by a number of cells
+that is the same on every rank, so it needs no global count (`flow_cells` is None).
 
 Everything is computed in float32 (autocast off) and stays finite for empty scenes: no flow cells,
 no occupancy.
@@ -46,6 +58,9 @@ from ofmpnet.task import check_fields, one_of, within
 _EPS = 1e-6  # probability clamp of the trace cross-entropy
 TRACE_MODES = ("per_waypoint", "recursive")
 TIME_WEIGHTINGS = ("linear", "none")
+OCCUPANCY_LOSSES = ("focal_bce", "bce")
+FLOW_MASKS = ("true_flow", "true_occupancy")
+FLOW_AVERAGES = ("masked_cells", "grid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +82,12 @@ class LossConfig:
     time_weighting: str = one_of(TIME_WEIGHTINGS, default="linear")
     # "per_waypoint" (Waymo's metric warps so) or "recursive" (the paper's formula)
     trace: str = one_of(TRACE_MODES, default="per_waypoint")
+    # "focal_bce" (the original code's; alpha and gamma apply) or "bce" (the paper's text)
+    occupancy_loss: str = one_of(OCCUPANCY_LOSSES, default="focal_bce")
+    # the flow L1's cell weights: "true_flow" (non-zero true flow, the code's) or "true_occupancy" (the paper's O_t)
+    flow_mask: str = one_of(FLOW_MASKS, default="true_flow")
+    # "masked_cells" (mean over the masked cells per waypoint, the code's) or "grid" (the paper's 1/(H W T_f))
+    flow_average: str = one_of(FLOW_AVERAGES, default="masked_cells")
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -88,21 +109,42 @@ def focal_bce(logits: torch.Tensor, target: torch.Tensor, alpha: float, gamma: f
     return (alpha_true * (1 - p_true) ** gamma + 1) * bce
 
 
-def flow_cell_counts(true_flow: torch.Tensor) -> torch.Tensor:
-    """[K] float32: cells with non-zero true flow per waypoint, over the batch of [B, K, 2, H, W]."""
-    return (true_flow != 0).any(dim=2).sum(dim=(0, 2, 3)).float()
+def occupancy_xe(logits: torch.Tensor, target: torch.Tensor, config: LossConfig) -> torch.Tensor:
+    """The occupancy term's per-cell loss (`config.occupancy_loss`) averaged over all cells and waypoints."""
+    if config.occupancy_loss == "bce":
+        return F.binary_cross_entropy_with_logits(logits, target)
+    return focal_bce(logits, target, config.focal_alpha, config.focal_gamma).mean()
+
+
+def flow_mask(targets: Targets, mode: str = "true_flow") -> torch.Tensor:
+    """[B, K, H, W] float32 cell weights of the flow L1 (`LossConfig.flow_mask`): "true_flow", 1 where the
+    true flow is non-zero; "true_occupancy", the true occupancy of all vehicles, clip(observed + occluded,
+    0, 1)."""
+    if mode == "true_occupancy":
+        return torch.clamp(targets.observed + targets.occluded, 0, 1).float()
+    return (targets.flow != 0).any(dim=2).float()
 
 
 def masked_flow_l1(pred: torch.Tensor, true: torch.Tensor, time_weights: torch.Tensor,
-                   cell_counts: torch.Tensor | None = None) -> torch.Tensor:
-    """pred, true [B, K, 2, H, W] -> mean over waypoints of w_k x (mean L1 over waypoint k's cells with
-    non-zero true flow); a waypoint without such cells adds 0. `cell_counts` [K] replaces the batch's own
-    counts: DDP passes the global counts divided by the world size, so that the ranks' mean gradient is
-    that of one process holding the whole global batch."""
-    exists = (true != 0).any(dim=2)  # [B, K, H, W]
-    error = ((pred - true).abs().sum(dim=2) * exists).sum(dim=(0, 2, 3))  # [K]
-    count = flow_cell_counts(true) if cell_counts is None else cell_counts
+                   cell_counts: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """pred, true [B, K, 2, H, W] -> mean over waypoints of w_k x (mean L1 over waypoint k's masked cells);
+    a waypoint without such cells adds 0. `mask` [B, K, H, W] (`flow_mask`): the cells' weights, by default
+    those with non-zero true flow. `cell_counts` [K] replaces the batch's own sums of the mask: DDP passes
+    the global sums divided by the world size, so that the ranks' mean gradient is that of one process
+    holding the whole global batch."""
+    if mask is None:
+        mask = (true != 0).any(dim=2).float()
+    error = ((pred - true).abs().sum(dim=2) * mask).sum(dim=(0, 2, 3))  # [K]
+    count = mask.sum(dim=(0, 2, 3)) if cell_counts is None else cell_counts
     return (time_weights * error / count.clamp(min=1)).mean()
+
+
+def grid_flow_l1(pred: torch.Tensor, true: torch.Tensor, time_weights: torch.Tensor,
+                 mask: torch.Tensor) -> torch.Tensor:
+    """pred, true [B, K, 2, H, W] -> the mean over scenes, waypoints and all H x W cells of w_k x mask x L1:
+    the paper's normalisation 1/(H W T_f) (ofmpnet.tex:284-288), averaged over the batch."""
+    error = (pred - true).abs().sum(dim=2) * mask  # [B, K, H, W]
+    return (time_weights[:, None, None] * error).mean()
 
 
 def warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
@@ -154,11 +196,10 @@ def flow_grounded(
     return predicted, torch.clamp(targets.observed + targets.occluded, 0, 1)
 
 
-def trace_bce(output: torch.Tensor, targets: Targets, trace: str = "per_waypoint") -> torch.Tensor:
-    """Flow-trace loss: BCE of the flow-grounded occupancy (`flow_grounded`'s `trace`) against the true
-    occupancy of all vehicles, mean over cells and waypoints."""
-    p, truth = flow_grounded(output, targets, trace)
-    p = p.clamp(_EPS, 1 - _EPS)
+def trace_bce(predicted: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """Flow-trace loss: BCE of the flow-grounded occupancy against the true occupancy of all vehicles
+    (`flow_grounded`'s pair), mean over cells and waypoints."""
+    p = predicted.clamp(_EPS, 1 - _EPS)
     return -(truth * torch.log(p) + (1 - truth) * torch.log1p(-p)).mean()
 
 
@@ -195,30 +236,38 @@ class OccupancyFlowLoss(torch.nn.Module):
         super().__init__()
         self.config = config or LossConfig()
 
+    def flow_cells(self, targets: Targets) -> torch.Tensor | None:
+        """[K] float32: the sum of the flow mask per waypoint over this batch, which DDP sums over the ranks
+        for `forward`'s `flow_cells`; None for `flow_average="grid"`, whose divisor (the cells) is the same
+        on every rank, so that no global count is needed."""
+        if self.config.flow_average == "grid":
+            return None
+        return flow_mask(targets, self.config.flow_mask).sum(dim=(0, 2, 3))
+
     def forward(self, output: torch.Tensor, targets: Targets, flow_cells: torch.Tensor | None = None,
                 over_ranks: bool = False) -> dict[str, torch.Tensor]:
-        """`flow_cells`: the `cell_counts` of `masked_flow_l1`; `over_ranks`: that of `soft_iou_loss` (a
-        collective: every rank must call with it together)."""
+        """`flow_cells`: the `cell_counts` of `masked_flow_l1` (ignored by the "grid" average); `over_ranks`:
+        that of `soft_iou_loss` (a collective: every rank must call with it together)."""
         c = self.config
         with torch.autocast(output.device.type, enabled=False):
             output = output.float()
+            weights, mask = c.time_weights(output.shape[1], output.device), flow_mask(targets, c.flow_mask)
+            if c.flow_average == "grid":
+                flow = grid_flow_l1(output[:, :, 2:], targets.flow, weights, mask)
+            else:
+                flow = masked_flow_l1(output[:, :, 2:], targets.flow, weights, flow_cells, mask)
+            grounded = flow_grounded(output, targets, c.trace)
             terms = {
-                "observed": c.observed_weight * focal_bce(
-                    output[:, :, 0], targets.observed, c.focal_alpha, c.focal_gamma
-                ).mean(),
-                "occluded": c.occluded_weight * focal_bce(
-                    output[:, :, 1], targets.occluded, c.focal_alpha, c.focal_gamma
-                ).mean(),
-                "flow": c.flow_weight * masked_flow_l1(
-                    output[:, :, 2:], targets.flow, c.time_weights(output.shape[1], output.device), flow_cells
-                ),
-                "trace": c.trace_weight * trace_bce(output, targets, c.trace),
+                "observed": c.observed_weight * occupancy_xe(output[:, :, 0], targets.observed, c),
+                "occluded": c.occluded_weight * occupancy_xe(output[:, :, 1], targets.occluded, c),
+                "flow": c.flow_weight * flow,
+                "trace": c.trace_weight * trace_bce(*grounded),
             }
             if c.observed_iou_weight:
                 terms["observed_iou"] = c.observed_iou_weight * soft_iou_loss(
                     torch.sigmoid(output[:, :, 0]), targets.observed, over_ranks
                 )
             if c.trace_iou_weight:
-                terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*flow_grounded(output, targets), over_ranks)
+                terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*grounded, over_ranks)
         terms["total"] = sum(terms.values())
         return terms

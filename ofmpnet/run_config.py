@@ -41,6 +41,7 @@ ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps")
 MAX_TIME = datetime.timedelta(days=365)
 _MAX_TIME_WORDS = "a duration of at most 365 days: seconds, 90s, 30m, 2h, 1d or DD:HH:MM:SS"
 _NO_BOUND = {-1: "no bound"}
+BATCH_SIZE_SCOPES = ("per_device", "global")
 
 
 class _Section:
@@ -76,8 +77,13 @@ class ModelSection(_Section):
 class DataSection(_Section):
     """Where the scenes are and how they are batched. Paths may be globs; `train`/`val` override `root`.
 
-    Bounds: batches of 1 to 1024 scenes per device, 0 to 256 loader workers, a shuffle buffer of at most 4096
-    raw scenes (~1 MB each), 1 to 10^8 validation scenes per rank.
+    `batch_size_scope`: "per_device" (the default), `batch_size` and `val_batch_size` are each process's
+    batch; "global", they are the batch of all processes together, divided by the world size (which must
+    divide them), so that a recipe's batch holds on any number of devices (the as-written configs' 18, the
+    paper's 6 V100s of 3, ofmpnet.tex:388).
+
+    Bounds: batches of 1 to 1024 scenes, 0 to 256 loader workers, a shuffle buffer of at most 4096 raw
+    scenes (~1 MB each), 1 to 10^8 validation scenes per rank.
     """
 
     root: str | None = None
@@ -85,12 +91,25 @@ class DataSection(_Section):
     val: list[str] | None = None
     batch_size: int = within(1, 1024, default=4)
     val_batch_size: int | None = within(1, 1024, default=None)  # default: batch_size
+    batch_size_scope: str = one_of(BATCH_SIZE_SCOPES, default="per_device")
     num_workers: int = within(0, 256, default=4)
     shuffle_buffer: int = within(0, 4096, default=64)
     # at most this many validation scenes per rank (None: all)
     val_scenes: int | None = within(1, 10**8, default=None)
     pin_memory: bool = True
     cache: str | None = None  # folder of built samples (`SampleCache`), for CPUs that cannot keep up; off by default
+
+    def device_batch_size(self, world_size: int, validation: bool = False) -> int:
+        """The training (or `validation`) batch of one process among `world_size`: the configured batch, or
+        under the "global" scope that divided by `world_size`; a `FieldError` where it does not divide."""
+        field = "val_batch_size" if validation and self.val_batch_size is not None else "batch_size"
+        size = getattr(self, field)
+        if self.batch_size_scope == "per_device":
+            return size
+        if size % world_size:
+            raise FieldError(field, f"divisible by the world size {world_size} (batch_size_scope: global shares "
+                                    f"it among the processes; per_device would not)", size)
+        return size // world_size
 
     def train_paths(self) -> list[str]:
         return self._paths(self.train, "training")

@@ -58,7 +58,7 @@ from ofmpnet.data.shards import SceneShards
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
-from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
+from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.metrics import METRIC_BY_KEY, METRIC_NAMES, MetricsAccumulator
 from ofmpnet.run_config import (
     OPTIMIZERS,
@@ -69,6 +69,7 @@ from ofmpnet.run_config import (
 )
 from ofmpnet.samples import Batch, SampleBuilder, SampleCache, collate
 from ofmpnet.signals import STOP_SIGNALS, DeferredSignals, Interrupted, deferred_signals
+from ofmpnet.task import FieldError
 
 logger = logging.getLogger(__name__)
 
@@ -310,9 +311,10 @@ class OccupancyFlowModule(L.LightningModule):
         output = self.model(batch.inputs)
         flow_cells = None
         if self.trainer.world_size > 1:  # the global batch's flow cells, so DDP matches one big process
-            flow_cells = flow_cell_counts(batch.targets.flow)
-            dist.all_reduce(flow_cells)
-            flow_cells = flow_cells / self.trainer.world_size
+            flow_cells = self.criterion.flow_cells(batch.targets)  # None: the grid average needs no count
+            if flow_cells is not None:
+                dist.all_reduce(flow_cells)
+                flow_cells = flow_cells / self.trainer.world_size
         terms = self.criterion(output, batch.targets, flow_cells, over_ranks=self.trainer.world_size > 1)
         finite = torch.isfinite(terms["total"]).float()
         if self.trainer.world_size > 1:  # every rank must skip together
@@ -407,8 +409,9 @@ class ShardDataModule(L.LightningDataModule):
         dataset = SceneShards(section.train_paths(), self.builder, shuffle=True, shuffle_buffer=section.shuffle_buffer,
                               seed=self.run.seed, rank=self.trainer.global_rank, world_size=self.trainer.world_size,
                               tagged=True)
-        self.position.attach(dataset, self.trainer.current_epoch, section.batch_size)
-        return ShardLoader(dataset, section.batch_size, section.num_workers,
+        batch_size = section.device_batch_size(self.trainer.world_size)
+        self.position.attach(dataset, self.trainer.current_epoch, batch_size)
+        return ShardLoader(dataset, batch_size, section.num_workers,
                            section.pin_memory and torch.cuda.is_available())
 
     def val_dataloader(self) -> ShardLoader:
@@ -416,7 +419,7 @@ class ShardDataModule(L.LightningDataModule):
         dataset = SceneShards(section.val_paths(), self.builder, rank=self.trainer.global_rank,
                               world_size=self.trainer.world_size, tagged=True)
         workers = min(section.num_workers, len(dataset.files))
-        return ShardLoader(dataset, section.val_batch_size or section.batch_size, workers,
+        return ShardLoader(dataset, section.device_batch_size(self.trainer.world_size, validation=True), workers,
                            section.pin_memory and torch.cuda.is_available(), planned=False)
 
 
@@ -446,6 +449,12 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
         run.trainer.devices = devices
     run.validate()
     section = run.trainer
+    world_size = _world_size(section)
+    try:  # before any work: a global batch that the processes cannot share
+        val_batch_size = run.data.device_batch_size(world_size, validation=True)
+        run.data.device_batch_size(world_size)
+    except FieldError as error:
+        raise error.located(None, "data") from None
     L.seed_everything(run.seed, workers=True, verbose=False)
     module = OccupancyFlowModule(run.to_dict())
     builder = SampleBuilder(module.model.feature_config)
@@ -456,7 +465,7 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
     best = ModelCheckpoint(dirpath=checkpoints, filename=BEST, monitor=f"val/{section.monitor}",
                            mode="max" if METRIC_BY_KEY[section.monitor].higher_is_better else "min", save_top_k=1,
                            enable_version_counter=False)
-    distributed = _world_size(section) > 1
+    distributed = world_size > 1
     callbacks: list[Callback] = [
         data.position, Throughput(), TrainingClock(), LearningRateMonitor(logging_interval="step"), last, best,
     ]
@@ -483,9 +492,8 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
         # A whole number of steps between validations counts across epochs.
         check_val_every_n_epoch=None if isinstance(section.val_check_interval, int) else section.val_every_n_epochs,
         val_check_interval=section.val_check_interval,
-        limit_val_batches=(1.0 if run.data.val_scenes is None
-                           else max(1, math.ceil(run.data.val_scenes
-                                                 / (run.data.val_batch_size or run.data.batch_size)))),
+        limit_val_batches=(1.0 if run.data.val_scenes is None else max(1, math.ceil(run.data.val_scenes
+                                                                                  / val_batch_size))),
         num_sanity_val_steps=0,
         callbacks=callbacks,
         logger=[TensorBoardLogger(run_dir, name="tensorboard", version=""), CSVLogger(run_dir, name="csv")],

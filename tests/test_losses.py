@@ -5,6 +5,7 @@ DDP on two gloo processes the gradient of one process holding the global batch."
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import textwrap
 from pathlib import Path
@@ -19,6 +20,7 @@ from ofmpnet.errors import ConfigError
 from ofmpnet.losses import (
     LossConfig,
     OccupancyFlowLoss,
+    flow_grounded,
     focal_bce,
     masked_flow_l1,
     recursive_trace,
@@ -224,6 +226,91 @@ def test_recursive_trace_term_carries_earlier_flow_errors():
         LossConfig(trace="cumulative")
 
 
+def test_occupancy_loss_bce_is_the_plain_cross_entropy():
+    """`occupancy_loss: bce` is the mean binary cross-entropy, the paper's; the default adds the focal loss."""
+    output = torch.randn(B, K, 4, H, W, generator=torch.Generator().manual_seed(1)) * 3
+    targets = _empty_targets()
+    targets.observed[:, :, 2:5, 2:5] = 1
+    targets.occluded[:, 3:, 8, 8] = 1
+    ones = {"observed_weight": 1, "occluded_weight": 1}
+    bce = OccupancyFlowLoss(LossConfig(**ones, occupancy_loss="bce"))(output, targets)
+    focal = OccupancyFlowLoss(LossConfig(**ones))(output, targets)
+    for channel, term in enumerate(("observed", "occluded")):
+        truth = getattr(targets, term)
+        expected = F.binary_cross_entropy_with_logits(output[:, :, channel], truth)
+        assert bce[term].item() == pytest.approx(expected.item(), rel=1e-6)
+        assert focal[term].item() > 1.01 * bce[term].item()
+    with pytest.raises(ConfigError, match="occupancy_loss"):
+        LossConfig(occupancy_loss="focal")
+
+
+def _standing_vehicle() -> Targets:
+    """A vehicle standing at (5, 5) at every waypoint: occupied, true flow 0."""
+    targets = _empty_targets()
+    targets.observed[:, :, 5, 5] = 1
+    return targets
+
+
+def test_flow_mask_true_occupancy_penalises_flow_on_a_standing_vehicle():
+    """A flow of (1, -2) predicted on a standing vehicle: the code's mask (non-zero true flow) does not see
+    it, the paper's O_t does: L1 3 at each of the B x K occupied cells, a mean of 3 over them."""
+    targets = _standing_vehicle()
+    output = torch.zeros(B, K, 4, H, W)
+    output[:, :, 2, 5, 5], output[:, :, 3, 5, 5] = 1.0, -2.0
+    flow_only = {"observed_weight": 0, "occluded_weight": 0, "trace_weight": 0, "time_weighting": "none"}
+    assert OccupancyFlowLoss(LossConfig(**flow_only))(output, targets)["flow"].item() == 0
+    occupied = OccupancyFlowLoss(LossConfig(**flow_only, flow_mask="true_occupancy"))
+    assert occupied(output, targets)["flow"].item() == pytest.approx(3.0)
+    assert occupied.flow_cells(targets).tolist() == [float(B)] * K  # one occupied cell a scene and waypoint
+    targets.occluded[:, :, 5, 5] = 1  # observed and occluded at once: clipped to 1
+    assert occupied(output, targets)["flow"].item() == pytest.approx(3.0)
+    with pytest.raises(ConfigError, match="flow_mask"):
+        LossConfig(flow_mask="occupancy")
+
+
+def test_flow_average_grid_divides_by_the_cells_of_the_grid():
+    """One cell with L1 3 at waypoint 0: the mean over masked cells is 3 / K, the grid's 3 / (B K H W)."""
+    targets = _empty_targets()
+    targets.flow[0, 0, :, 3, 4] = torch.tensor([1.0, -2.0])
+    targets.observed[0, 0, 3, 4] = 1
+    output = torch.zeros(B, K, 4, H, W)
+    flow_only = {"observed_weight": 0, "occluded_weight": 0, "trace_weight": 0, "time_weighting": "none"}
+    for mask in ("true_flow", "true_occupancy"):
+        masked = OccupancyFlowLoss(LossConfig(**flow_only, flow_mask=mask))
+        grid = OccupancyFlowLoss(LossConfig(**flow_only, flow_mask=mask, flow_average="grid"))
+        assert masked(output, targets)["flow"].item() == pytest.approx(3.0 / K)
+        assert grid(output, targets)["flow"].item() == pytest.approx(3.0 / (B * K * H * W))
+        assert grid.flow_cells(targets) is None  # nothing for DDP to sum
+        # the time weights apply per waypoint, as in the masked mean: w_1 = 1 / 4.5 of linear
+        linear = OccupancyFlowLoss(LossConfig(**{**flow_only, "time_weighting": "linear"}, flow_mask=mask,
+                                              flow_average="grid"))
+        assert linear(output, targets)["flow"].item() == pytest.approx(3.0 / 4.5 / (B * K * H * W))
+    with pytest.raises(ConfigError, match="flow_average"):
+        LossConfig(flow_average="mean")
+
+
+def test_trace_iou_grounds_as_the_trace_does():
+    """The soft-IoU of the trace (`trace_iou`) uses the trace's own grounding: with `trace: recursive` it is
+    the IoU of the recursive warp, not of the per-waypoint one (it was the per-waypoint one whatever `trace`
+    said). A wrong flow at waypoint 1 of a moving box: the recursive IoU term carries it to every later
+    waypoint, the per-waypoint one to waypoint 1 alone."""
+    targets = _empty_targets()
+    targets.flow_origin[:, 0, 5:8, 5:8] = 1
+    for k in range(K):
+        targets.observed[:, k, 5:8, 6 + k: 9 + k] = 1
+        if k:
+            targets.flow_origin[:, k] = targets.observed[:, k - 1]
+    output = torch.full((B, K, 4, H, W), 8.0)
+    output[:, :, 2], output[:, :, 3] = -1.0, 0.0
+    output[:, 0, 2] = 0.0  # waypoint 1's flow wrong
+    config = {"observed_weight": 0, "occluded_weight": 0, "flow_weight": 0, "trace_weight": 0, "trace_iou_weight": 1}
+    terms = {mode: OccupancyFlowLoss(LossConfig(**config, trace=mode))(output, targets)["trace_iou"].item()
+             for mode in ("per_waypoint", "recursive")}
+    for mode, value in terms.items():
+        assert value == pytest.approx(soft_iou_loss(*flow_grounded(output, targets, mode)).item(), rel=1e-6), mode
+    assert terms["recursive"] > 2 * terms["per_waypoint"] > 0
+
+
 # The paper-row configs and the original formula they must balance like.
 PAPER_ROWS = sorted((Path(__file__).resolve().parents[1] / "configs" / "womd").glob("*.yaml"))
 
@@ -319,13 +406,23 @@ def test_paper_row_loss_balance_is_the_originals(config_path, balance_batches):
         assert all(abs(ratio - 1) <= 0.02 for ratio in ratios.values()), (config_path.stem, where, ratios)
 
 
-# Under DDP: 2 gloo processes, each with half of a global batch, against one process with all of it.
+# Under DDP: 2 gloo processes, each with half of a global batch, against one process with all of it. ALL_TERMS
+# is the code recipe's flow (mean over the cells with true flow, so the global cell counts); the two others
+# weigh the flow by the true occupancy, one averaged over those cells (global counts of occupied cells), one
+# over the grid as the paper (no counts), with the paper's other switches.
 ALL_TERMS = LossConfig(observed_iou_weight=400, trace_iou_weight=100, flow_weight=2)
+DDP_CONFIGS = {
+    "code": ALL_TERMS,
+    "occupied_cells": dataclasses.replace(ALL_TERMS, flow_mask="true_occupancy"),
+    "as_written": dataclasses.replace(ALL_TERMS, occupancy_loss="bce", flow_mask="true_occupancy",
+                                      flow_average="grid", trace="recursive", flow_weight=200),
+}
 
 
 def _global_batch(scenes: int = 4) -> tuple[torch.nn.Module, torch.Tensor, Targets]:
     """A tiny model (a convolution to [N, K, 4, H, W]), its inputs and sparse targets with flow, seeded; the
-    even scenes (rank 0's) are busier than the odd ones, so that the ranks' own soft IoUs differ."""
+    even scenes (rank 0's) are busier than the odd ones, so that the ranks' own soft IoUs and cell counts
+    differ; about a third of the occupied cells stand (no true flow)."""
     generator = torch.Generator().manual_seed(0)
     torch.manual_seed(0)
     model = torch.nn.Conv2d(3, K * 4, 3, padding=1)
@@ -334,7 +431,8 @@ def _global_batch(scenes: int = 4) -> tuple[torch.nn.Module, torch.Tensor, Targe
     observed = (torch.rand(scenes, K, H, W, generator=generator) < density).float()
     occluded = (torch.rand(scenes, K, H, W, generator=generator) < density / 2).float()
     origin = (torch.rand(scenes, K, H, W, generator=generator) < density).float()
-    flow = torch.randn(scenes, K, 2, H, W, generator=generator) * (observed + occluded).clamp(max=1)[:, :, None]
+    moving = (observed + occluded).clamp(max=1) * (torch.rand(scenes, K, H, W, generator=generator) < 0.7)
+    flow = torch.randn(scenes, K, 2, H, W, generator=generator) * moving[:, :, None]  # a third standing
     return model, inputs, Targets(observed, occluded, origin, flow)
 
 
@@ -346,21 +444,26 @@ _DDP_LOSS_WORKER = textwrap.dedent("""
     import json, sys
     import torch, torch.distributed as dist
     sys.path.insert(0, {tests!r})
-    from test_losses import ALL_TERMS, _forward, _global_batch
-    from ofmpnet.losses import OccupancyFlowLoss, flow_cell_counts
+    from test_losses import DDP_CONFIGS, _forward, _global_batch
+    from ofmpnet.losses import OccupancyFlowLoss
     rank = int(sys.argv[1])
     dist.init_process_group("gloo", init_method={store!r}, rank=rank, world_size=2)
     results = {{}}
-    for over_ranks in (True, False):
-        model, inputs, targets = _global_batch()
-        ddp = torch.nn.parallel.DistributedDataParallel(model)
-        mine = targets.map(lambda tensor: tensor[rank::2])
-        cells = flow_cell_counts(mine.flow)  # as train.py's training_step
-        dist.all_reduce(cells)
-        terms = OccupancyFlowLoss(ALL_TERMS)(_forward(ddp, inputs[rank::2]), mine, cells / 2, over_ranks=over_ranks)
-        terms["total"].backward()  # DDP averages the gradients over the ranks
-        results[str(over_ranks)] = {{"terms": {{name: value.item() for name, value in terms.items()}},
-                                     "grad": torch.cat([p.grad.flatten() for p in model.parameters()]).tolist()}}
+    for name, config in DDP_CONFIGS.items():
+        for over_ranks in (True, False) if name == "code" else (True,):
+            model, inputs, targets = _global_batch()
+            ddp = torch.nn.parallel.DistributedDataParallel(model)
+            mine = targets.map(lambda tensor: tensor[rank::2])
+            loss = OccupancyFlowLoss(config)
+            cells = loss.flow_cells(mine)  # as train.py's training_step
+            if cells is not None:
+                dist.all_reduce(cells)
+                cells = cells / 2
+            terms = loss(_forward(ddp, inputs[rank::2]), mine, cells, over_ranks=over_ranks)
+            terms["total"].backward()  # DDP averages the gradients over the ranks
+            results[f"{{name}} {{over_ranks}}"] = {{
+                "terms": {{term: value.item() for term, value in terms.items()}},
+                "grad": torch.cat([p.grad.flatten() for p in model.parameters()]).tolist()}}
     dist.destroy_process_group()
     print(json.dumps(results))
 """)
@@ -369,29 +472,33 @@ _DDP_LOSS_WORKER = textwrap.dedent("""
 def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_global_batch(two_gloo_workers):
     """With `over_ranks` each rank's soft-IoU terms are the global batch's, and the gradient that DDP averages
     over the ranks is one process's on the whole batch, with no further scaling: the all-reduce's backward
-    sums the ranks' gradients, DDP's average divides the sum back. The flow term gets the global cell counts,
-    the means over cells are the global means for equal halves. Without `over_ranks` the IoU terms are the
-    ranks' own and the gradient is not the global batch's."""
-    model, inputs, targets = _global_batch()
-    single = OccupancyFlowLoss(ALL_TERMS)(_forward(model, inputs), targets)
-    single["total"].backward()
-    expected = torch.cat([p.grad.flatten() for p in model.parameters()])
-    assert single["observed_iou"] > 0 and single["trace_iou"] > 0 and single["flow"] > 0
+    sums the ranks' gradients, DDP's average divides the sum back. The flow term's mean over masked cells
+    gets the global counts (of cells with true flow, or of occupied cells); the grid average needs none; the
+    other means over cells are the global means for equal halves. Without `over_ranks` the IoU terms are
+    the ranks' own and the gradient is not the global batch's."""
     outputs = two_gloo_workers(_DDP_LOSS_WORKER)
-    for over_ranks in (True, False):
-        ranks = [output[str(over_ranks)] for output in outputs]
-        grads = [torch.tensor(rank["grad"]) for rank in ranks]
-        assert torch.equal(grads[0], grads[1])  # DDP's all-reduce
-        apart = float((grads[0] - expected).norm() / expected.norm())
-        print(f"over_ranks={over_ranks}: the DDP gradient is apart from one process's by {apart:.3g} of its norm")
-        if over_ranks:
-            assert apart < 1e-6, apart
-            for rank in ranks:
-                for name in ("observed_iou", "trace_iou"):
-                    assert rank["terms"][name] == pytest.approx(single[name].item(), rel=1e-6), name
-            # Averaged over the ranks, as Lightning logs it, the total is the global batch's.
-            mean_total = sum(rank["terms"]["total"] for rank in ranks) / 2
-            assert mean_total == pytest.approx(single["total"].item(), rel=1e-6)
-        else:
-            assert apart > 1e-3, apart
-            assert ranks[0]["terms"]["observed_iou"] != pytest.approx(ranks[1]["terms"]["observed_iou"], rel=1e-2)
+    for name, config in DDP_CONFIGS.items():
+        model, inputs, targets = _global_batch()
+        single = OccupancyFlowLoss(config)(_forward(model, inputs), targets)
+        single["total"].backward()
+        expected = torch.cat([p.grad.flatten() for p in model.parameters()])
+        assert single["observed_iou"] > 0 and single["trace_iou"] > 0 and single["flow"] > 0
+        for over_ranks in (True, False) if name == "code" else (True,):
+            ranks = [output[f"{name} {over_ranks}"] for output in outputs]
+            grads = [torch.tensor(rank["grad"]) for rank in ranks]
+            assert torch.equal(grads[0], grads[1])  # DDP's all-reduce
+            apart = float((grads[0] - expected).norm() / expected.norm())
+            print(f"{name}, over_ranks={over_ranks}: the DDP gradient is apart from one process's by {apart:.3g} "
+                  "of its norm")
+            if over_ranks:
+                assert apart < 1e-6, (name, apart)
+                for rank in ranks:
+                    for term in ("observed_iou", "trace_iou"):
+                        assert rank["terms"][term] == pytest.approx(single[term].item(), rel=1e-6), (name, term)
+                # Averaged over the ranks, as Lightning logs it, the total is the global batch's.
+                mean_total = sum(rank["terms"]["total"] for rank in ranks) / 2
+                assert mean_total == pytest.approx(single["total"].item(), rel=1e-6), name
+            else:
+                assert apart > 1e-3, apart
+                assert ranks[0]["terms"]["observed_iou"] != pytest.approx(ranks[1]["terms"]["observed_iou"],
+                                                                          rel=1e-2)

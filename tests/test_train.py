@@ -92,6 +92,26 @@ def test_every_variant_has_womd_and_small_configs():
             womd.trainer.max_epochs) == ("nadam", 1e-4, 3, 0.5, 15)
 
 
+def test_a_global_batch_is_shared_among_the_processes_or_refused_before_any_work(tmp_path: Path, sim_dataset: Path):
+    """`data.batch_size_scope: global`: the batch of all processes, divided by their number (the 2-process
+    tests below train with it); one that does not divide is a ConfigError naming the field, before any
+    work. The default, per_device, takes the batch as each process's."""
+    run = _config(tmp_path, sim_dataset, "global", "data.batch_size=18", "data.batch_size_scope=global")
+    assert [run.data.device_batch_size(n) for n in (1, 2, 3, 6, 18)] == [18, 9, 6, 3, 1]
+    assert run.data.device_batch_size(6, validation=True) == 3  # validation: the training batch by default
+    run.data.val_batch_size = 12
+    assert run.data.device_batch_size(6, validation=True) == 2
+    assert _config(tmp_path, sim_dataset, "each", "data.batch_size=18").data.device_batch_size(4) == 18
+    run = _config(tmp_path, sim_dataset, "global", "data.batch_size=18", "data.batch_size_scope=global",
+                  "trainer.accelerator=cpu", "trainer.devices=4", "trainer.sync_batchnorm=false")
+    with pytest.raises(ConfigError, match=r"^field 'data.batch_size' must be divisible by the world size 4 "
+                                          r"\(batch_size_scope: global shares it among the processes"):
+        train(run)
+    assert not (tmp_path / "global").exists()
+    with pytest.raises(ConfigError, match="data.batch_size_scope"):
+        _config(tmp_path, sim_dataset, "global", "data.batch_size_scope=all")
+
+
 def test_missing_data_is_an_error_before_any_work(tmp_path: Path):
     run = _config(tmp_path, tmp_path / "nowhere", "missing")
     with pytest.raises(ConfigError, match="data.train.*nowhere"):
@@ -250,18 +270,21 @@ SWIN_T = REPO / "configs" / "small" / "ofmpnet_swin_t.yaml"
 DDP = ("trainer.accelerator=cpu", "data.shuffle_buffer=0", "trainer.max_steps=6", "trainer.val_every_n_epochs=1000",
        "trainer.checkpoint_every_n_steps=1", "loss.trace_weight=0")
 ONE_THREAD = {"OMP_NUM_THREADS": "1"}
+# The 2-process runs name the global batch (2 a process); the torchrun test the per-device one.
+GLOBAL_BATCH_4 = ("data.batch_size=4", "data.batch_size_scope=global")
 
 
 @pytest.fixture(scope="module")
 def two_process_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """(data, run folder) of an uninterrupted 2-process run. The data: 12 simulated scenes in ONE training
     file, so that the record split (record i to consumer i mod 2) gives the 2 ranks together, at every step
-    of every epoch, the 4 scenes that 1 process reads (rank 0 the even ones, rank 1 the odd ones)."""
+    of every epoch, the 4 scenes that 1 process reads (rank 0 the even ones, rank 1 the odd ones). The batch is
+    given as the global 4 (`data.batch_size_scope: global`), 2 a process."""
     from ofmpnet.sim.writer import write_dataset
 
     out = tmp_path_factory.mktemp("ddp")
     write_dataset(out / "data", seed=3, num_scenes=12, shards=1, splits=("training", "validation"))
-    two = _cli(*_cli_args(out, out / "data", "two", "data.batch_size=2", "trainer.devices=2", *DDP, config=SWIN_T),
+    two = _cli(*_cli_args(out, out / "data", "two", *GLOBAL_BATCH_4, "trainer.devices=2", *DDP, config=SWIN_T),
                env=ONE_THREAD)
     output = two.communicate(timeout=300)[0]
     assert two.returncode == 0, output
@@ -303,7 +326,7 @@ def test_ddp_sigkill_of_both_processes_then_resume_is_bit_identical(tmp_path: Pa
     epochs of 3; `--resume` ends equal to the uninterrupted run to the bit: weights, optimizer state, step,
     epoch, schedule."""
     data, straight = two_process_run
-    args = _cli_args(tmp_path, data, "killed", "data.batch_size=2", "trainer.devices=2", *DDP, config=SWIN_T)
+    args = _cli_args(tmp_path, data, "killed", *GLOBAL_BATCH_4, "trainer.devices=2", *DDP, config=SWIN_T)
     process = _cli(*args, env=ONE_THREAD, start_new_session=True)  # rank 1 is rank 0's child, in its group
     last = tmp_path / "killed" / "checkpoints" / "last.ckpt"
     _wait_for_checkpoint(process, last, 2)
