@@ -1,6 +1,6 @@
-"""OFMPNet with a Swin-T encoder: `ofmpnet_swin_t` (3D-conv pyramid decoder), `ofmpnet_swin_t_lstm`
-(ConvLSTM roll-out over the waypoints), `ofmpnet_lstm` (an LSTM trajectory encoder) and `ofmpnet_ca_lstm`
-(that and an LSTM-based cross-attention). docs/fidelity.md gives the source of every part.
+"""OFMPNet with a Swin-T encoder: `ofmpnet_swin_t` (3D-conv pyramid decoder), `ofmpnet_lstm` (the paper's
+"LSTM" row: ConvLSTMs rolled out over the waypoints in the decoder) and `ofmpnet_ca_lstm` (the "CA-LSTM" row:
+that and an LSTM-based cross-attention). docs/fidelity.md gives the source of every part.
 
 Pipeline, for K waypoints:
 
@@ -8,21 +8,24 @@ Pipeline, for K waypoints:
    plus the road map (on the output grid, padded into place), patch-embedded and run through Swin
    stages; the history flow has its own stage-one branch, added after stage one. Each stage's features
    are cropped to the output grid's window: skips at strides 4 (flow, stage one), 8 and the 16-stride
-   tokens.
+   tokens. `history_flow_features` picks the flow's channels: "dxdy_speed" (default, ours: dx/16, dy/16,
+   log(1 + speed)) or "dxdy" (the paper's two-channel flow, dx/16 and dy/16).
 2. Flow-guided deformable attention over the tokens; its K offset groups, one per waypoint, give each
    waypoint's queries a motion embedding.
 3. The `TrajectoryEncoder`'s agent tokens are attended by each waypoint's visual tokens
-   (`WaypointCrossAttention`, K blocks batched). `trajectory_encoder="lstm"` encodes each agent's history
-   with an LSTM instead of temporal attention; `recurrent_cross_attention=True` runs an LSTM over the
-   waypoints inside the cross-attention. Dropout (`dropout`, 0.1 at paper size as the paper states) sits
-   where the original's trajectory and cross-attention layers have theirs.
-4. `PyramidDecoder`: per-waypoint 2D convs up to stride 2 with skips, waypoint-mixing 3D convs (or a
-   ConvLSTM over the waypoints), separate occupancy and flow branches, sub-pixel output to stride 1.
+   (`WaypointCrossAttention`, K blocks batched); `recurrent_cross_attention=True` runs an LSTM over the
+   waypoints inside the cross-attention. The override `trajectory_encoder="lstm"` (no registered row)
+   encodes each agent's history with STrajNet's LSTM (`TrajEncoderLSTM`) instead of temporal attention.
+   Dropout (`dropout`, 0.1 at paper size as the paper states) sits where the original's trajectory and
+   cross-attention layers have theirs.
+4. `PyramidDecoder`: per-waypoint blocks at strides 16 and 8 (3x3 convs, or, `recurrent=True`, ConvLSTMs
+   rolled out over the waypoints) with the stride-8 and stride-4 skips, waypoint-mixing 3D convs (not when
+   recurrent: the LSTMs carry time), separate occupancy and flow branches, sub-pixel output to stride 1.
 
 Fixes over the original: keys and values of the deformable attention come from the deformed samples;
 cross-attention LayerNorms use eps 1e-5 (not 1e3); agent validity comes from the valid flags; the
 pedestrian/cyclist history is encoded too; no Python loops over agents or waypoints (except the
-recurrence of the LSTM variant). Beyond it, optional (the small Swin-T config turns both on):
+recurrences of the LSTM variants). Beyond it, optional (the small Swin-T config turns both on):
 `present_skip=True` feeds the current occupancy, at full resolution, to every waypoint's observed-occupancy
 logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to that conv's input the
 constant-velocity prediction of every waypoint (`ModelInputs.constant_velocity`), and its flow, spread
@@ -32,7 +35,7 @@ and learns its residual (`layers.present.PresentSkip`).
 This file holds the architecture and its registered builders. The generic blocks (Swin stages, attention,
 deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers`; `SwinEncoder` (wired to
 `ModelInputs` and the output window) and `PyramidDecoder` with its per-waypoint parts (`WaypointConv`,
-`TemporalMix`, `SkipProjection`, `OutputBranch`) are this model's own and stay here.
+`WaypointLSTM`, `TemporalMix`, `SkipProjection`, `OutputBranch`) are this model's own and stay here.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ from torch import nn
 from ofmpnet.features import HISTORY_OCCUPANCY_CHANNELS, ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel, build, output_window
 from ofmpnet.models.layers.attention import WaypointCrossAttention
-from ofmpnet.models.layers.convlstm import ConvLSTMCell
+from ofmpnet.models.layers.convlstm import ConvLSTM
 from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
 from ofmpnet.models.layers.present import FLOW_SPREAD_CELLS, PresentSkip
 from ofmpnet.models.layers.resize import bilinear
@@ -54,16 +57,24 @@ from ofmpnet.models.layers.swin import PatchEmbed, SwinStage
 from ofmpnet.models.layers.trajectory import TrajectoryEncoder
 from ofmpnet.models.registry import register_model
 
+HISTORY_FLOW_FEATURES = ("dxdy_speed", "dxdy")
+
 
 class SwinEncoder(nn.Module):
     """ModelInputs -> [flow skip (stride p), stage skips (strides p, 2p, ...), tokens (stride p 2^(S-1))],
-    channels first, each cropped to the output grid's window of the input grid."""
+    channels first, each cropped to the output grid's window of the input grid.
+
+    `flow_features` picks the history flow's channels: "dxdy_speed" (ours, `_flow_features`: dx/16, dy/16
+    and log(1 + speed)) or "dxdy" (the paper's two-channel flow: dx/16, dy/16)."""
 
     def __init__(
         self, config: FeatureConfig, embed_dim: int, depths: Sequence[int], num_heads: Sequence[int], window: int,
-        patch_size: int = 4, mlp_ratio: float = 4.0, drop_path: float = 0.1,
+        patch_size: int = 4, mlp_ratio: float = 4.0, drop_path: float = 0.1, flow_features: str = "dxdy_speed",
     ) -> None:
         super().__init__()
+        if flow_features not in HISTORY_FLOW_FEATURES:
+            raise ValueError(f"history flow features must be one of {', '.join(HISTORY_FLOW_FEATURES)}, "
+                             f"not {flow_features!r}")
         if len(depths) != len(num_heads) or len(depths) < 2:
             raise ValueError("depths and num_heads need one entry per stage, at least two stages")
         stride = patch_size * 2 ** (len(depths) - 1)
@@ -79,7 +90,8 @@ class SwinEncoder(nn.Module):
         occupancy_channels = len(HISTORY_OCCUPANCY_CHANNELS) * config.num_history_steps
         self.occupancy_embed = PatchEmbed(occupancy_channels, embed_dim, patch_size)
         self.map_embed = PatchEmbed(len(ROAD_MAP_CHANNELS), embed_dim, patch_size)
-        self.flow_embed = PatchEmbed(3, embed_dim, patch_size)
+        self.flow_speed = flow_features == "dxdy_speed"
+        self.flow_embed = PatchEmbed(3 if self.flow_speed else 2, embed_dim, patch_size)
         self.flow_norm = nn.LayerNorm(embed_dim)
         self.flow_stage = SwinStage(embed_dim, depths[0], num_heads[0], grid, window, mlp_ratio, rates[: depths[0]])
         self.norm = nn.LayerNorm(embed_dim)
@@ -103,7 +115,9 @@ class SwinEncoder(nn.Module):
         road = self.map_embed(inputs.road_map)  # [B, H/p, W/p, C], padded into the input grid
         road = F.pad(road, (0, 0, left, x.shape[2] - left - road.shape[2], top, x.shape[1] - top - road.shape[1]))
         x = self.norm(x + road)
-        flow, flow_skip = self.flow_stage(self.flow_norm(self.flow_embed(_flow_features(inputs.history_flow))))
+        history_flow = inputs.history_flow
+        features = _flow_features(history_flow) if self.flow_speed else history_flow / _FLOW_SCALE_CELLS
+        flow, flow_skip = self.flow_stage(self.flow_norm(self.flow_embed(features)))
         skips = [self._crop(flow_skip, p)]
         for i, stage in enumerate(self.stages):
             x, skip = stage(x)
@@ -195,13 +209,33 @@ class OutputBranch(nn.Module):
         return self.out(self.conv(_upsample(x)))
 
 
+class WaypointLSTM(nn.Module):
+    """A ConvLSTM (3x3 gates) rolled forward over the waypoints: [B, K, C, H, W] -> its hidden states
+    [B, K, C', H, W]; waypoint k's output depends on the inputs of waypoints 0..k only."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.lstm = ConvLSTM(in_channels, out_channels, 3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.lstm(x)[0]
+
+
+def _waypoint_block(in_channels: int, out_channels: int, recurrent: bool) -> nn.Module:
+    """A decoder block of the figure's "Shared conv-2D / LSTM": a per-waypoint 3x3 conv and ELU, or, recurrent,
+    a ConvLSTM over the waypoints."""
+    return WaypointLSTM(in_channels, out_channels) if recurrent else WaypointConv(_conv(in_channels, out_channels))
+
+
 class PyramidDecoder(nn.Module):
     """Per-waypoint tokens [B, K, C, h, w] at stride 16 and the encoder's skips -> [B, K, 4, 16h, 16w].
 
-    Stride 16: a 3x3 conv (or, `recurrent`, a ConvLSTM rolled out over the waypoints); then at strides 8
-    and 4: upsampling, the stage skip (per-waypoint projection), a 3D conv across waypoints (not when
-    recurrent: the LSTM carries time) and a 3x3 conv. At stride 4 the flow branch adds the flow skip;
-    occupancy and flow each end in an `OutputBranch`.
+    A block at stride 16 (`first`); upsampling, the stride-8 skip (per-waypoint projection), a 3D conv across
+    waypoints and a block at stride 8 (`conv_8`); upsampling, the stride-4 skip, a 3D conv across waypoints and
+    a 3x3 conv at stride 4. At stride 4 the flow branch adds the flow skip; occupancy and flow each end in an
+    `OutputBranch`. The two blocks are the figure's "Shared conv-2D / LSTM" (3x3 conv and ELU per waypoint)
+    or, `recurrent`, ConvLSTMs rolled out over the waypoints (`WaypointLSTM`); then the LSTMs carry time and
+    the two 3D convs are left out.
     """
 
     def __init__(
@@ -210,29 +244,20 @@ class PyramidDecoder(nn.Module):
         super().__init__()
         flow_skip, skip_4, skip_8 = skip_channels
         c16, c8, c4, c2 = channels
-        self.recurrent = ConvLSTMCell(dim, c16, 3) if recurrent else None
-        self.first = None if recurrent else WaypointConv(_conv(dim, c16))
+        self.first = _waypoint_block(dim, c16, recurrent)
         self.skip_8 = SkipProjection(skip_8, c16, num_waypoints)
         self.skip_4 = SkipProjection(skip_4, c8, num_waypoints)
         self.mix_8 = None if recurrent else TemporalMix(c16)
         self.mix_4 = None if recurrent else TemporalMix(c8)
-        self.conv_8 = WaypointConv(_conv(c16, c8))
+        self.conv_8 = _waypoint_block(c16, c8, recurrent)
         self.conv_4 = WaypointConv(_conv(c8, c4))
         self.flow_skip = SkipProjection(flow_skip, c4, num_waypoints)
         self.occupancy = OutputBranch(c4, c2)
         self.flow = OutputBranch(c4, c2)
 
-    def _roll_out(self, x: torch.Tensor) -> torch.Tensor:
-        state = None
-        hidden = []
-        for k in range(x.shape[1]):
-            state = self.recurrent(x[:, k], state)
-            hidden.append(state[0])
-        return torch.stack(hidden, dim=1)
-
     def forward(self, x: torch.Tensor, skips: Sequence[torch.Tensor]) -> torch.Tensor:
         flow_skip, skip_4, skip_8 = skips
-        x = self._roll_out(x) if self.recurrent is not None else self.first(x)
+        x = self.first(x)
         for skip, project, mix, conv in ((skip_8, self.skip_8, self.mix_8, self.conv_8),
                                          (skip_4, self.skip_4, self.mix_4, self.conv_4)):
             x = _upsample(x) + project(skip)
@@ -253,7 +278,7 @@ class OFMPNetSwin(OccupancyFlowModel):
         decoder_channels: Sequence[int] = (192, 128, 96, 48),
         recurrent: bool = False, present_skip: bool = False, extrapolated_skip: bool = False, dropout: float = 0.1,
         trajectory_encoder: str = "attention", recurrent_cross_attention: bool = False,
-        flow_spread_cells: int = FLOW_SPREAD_CELLS,
+        flow_spread_cells: int = FLOW_SPREAD_CELLS, history_flow_features: str = "dxdy_speed",
     ) -> None:
         super().__init__(feature_config)
         if len(depths) != 3:
@@ -265,7 +290,8 @@ class OFMPNetSwin(OccupancyFlowModel):
                              "extrapolated_skip=True")
         k = self.num_waypoints
         self.encoder = SwinEncoder(
-            feature_config, embed_dim, depths, num_heads, window, patch_size, mlp_ratio, drop_path
+            feature_config, embed_dim, depths, num_heads, window, patch_size, mlp_ratio, drop_path,
+            history_flow_features,
         )
         flow_channels, skip_4, skip_8, dim = self.encoder.channels
         rows, cols = output_window(feature_config)
@@ -322,20 +348,14 @@ def ofmpnet_swin_t(preset: str = "paper", **overrides) -> OFMPNetSwin:
 
 
 @register_model
-def ofmpnet_swin_t_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
-    """`ofmpnet_swin_t` with a ConvLSTM decoder rolling out over the waypoints."""
+def ofmpnet_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
+    """The paper's "LSTM" row: `ofmpnet_swin_t` whose decoder blocks at strides 16 and 8 are ConvLSTMs rolled
+    out over the waypoints (the figure's "Shared conv-2D / LSTM"), without the waypoint-mixing 3D convs."""
     return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": True, **overrides})
 
 
 @register_model
-def ofmpnet_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
-    """`ofmpnet_swin_t` whose agents are encoded by an LSTM over their history (STrajNet's TrajEncoderLSTM)."""
-    return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": False, "trajectory_encoder": "lstm", **overrides})
-
-
-@register_model
 def ofmpnet_ca_lstm(preset: str = "paper", **overrides) -> OFMPNetSwin:
-    """`ofmpnet_lstm` with an LSTM-based cross-attention: an LSTM over the waypoints inside it."""
-    return build(OFMPNetSwin, _PRESETS, preset, {
-        "recurrent": False, "trajectory_encoder": "lstm", "recurrent_cross_attention": True, **overrides,
-    })
+    """The paper's "CA-LSTM" row: `ofmpnet_lstm` with an LSTM-based cross-attention (an LSTM over the
+    waypoints inside it)."""
+    return build(OFMPNetSwin, _PRESETS, preset, {"recurrent": True, "recurrent_cross_attention": True, **overrides})

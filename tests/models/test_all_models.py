@@ -32,9 +32,11 @@ def _skip_if_parameter_free(model: torch.nn.Module) -> None:
 
 
 def test_registry_lists_the_issue_models():
-    expected = {"ofmpnet_swin_t", "ofmpnet_swin_t_lstm", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm",
-                "ofmpnet_ulstm_h", "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext_h", "ofmpnet_unext", "cv"}
-    assert expected <= set(MODELS)
+    """The paper's rows (Swin-T, LSTM, CA-LSTM, ULSTM, ULSTM-H, R2AttU, UNext-H, UNext), OFPNet's separate-heads
+    R2AttU and the constant-velocity baseline; no Swin-T-LSTM (the paper has no such row)."""
+    expected = {"ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm", "ofmpnet_ulstm_h",
+                "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext_h", "ofmpnet_unext", "cv"}
+    assert set(MODELS) == expected
 
 
 @pytest.mark.parametrize("name", MODELS)

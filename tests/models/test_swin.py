@@ -1,7 +1,7 @@
-"""OFMPNet-Swin and its variants (Swin-T-LSTM, LSTM, CA-LSTM) and their building blocks: the paper-size
-parameter count and cost, the token grid and skips, the LSTM trajectory encoder and LSTM-based
-cross-attention, dropout, and the fixes over the original (agents from valid flags, deformable keys from
-the deformed samples, no NaN for empty scenes)."""
+"""OFMPNet-Swin and its variants (LSTM, CA-LSTM) and their building blocks: the paper-size parameter count
+and cost, the token grid and skips, the ConvLSTM decoder over the waypoints, the LSTM trajectory encoder
+(an override) and LSTM-based cross-attention, the history flow's channels, dropout, and the fixes over the
+original (agents from valid flags, deformable keys from the deformed samples, no NaN for empty scenes)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from ofmpnet import models
+from ofmpnet.errors import ConfigError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.models.layers.attention import WaypointCrossAttention
@@ -19,7 +20,7 @@ from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
 from ofmpnet.models.layers.swin import PatchEmbed, SwinStage, WindowAttention
 from ofmpnet.models.layers.trajectory import TEMPORAL_ENCODERS, TrajectoryEncoder
 from ofmpnet.models.registry import count_macs
-from ofmpnet.models.swin import OFMPNetSwin
+from ofmpnet.models.swin import OFMPNetSwin, TemporalMix, WaypointConv, WaypointLSTM
 
 ORIGINAL_PARAMETERS = 13_277_788  # the original OFMPNet (Swin-T, FG-MSA), trainable
 
@@ -28,7 +29,7 @@ def _trainable(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
-@pytest.mark.parametrize("name", ["ofmpnet_swin_t", "ofmpnet_swin_t_lstm", "ofmpnet_lstm", "ofmpnet_ca_lstm"])
+@pytest.mark.parametrize("name", ["ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm"])
 def test_paper_size_builds_for_the_challenge_grid(name):
     model = models.create(name)
     assert model.feature_config == FeatureConfig()
@@ -138,13 +139,94 @@ def test_lstm_cross_attention_carries_only_the_waypoints_before(recurrent):
 
 
 def test_lstm_variants_cost_about_a_swin_t():
-    """The paper's LSTM and CA-LSTM are Swin-T pipelines: within 2x its multiply-adds (LSTMs counted)."""
+    """The paper's LSTM and CA-LSTM are Swin-T pipelines: more multiply-adds than it (the ConvLSTM gates, the
+    cross-attention's LSTM), within 2x (40.5, 55.1 and 55.3 G at paper size). Counted on the meta device, in
+    ~3 s, not ~7 s on the CPU (the same counts)."""
     costs = {}
     for name in ("ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm"):
         model = models.create(name).eval()
-        costs[name] = count_macs(model, model.example_inputs(1))
-    assert costs["ofmpnet_swin_t"] < 2 * costs["ofmpnet_lstm"] and costs["ofmpnet_lstm"] <= 2 * costs["ofmpnet_swin_t"]
-    assert costs["ofmpnet_lstm"] < costs["ofmpnet_ca_lstm"] <= 2 * costs["ofmpnet_swin_t"]
+        costs[name] = count_macs(model.to("meta"), model.example_inputs(1).to("meta"))
+    assert costs["ofmpnet_swin_t"] < costs["ofmpnet_lstm"] < costs["ofmpnet_ca_lstm"] <= 2 * costs["ofmpnet_swin_t"]
+
+
+@pytest.mark.parametrize("name", ["ofmpnet_lstm", "ofmpnet_ca_lstm"])
+def test_lstm_rows_are_swin_t_with_convlstm_decoder_blocks(name):
+    """The LSTM rows' recurrence is in the decoder: the blocks at strides 16 and 8 are ConvLSTMs over the
+    waypoints, the 3D convs across waypoints are gone, the stride-4 conv and the branches are Swin-T's; the
+    trajectory encoder is Swin-T's attention, and the CA-LSTM adds only the cross-attention's LSTM."""
+    swin, model = models.create("ofmpnet_swin_t", "small"), models.create(name, "small")
+    decoder = model.decoder
+    assert isinstance(decoder.first, WaypointLSTM) and isinstance(decoder.conv_8, WaypointLSTM)
+    assert isinstance(swin.decoder.first, WaypointConv) and isinstance(swin.decoder.conv_8, WaypointConv)
+    assert decoder.mix_8 is None and decoder.mix_4 is None and isinstance(swin.decoder.mix_8, TemporalMix)
+    assert model.trajectory.lstm is None
+    not_decoder = {key for key in model.state_dict() if not key.startswith("decoder.")}
+    swin_not_decoder = {key for key in swin.state_dict() if not key.startswith("decoder.")}
+    if name == "ofmpnet_lstm":
+        assert model.cross_attention.recurrent is None and not_decoder == swin_not_decoder
+    else:
+        assert isinstance(model.cross_attention.recurrent, torch.nn.LSTM)
+        added = not_decoder - swin_not_decoder
+        assert added and all(key.startswith("cross_attention.recurrent.") for key in added)
+        assert swin_not_decoder <= not_decoder
+    shared = {key: value.shape for key, value in swin.state_dict().items()
+              if key.startswith(("decoder.conv_4.", "decoder.occupancy.", "decoder.flow.", "decoder.skip_"))}
+    assert shared and all(model.state_dict()[key].shape == shape for key, shape in shared.items())
+
+
+def _moved_at(x: torch.Tensor, waypoint: int) -> torch.Tensor:
+    moved = x.clone()
+    moved[:, waypoint] = torch.randn_like(x[:, waypoint])
+    return moved
+
+
+def test_lstm_decoder_carries_only_the_waypoints_before():
+    """Changing the input of waypoint 3 changes the outputs of waypoints 3 and later, never those before: for
+    the whole decoder and for each of its two ConvLSTM blocks alone (each carries it forward)."""
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_lstm", "small").eval()
+    decoder, k = model.decoder, model.num_waypoints
+    *skips, tokens = model.encoder(model.example_inputs(1, generator=torch.Generator().manual_seed(0)))
+    x = torch.randn(1, k, *tokens.shape[1:])
+    x_8 = torch.randn(1, k, decoder.first.lstm.cell.hidden_channels, 2 * tokens.shape[2], 2 * tokens.shape[3])
+    with torch.no_grad():
+        pairs = [(decoder(x, skips), decoder(_moved_at(x, 3), skips)),
+                 (decoder.first(x), decoder.first(_moved_at(x, 3))),
+                 (decoder.conv_8(x_8), decoder.conv_8(_moved_at(x_8, 3)))]
+    for reference, out in pairs:
+        torch.testing.assert_close(out[:, :3], reference[:, :3], rtol=0, atol=1e-6)
+        assert all((out[:, i] - reference[:, i]).abs().max() > 1e-3 for i in range(3, k))
+
+
+def test_paper_history_flow_is_its_two_channels():
+    """history_flow_features="dxdy" embeds the paper's two flow channels, (dx, dy) / 16: with the default's
+    weights for those two and its speed channel's weights zeroed, the two models agree; with the speed
+    weights back, they do not. An unknown value is refused."""
+    torch.manual_seed(0)
+    ours = models.create("ofmpnet_swin_t", "small").eval()
+    paper = models.create("ofmpnet_swin_t", "small", history_flow_features="dxdy").eval()
+    assert ours.encoder.flow_embed.proj.in_channels == 3 and paper.encoder.flow_embed.proj.in_channels == 2
+    state = ours.state_dict()
+    key = "encoder.flow_embed.proj.weight"
+    paper.load_state_dict({**state, key: state[key][:, :2]})
+    inputs = ours.example_inputs(1, generator=torch.Generator().manual_seed(1))
+    assert inputs.history_flow.abs().sum() > 0
+    with torch.no_grad():
+        differing = paper(inputs), ours(inputs)
+        ours.encoder.flow_embed.proj.weight[:, 2:].zero_()
+        agreeing = paper(inputs), ours(inputs)
+    assert (differing[0] - differing[1]).abs().max() > 1e-3
+    torch.testing.assert_close(*agreeing, rtol=0, atol=1e-5)
+    with pytest.raises(ConfigError, match="history flow features must be one of dxdy_speed, dxdy, not 'dx'"):
+        models.create("ofmpnet_swin_t", "small", history_flow_features="dx")
+    with pytest.raises(ValueError, match="history flow features"):
+        OFMPNetSwin(FeatureConfig(), history_flow_features="dx")
+
+
+def test_macs_on_the_meta_device_are_the_cpu_count():
+    model = models.create("ofmpnet_lstm", "small").eval()
+    inputs = model.example_inputs(1)
+    assert count_macs(model, inputs) == count_macs(model.to("meta"), inputs.to("meta"))
 
 
 def test_dropout_is_the_papers_at_paper_size_and_only_acts_in_training():

@@ -12,7 +12,9 @@ gives zero tokens, not NaN.
 trajNet.py:50-62: a pointwise ELU embedding, then an LSTM whose last hidden state is the agent's
 feature), the encoder that the original keeps commented out in its place (OFMPNet
 core/models/TrajNet.py:69). Invalid steps enter it as zero vectors (a valid step practically never does:
-the embedding has a bias); the original fed them as they were. `dropout` as in `layers.attention`.
+the embedding has a bias); the original fed them as they were. It is the model override
+`trajectory_encoder="lstm"` of `OFMPNetSwin`, not a registered row: the paper's "LSTM" row has its LSTMs in
+the decoder (`ofmpnet_lstm`). `dropout` as in `layers.attention`.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ class TrajectoryEncoder(nn.Module):
     agent_mask [B, N] bool: agents with at least one valid step). Invalid agents' tokens are zero.
 
     `temporal_dim`/`temporal_heads` size the per-agent temporal encoder (default `dim`/`num_heads`);
-    `temporal` picks it: "attention" or "lstm"."""
+    `temporal` picks it: "attention" or "lstm" (STrajNet's TrajEncoderLSTM; `OFMPNetSwin`'s override
+    `trajectory_encoder="lstm"`, in no registered model)."""
 
     def __init__(
         self, dim: int = 64, num_heads: int = 4, num_steps: int = 11, temporal_depth: int = 1, agent_depth: int = 1,
