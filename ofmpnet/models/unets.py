@@ -13,6 +13,13 @@ file holds the three architectures and their registered builders; their blocks a
   h = f(x + h); OFPNet's unet_nest.py version (the `R2AttU_Net` its scripts import) computed f(x + x)
   after overwriting x, the same output for any t. Its unet_head.py and wnet.py copies recur as here.
 
+Paper rows: `ofmpnet_ulstm` is the "ULSTM" row as OFPNet's code has it (see `UNetLSTM`); `ofmpnet_r2attu`
+(one joint head, t = 2) is the paper's only R2AttU, "a dual recurrent residual convolutional neural network
+based on U-Net encoder-decoder architecture with attention mechanism named (R2AttU)" (ofmpnet.tex:245),
+R2AttU-T2 (ofmpnet.tex:212, 485): "R2" in R2U-Net (Alom et al.) is "recurrent residual", so "dual recurrent
+residual" reads as the R2 of the name and "T2" as t = 2. `ofmpnet_r2attu_h` (OFPNet's R2AttU_sepHead) is the
+separate-heads reading of "dual", kept registered but not a paper row.
+
 Of OFPNet's U-Net models only unext.py has dropout and drop path (in the shifted-MLP blocks, rate 0 by
 default and in every script); UNeXt takes both here at the same places, default 0.
 """
@@ -41,7 +48,14 @@ class UNetLSTM(OccupancyFlowModel):
     """U-Net whose encoder sees every history frame (shared weights, frames batched); at the
     `recurrent_levels` a ConvLSTM runs over the frames and its last hidden state is the level's feature,
     elsewhere the current frame's feature is. Decoded to all waypoints at once by one head, or by
-    separate occupancy and flow heads."""
+    separate occupancy and flow heads.
+
+    OFPNet's UNet_LSTM (core/models/unet_lstm.py), which the paper's "ULSTM" row comes from: OFPNet's
+    README.md:19 reports for "UNet_LSTM" exactly that row's validation metrics (0.6559 0.4007 0.1227 0.0261
+    20.5876 0.5768 0.4280, ofmpnet.tex:433), as README.md:22 "unext_head" does the UNext-H row
+    (ofmpnet.tex:435). The paper's text ("we replace the residual convolutional layers in (R2AttU) with LSTM
+    blocks", ofmpnet.tex:248) and figure (UNet-Encoder -> UpSample -> ConvLSTM -> Conv-2D heads) describe
+    another network; we build the one whose numbers the row reports (unet_lstm.py:285 `UNet_LSTM`)."""
 
     def __init__(
         self, feature_config: FeatureConfig, widths: Sequence[int] = (64, 128, 256, 512),
@@ -67,8 +81,9 @@ class UNetLSTM(OccupancyFlowModel):
 
 
 class R2AttUNet(OccupancyFlowModel):
-    """R2AttU-Net (recurrent residual blocks, attention-gated skips) over the stacked history frames; one
-    joint head, or OFPNet's per-channel `ChannelHeads` (`separate_heads`, `sliced_heads`)."""
+    """R2AttU-Net (recurrent residual blocks of `steps` recurrences, attention-gated skips) over the stacked
+    history frames; one joint head (the paper's R2AttU-T2 at steps 2), or OFPNet's per-channel `ChannelHeads`
+    (`separate_heads`, `sliced_heads`: R2AttU_sepHead, not a paper row)."""
 
     def __init__(
         self, feature_config: FeatureConfig, widths: Sequence[int] = (64, 128, 256, 512, 1024), steps: int = 2,
@@ -146,7 +161,8 @@ _UNEXT = {
 
 @register_model
 def ofmpnet_ulstm(preset: str = "paper", **overrides) -> UNetLSTM:
-    """U-Net 64-128-256-512 with ConvLSTMs over the history at 1/2 and 1/8 scale, one joint head."""
+    """The paper's "ULSTM" row as OFPNet's UNet_LSTM (whose metrics it reports, see `UNetLSTM`): U-Net
+    64-128-256-512 with ConvLSTMs over the history at 1/2 and 1/8 scale, one joint head."""
     return build(UNetLSTM, _ULSTM, preset, {"separate_heads": False, **overrides})
 
 
@@ -158,13 +174,16 @@ def ofmpnet_ulstm_h(preset: str = "paper", **overrides) -> UNetLSTM:
 
 @register_model
 def ofmpnet_r2attu(preset: str = "paper", **overrides) -> R2AttUNet:
-    """Recurrent residual attention U-Net, t = 2 recurrent steps."""
+    """The paper's R2AttU (R2AttU-T2, ofmpnet.tex:212, 245, 432, 485): recurrent residual attention U-Net,
+    t = 2 recurrent steps, one joint head (OFPNet's R2AttU_Net)."""
     return build(R2AttUNet, _R2ATTU, preset, overrides)
 
 
 @register_model
 def ofmpnet_r2attu_h(preset: str = "paper", **overrides) -> R2AttUNet:
-    """`ofmpnet_r2attu` (t = 2) with OFPNet's four per-channel heads, sliced: its unet_head.py
+    """Not a paper row: `ofmpnet_r2attu` (t = 2) with OFPNet's four per-channel heads, sliced, the
+    separate-heads reading of the paper's "dual" R2AttU (ofmpnet.tex:245, where "dual recurrent residual" reads
+    as the R2 of the name; the row is `ofmpnet_r2attu`). It is OFPNet's unet_head.py
     `R2AttU_sepHead(t=2, sliced_head=True)`, the separate-head R2AttU that its train.py trained at t = 2 and its
     submit.py ran. (Its wnet.py `WNet`, two R2AttU nets for occupancy and flow, exists only at t = 1 and was
     never evaluated or submitted: not built.)"""
