@@ -1,7 +1,10 @@
 """The training loss: each term against a hand computation, the original's defects fixed (flow not
 doubled, trace gradients into occupancy), the paper's recursive trace, finiteness on empty scenes, targets
-from the grids, the paper-row configs' balance against a transcription of the original formula, and under
-DDP on two gloo processes the gradient of one process holding the global batch."""
+from the grids, the paper's switches (plain BCE, the flow weighted by the true occupancy, the grid average, the
+trace's soft IoU grounded as the trace), the paper-row configs' balance against a transcription of the
+original formula, the as-written configs against a transcription of the paper's equations (ofmpnet.tex:253-288)
+on Waymo's grids of the real sample and their flow weight against the code rows', and under DDP on two gloo
+processes the gradient of one process holding the global batch, for both recipes' flow averages."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import math
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -404,6 +408,143 @@ def test_paper_row_loss_balance_is_the_originals(config_path, balance_batches):
         ratios = {term: ours[term].item() / original[term] for term in original}
         print(f"{config_path.stem} {where}: ours/original " + ", ".join(f"{t} {r:.4f}" for t, r in ratios.items()))
         assert all(abs(ratio - 1) <= 0.02 for ratio in ratios.values()), (config_path.stem, where, ratios)
+
+
+# The as-written configs and the paper's equations (ofmpnet.tex:253-288) they must compute.
+AS_WRITTEN_ROWS = sorted((Path(__file__).resolve().parents[1] / "configs" / "womd" / "as_written").glob("*.yaml"))
+
+
+def _bilinear_backward_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """out(x, y) = image at (x + dx(x, y), y + dy(x, y)), bilinear between the four cells around that
+    point, 0 outside the grid: F o image for a backward flow (ofmpnet.tex:175, 273-276). image [B, H, W],
+    flow [B, 2, H, W] (dx along the width x, dy along the height y), by the corners' weights, not by
+    grid_sample."""
+    batch, height, width = image.shape
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+                            indexing="ij")
+    sx, sy = xs + flow[:, 0].double(), ys + flow[:, 1].double()
+    x0, y0 = torch.floor(sx), torch.floor(sy)
+    out = torch.zeros(batch, height, width, dtype=torch.float64)
+    scenes = torch.arange(batch)[:, None, None].expand(batch, height, width)
+    for cx, cy in ((x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)):
+        weight = (1 - (sx - cx).abs()) * (1 - (sy - cy).abs())
+        inside = (cx >= 0) & (cx <= width - 1) & (cy >= 0) & (cy <= height - 1)
+        values = image.double()[scenes, cy.clamp(0, height - 1).long(), cx.clamp(0, width - 1).long()]
+        out += torch.where(inside, weight * values, torch.zeros(()))
+    return out
+
+
+def _paper_loss(output: torch.Tensor, observed: torch.Tensor, occluded: torch.Tensor, flow: torch.Tensor,
+                current: torch.Tensor, lambdas: tuple[float, float, float], w: torch.Tensor) -> dict[str, float]:
+    """ofmpnet.tex:253-288 for vehicles, term by term, in float64, with explicit sums over t, x and y:
+
+        L_O = sum_t,x,y CE(Ohat_t, O_t), for the observed and for the occluded grid (ofmpnet.tex:255)
+        L_F = sum_t,x,y w_t |Fhat_t - F_t|_1 O_t, O_t the true occupancy of all vehicles (ofmpnet.tex:269)
+        W_t = Fhat_t o W_{t-1}, W_0 = O_0 (ofmpnet.tex:275-277)
+        L_W = sum_t,x,y H(W_t Ohat_t, O_t), Ohat_t = clip(Ohat_b + Ohat_c, 0, 1) (ofmpnet.tex:281)
+        L = 1 / (H W T_f) (lambda_O L_O + lambda_F L_F + lambda_W L_W) (ofmpnet.tex:286), averaged over scenes.
+
+    `output` [B, T_f, 4, H, W] logits and flow; truth [B, T_f, H, W] (flow [B, T_f, 2, H, W]), `current` [B, H, W];
+    `w` [T_f]. H of a probability of 0 where O_t = 1 is infinite, so W_t Ohat_t is clamped to [1e-6, 1 - 1e-6]."""
+    output = output.double()
+    batch, steps, _, height, width = output.shape
+    lambda_o, lambda_f, lambda_w = lambdas
+    terms = {"observed": 0.0, "occluded": 0.0, "flow": 0.0, "trace": 0.0}
+    for b in range(batch):
+        warped = current[b : b + 1].double()  # W_0 = O_0
+        sums = dict.fromkeys(terms, 0.0)
+        for t in range(steps):
+            p_b, p_c = torch.sigmoid(output[b, t, 0]), torch.sigmoid(output[b, t, 1])
+            o_b, o_c = observed[b, t].double(), occluded[b, t].double()
+            o_all = torch.clamp(o_b + o_c, 0, 1)
+            sums["observed"] += float(-(o_b * torch.log(p_b) + (1 - o_b) * torch.log(1 - p_b)).sum())
+            sums["occluded"] += float(-(o_c * torch.log(p_c) + (1 - o_c) * torch.log(1 - p_c)).sum())
+            l1 = (output[b, t, 2] - flow[b, t, 0].double()).abs() + (output[b, t, 3] - flow[b, t, 1].double()).abs()
+            sums["flow"] += float(w[t]) * float((l1 * o_all).sum())
+            warped = _bilinear_backward_warp(warped, output[b : b + 1, t, 2:])  # W_t = Fhat_t o W_{t-1}
+            q = (warped[0] * torch.clamp(p_b + p_c, 0, 1)).clamp(1e-6, 1 - 1e-6)
+            sums["trace"] += float(-(o_all * torch.log(q) + (1 - o_all) * torch.log(1 - q)).sum())
+        cells = height * width * steps
+        for term, weight in (("observed", lambda_o), ("occluded", lambda_o), ("flow", lambda_f), ("trace", lambda_w)):
+            terms[term] += weight * sums[term] / cells / batch
+    terms["total"] = sum(terms.values())
+    return terms
+
+
+@pytest.fixture(scope="module")
+def golden_batch(womd_dir) -> tuple[torch.Tensor, Targets, torch.Tensor]:
+    """Waymo's reference grids of the real WOMD sample (not the project's rendering) twice, as a batch of 2,
+    with two predictions: random logits and flows, and a noisy copy of the truth (flows near the true ones,
+    so that the recursive warp carries occupancy); and the current occupancy O_0."""
+    grids = np.load(womd_dir / "golden" / "one_example_challenge_grids.npz")
+    grid = lambda key: torch.from_numpy(grids[f"waypoint/vehicles/{key}"])[None].repeat(2, 1, 1, 1, 1)  # noqa: E731
+    targets = Targets(grid("observed_occupancy")[..., 0], grid("occluded_occupancy")[..., 0],
+                      grid("flow_origin_occupancy")[..., 0], grid("flow").movedim(-1, 2).contiguous())
+    current = torch.from_numpy(grids["timestep/vehicles/current_occupancy"][..., 0])[None].repeat(2, 1, 1)
+    generator = torch.Generator().manual_seed(0)
+    noise = torch.randn(2, K, 4, 256, 256, generator=generator)
+    output = torch.empty(2, K, 4, 256, 256)
+    output[0] = noise[0] * 4
+    output[1, :, 0] = 8 * targets.observed[1] - 4 + 2 * noise[1, :, 0]
+    output[1, :, 1] = 8 * targets.occluded[1] - 4 + 2 * noise[1, :, 1]
+    output[1, :, 2:] = targets.flow[1] + 0.5 * noise[1, :, 2:]
+    return output, targets, current
+
+
+_PAPER_TERMS: dict[tuple, dict[str, float]] = {}
+
+
+@pytest.mark.parametrize("config_path", AS_WRITTEN_ROWS, ids=lambda path: path.stem)
+def test_as_written_loss_is_the_papers_equations_on_the_real_womd_sample(config_path, golden_batch):
+    """Every as-written config's loss, on Waymo's grids of the real sample, equals a direct transcription of
+    ofmpnet.tex:253-288 (`_paper_loss`), term by term, to float32 rounding; the largest relative difference
+    is printed. W_0 = O_0 is the flow origin of waypoint 1 (checked), the lambdas and w_t the config's."""
+    output, targets, current = golden_batch
+    assert torch.equal(targets.flow_origin[:, 0], current)  # what losses.py starts the recursion from
+    config = load_run_config(config_path).loss
+    assert config.observed_weight == config.occluded_weight  # the paper's one lambda_O
+    ours = OccupancyFlowLoss(config)(output, targets)
+    lambdas, weights = (config.observed_weight, config.flow_weight, config.trace_weight), config.time_weights(K)
+    key = (lambdas, tuple(weights.tolist()))  # the rows share two losses: each transcribed once (~20 s)
+    if key not in _PAPER_TERMS:
+        _PAPER_TERMS[key] = _paper_loss(output, targets.observed, targets.occluded, targets.flow, current, lambdas,
+                                        weights)
+    paper = _PAPER_TERMS[key]
+    differences = {term: abs(ours[term].item() - paper[term]) / abs(paper[term]) for term in paper}
+    print(f"{config_path.stem}: largest relative difference to the paper's equations "
+          f"{max(differences.values()):.2e} ({max(differences, key=differences.get)}); " +
+          ", ".join(f"{term} {paper[term]:.4g}" for term in paper))
+    assert all(value > 0 for value in paper.values())
+    # float32 rounding: 1e-6 of the sums over 2 x 8 x 256 x 256 cells, but the trace's warp is grid_sample's,
+    # whose float32 normalisation of the sample point (x 2 / (W - 1) - 1, and back) rounds it by up to ~4e-5
+    # of a cell at W = 256; the cross-entropy's log, steep near the 1e-6 clamp, magnifies that to ~1e-4. In
+    # float64 the two warps agree to 1e-12 (the next test): the same recursion.
+    tolerance = {"observed": 1e-6, "occluded": 1e-6, "flow": 1e-6, "trace": 2e-4, "total": 3e-5}
+    assert all(differences[term] < tolerance[term] for term in paper), differences
+
+
+def test_the_recursive_trace_is_the_transcriptions_warp_in_float64(golden_batch):
+    """losses.recursive_trace (grid_sample) and the transcription's own bilinear warp give the same W_t to
+    1e-12 in float64 on the real sample's O_0 and the batch's flows."""
+    output, _, current = golden_batch
+    exact = recursive_trace(current.double(), output[:, :, 2:].double())
+    mine = current.double()
+    for t in range(K):
+        mine = _bilinear_backward_warp(mine, output[:, t, 2:])
+        assert (exact[:, t] - mine).abs().max() < 1e-12, t
+
+
+def test_as_written_flow_weight_keeps_the_codes_balance_on_the_real_womd_sample(golden_batch):
+    """The as-written lambda_F (configs/womd_as_written.yaml: 52, the WL row 250) is the code recipe's flow
+    weight re-measured for the grid average: at a zero flow prediction on the real sample, each as-written
+    row's flow term is within 2% of its code row's (configs/womd/<row>.yaml)."""
+    _, targets, _ = golden_batch
+    output = torch.zeros(2, K, 4, 256, 256)
+    for path in AS_WRITTEN_ROWS:
+        written = OccupancyFlowLoss(load_run_config(path).loss)(output, targets)["flow"].item()
+        code = OccupancyFlowLoss(load_run_config(path.parents[1] / path.name).loss)(output, targets)["flow"].item()
+        print(f"{path.stem}: as-written / code flow term {written / code:.4f}")
+        assert written == pytest.approx(code, rel=0.02), path.stem
 
 
 # Under DDP: 2 gloo processes, each with half of a global batch, against one process with all of it. ALL_TERMS

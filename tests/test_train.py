@@ -195,11 +195,57 @@ def test_trains_on_the_real_womd_sample(tmp_path: Path, womd_dir: Path):
     assert sorted(losses) == [0, 1] and all(0 < value < float("inf") for value in losses.values())
 
 
-@pytest.mark.parametrize("config_path", sorted((REPO / "configs" / "womd").glob("*.yaml")), ids=lambda p: p.stem)
+WOMD = REPO / "configs" / "womd"
+CODE_ROWS = sorted(WOMD.glob("*.yaml"))
+AS_WRITTEN_ROWS = sorted((WOMD / "as_written").glob("*.yaml"))
+# What an as-written row may set otherwise than its code row: the switches of configs/womd_as_written.yaml
+# (docs/recipes.md), the Swin rows' history flow and the name.
+AS_WRITTEN_SWITCHES = {
+    "name", "data.batch_size", "data.batch_size_scope", "optimizer.name", "loss.occupancy_loss", "loss.flow_mask",
+    "loss.flow_average", "loss.trace", "loss.flow_weight", "model.overrides.history_flow_features",
+}
+# The paper rows (README's table) that both recipes cover; configs/womd/ofmpnet_r2attu_h.yaml is not a row.
+PAPER_ROWS = ("ofmpnet_swin_t", "ofmpnet_swin_t_wl", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm",
+              "ofmpnet_ulstm_h", "ofmpnet_unext_h", "ofmpnet_unext", "ofmpnet_r2attu")
+
+
+def _flat(mapping: dict, prefix: str = "") -> dict:
+    """A nested mapping's leaves by dotted key (an empty mapping has none)."""
+    flat = {}
+    for key, value in mapping.items():
+        if isinstance(value, dict):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def test_every_paper_row_has_an_as_written_twin_that_differs_by_the_switches_alone():
+    """configs/womd/as_written/<row>.yaml for each of the nine rows, the same run as configs/womd/<row>.yaml but
+    for the switches: model, preset, dropout, schedule, epochs, time weights and every other key agree. The
+    Swin-family rows take the paper's 2-channel history flow, the U-Nets (which take 2 channels) do not."""
+    assert [path.stem for path in AS_WRITTEN_ROWS] == sorted(PAPER_ROWS)
+    for row in PAPER_ROWS:
+        code = _flat(load_run_config(WOMD / f"{row}.yaml").to_dict())
+        written = _flat(load_run_config(WOMD / "as_written" / f"{row}.yaml").to_dict())
+        differ = {key for key in code.keys() | written.keys() if code.get(key) != written.get(key)}
+        assert differ <= AS_WRITTEN_SWITCHES, (row, differ - AS_WRITTEN_SWITCHES)
+        assert (written["optimizer.name"], written["loss.occupancy_loss"], written["loss.flow_mask"],
+                written["loss.flow_average"], written["loss.trace"], written["data.batch_size"],
+                written["data.batch_size_scope"]) == ("adam", "bce", "true_occupancy", "grid", "recursive", 18,
+                                                      "global")
+        swin = written["model.name"] in ("ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm")
+        assert written.get("model.overrides.history_flow_features") == ("dxdy" if swin else None), row
+        weighting = "linear" if row.endswith("_wl") else "none"
+        assert written["loss.time_weighting"] == code["loss.time_weighting"] == weighting, row
+
+
+@pytest.mark.parametrize("config_path", CODE_ROWS + AS_WRITTEN_ROWS, ids=lambda p: str(p.relative_to(WOMD)))
 def test_paper_row_config_trains_a_step_on_the_real_womd_sample(config_path: Path, tmp_path: Path, womd_dir: Path):
-    """Every paper-row config as it stands (paper size, its loss, optimizer and dropout) takes a training step
-    on the real sample and checkpoints it; the U-Nets of over 100 GMACs a forward at the small preset, the rest
-    of their config kept (three steps of ofmpnet_ulstm at paper size take 4 minutes on 2 cores)."""
+    """Every paper-row config of both recipes as it stands (paper size, its loss, optimizer and dropout) takes a
+    training step on the real sample and checkpoints it, at a batch of 1 (the as-written global batch of 1
+    on one process); the U-Nets of over 100 GMACs a forward at the small preset, the rest of their config
+    kept (three steps of ofmpnet_ulstm at paper size take 4 minutes on 2 cores)."""
     records = str(womd_dir / "motion_data_one_example.tfrecord")
     slow_models = ("ofmpnet_ulstm", "ofmpnet_ulstm_h", "ofmpnet_r2attu", "ofmpnet_r2attu_h")
     slow = load_run_config(config_path).model.name in slow_models

@@ -1,0 +1,10 @@
+# Paper row "LSTM", trained as the paper writes (../../womd_as_written.yaml). The code
+# recipe's is ../ofmpnet_lstm.yaml, with the same model (tests/test_train.py checks).
+extends: ../../womd_as_written.yaml
+name: womd_as_written_ofmpnet_lstm
+model:
+  name: ofmpnet_lstm
+  overrides:
+    # the history flow F_h as two channels (x, y) (ofmpnet.tex:176, 185); the code config:
+    # dxdy_speed, ours (dx, dy and log(1 + speed))
+    history_flow_features: dxdy

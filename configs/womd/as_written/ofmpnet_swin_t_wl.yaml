@@ -1,0 +1,18 @@
+# Paper row "Swin-T-WL", trained as the paper writes (../../womd_as_written.yaml). The code
+# recipe's is ../ofmpnet_swin_t_wl.yaml, with the same model (tests/test_train.py checks).
+# Swin-T-WL: the time-weighted flow loss, w_k = k normalised to mean 1 (as ../ofmpnet_swin_t_wl.yaml;
+# the paper's w_t is in a blank figure, ofmpnet.tex:259-267). lambda_F is re-measured as the base's
+# (the paper gives none, ofmpnet.tex:288: a reconstruction): at a zero flow prediction on the real
+# WOMD sample the code row's flow term (x9) is 249.5 times this one's unweighted, so 250 (not
+# 4.5 x 52: the later waypoints, weighted most, hold fewer cells with flow).
+extends: ../../womd_as_written.yaml
+name: womd_as_written_ofmpnet_swin_t_wl
+model:
+  name: ofmpnet_swin_t
+  overrides:
+    # the history flow F_h as two channels (x, y) (ofmpnet.tex:176, 185); the code config:
+    # dxdy_speed, ours (dx, dy and log(1 + speed))
+    history_flow_features: dxdy
+loss:
+  time_weighting: linear
+  flow_weight: 250.0

@@ -1,0 +1,8 @@
+# Paper row "UNext-H", trained as the paper writes (../../womd_as_written.yaml). The code
+# recipe's is ../ofmpnet_unext_h.yaml, with the same model (tests/test_train.py checks).
+extends: ../../womd_as_written.yaml
+name: womd_as_written_ofmpnet_unext_h
+model:
+  name: ofmpnet_unext_h
+  overrides:
+    dropout: 0.1  # as ../ofmpnet_unext_h.yaml
