@@ -416,7 +416,7 @@ AS_WRITTEN_ROWS = sorted((Path(__file__).resolve().parents[1] / "configs" / "wom
 
 def _bilinear_backward_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     """out(x, y) = image at (x + dx(x, y), y + dy(x, y)), bilinear between the four cells around that
-    point, 0 outside the grid: F o image for a backward flow (ofmpnet.tex:175, 273-276). image [B, H, W],
+    point, 0 outside the grid: F o image for a backward flow (ofmpnet.tex:176, 273-276). image [B, H, W],
     flow [B, 2, H, W] (dx along the width x, dy along the height y), by the corners' weights, not by
     grid_sample."""
     batch, height, width = image.shape
