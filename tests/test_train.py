@@ -199,10 +199,11 @@ WOMD = REPO / "configs" / "womd"
 CODE_ROWS = sorted(WOMD.glob("*.yaml"))
 AS_WRITTEN_ROWS = sorted((WOMD / "as_written").glob("*.yaml"))
 # What an as-written row may set otherwise than its code row: the switches of configs/womd_as_written.yaml
-# (docs/recipes.md), the Swin rows' history flow and the name.
+# (docs/recipes.md), the Swin rows' history flow and Swin-T's depths, and the name.
 AS_WRITTEN_SWITCHES = {
     "name", "data.batch_size", "data.batch_size_scope", "optimizer.name", "loss.occupancy_loss", "loss.flow_mask",
     "loss.flow_average", "loss.trace", "loss.flow_weight", "model.overrides.history_flow_features",
+    "model.overrides.depths",
 }
 # The paper rows (README's table) that both recipes cover; configs/womd/ofmpnet_r2attu_h.yaml is not a row.
 PAPER_ROWS = ("ofmpnet_swin_t", "ofmpnet_swin_t_wl", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm",
@@ -223,7 +224,8 @@ def _flat(mapping: dict, prefix: str = "") -> dict:
 def test_every_paper_row_has_an_as_written_twin_that_differs_by_the_switches_alone():
     """configs/womd/as_written/<row>.yaml for each of the nine rows, the same run as configs/womd/<row>.yaml but
     for the switches: model, preset, dropout, schedule, epochs, time weights and every other key agree. The
-    Swin-family rows take the paper's 2-channel history flow, the U-Nets (which take 2 channels) do not."""
+    Swin-family rows take the paper's 2-channel history flow and Swin-T's depths 2-2-6, the U-Nets (which take
+    2 channels) neither."""
     assert [path.stem for path in AS_WRITTEN_ROWS] == sorted(PAPER_ROWS)
     for row in PAPER_ROWS:
         code = _flat(load_run_config(WOMD / f"{row}.yaml").to_dict())
@@ -236,6 +238,7 @@ def test_every_paper_row_has_an_as_written_twin_that_differs_by_the_switches_alo
                                                       "global")
         swin = written["model.name"] in ("ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm")
         assert written.get("model.overrides.history_flow_features") == ("dxdy" if swin else None), row
+        assert written.get("model.overrides.depths") == ([2, 2, 6] if swin else None), row
         weighting = "linear" if row.endswith("_wl") else "none"
         assert written["loss.time_weighting"] == code["loss.time_weighting"] == weighting, row
 
