@@ -27,8 +27,9 @@ import numpy as np
 import torch
 
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.errors import ConfigError
 from ofmpnet.extrapolation import constant_velocity_prediction
-from ofmpnet.grids import SceneBatch, SdcFrame, build_grids, stack_padded
+from ofmpnet.grids import AGENT_TYPES, SceneBatch, SdcFrame, build_grids, stack_padded
 from ofmpnet.task import TaskConfig
 
 # Channels of `ModelInputs.road_map`, in order.
@@ -50,8 +51,35 @@ AGENT_TYPE_CHANNELS = ("vehicle", "pedestrian", "cyclist")
 CONSTANT_VELOCITY_CHANNELS = ("occupancy", "flow_dx", "flow_dy")
 # Channels of `ModelInputs.history_occupancy`.
 HISTORY_OCCUPANCY_CHANNELS = ("vehicles", "pedestrians_and_cyclists")
-# Output of every model: [B, K, OUTPUT_CHANNELS, H, W].
+# Output of every model: [B, K, C x OUTPUT_CHANNELS, H, W] for its C `output_classes`, class-major: class c's
+# channels at 4c..4c+3, the vehicles' (the challenge's class, always first) at 0..3.
 OUTPUT_CHANNELS = ("observed_occupancy_logit", "occluded_occupancy_logit", "flow_dx", "flow_dy")
+# The classes a model predicts by default: the challenge's.
+VEHICLES_ONLY = ("vehicles",)
+
+
+def check_output_classes(classes: Sequence[str]) -> tuple[str, ...]:
+    """`classes` as a tuple, checked to name agent types of `grids.AGENT_TYPES`, each once, vehicles first (so
+    that the output's first channels are always the challenge's); a ConfigError naming `output_classes`
+    otherwise."""
+    names = tuple(classes) if not isinstance(classes, str) else (classes,)
+    unknown = [name for name in names if name not in AGENT_TYPES]
+    if unknown or not names or names[0] != "vehicles" or len(set(names)) != len(names):
+        raise ConfigError(f"output_classes must list classes of {list(AGENT_TYPES)}, vehicles first, each once; "
+                          f"got {list(names)}")
+    return names
+
+
+def class_output(output: torch.Tensor, index: int) -> torch.Tensor:
+    """A model's output [B, K, 4 C, H, W] -> class `index`'s [B, K, 4, H, W] (index 0: the vehicles)."""
+    channels = len(OUTPUT_CHANNELS)
+    return output[:, :, index * channels: (index + 1) * channels]
+
+
+def vehicle_output(output: torch.Tensor) -> torch.Tensor:
+    """The vehicles' [B, K, 4, H, W] of a model's output: what the challenge's metrics, submissions, pictures
+    and exported graphs take."""
+    return class_output(output, 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,19 +104,21 @@ class FeatureConfig:
 
 class TensorFields:
     """Base of the dataclasses of tensors that share a leading batch axis (`ModelInputs`,
-    `samples.Targets`): moved, pinned and concatenated field by field."""
+    `samples.Targets`): moved, pinned and concatenated field by field; an optional field left None stays None."""
 
     def map(self, function: Callable[[torch.Tensor], torch.Tensor]) -> Self:
         """The same dataclass with `function` applied to each tensor field."""
-        return type(self)(**{field.name: function(getattr(self, field.name)) for field in dataclasses.fields(self)})
+        return type(self)(**{field.name: None if (value := getattr(self, field.name)) is None else function(value)
+                             for field in dataclasses.fields(self)})
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Self:
         return self.map(lambda tensor: tensor.to(device, non_blocking=non_blocking))
 
     @classmethod
     def cat(cls, parts: Sequence[Self]) -> Self:
-        """The parts joined along their batch axis."""
-        return cls(**{field.name: torch.cat([getattr(part, field.name) for part in parts])
+        """The parts joined along their batch axis (a field that the first part leaves None stays None)."""
+        return cls(**{field.name: None if getattr(parts[0], field.name) is None
+                      else torch.cat([getattr(part, field.name) for part in parts])
                       for field in dataclasses.fields(cls)})
 
 

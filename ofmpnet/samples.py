@@ -32,19 +32,28 @@ import torch
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data.scene import Scene
 from ofmpnet.data.shards import Tagged
-from ofmpnet.features import FeatureConfig, ModelInputs, TensorFields, build_inputs
+from ofmpnet.features import VEHICLES_ONLY, FeatureConfig, ModelInputs, TensorFields, build_inputs, check_output_classes
 from ofmpnet.grids import Grids, build_grids, waypoint_key
 from ofmpnet.task import TaskConfig
 
 logger = logging.getLogger(__name__)
 
-# The grids `Targets` are made of: Waymo's waypoint grids of vehicles.
-WAYPOINT_KEYS = {
-    "observed": waypoint_key("observed_occupancy"),
-    "occluded": waypoint_key("occluded_occupancy"),
-    "flow_origin": waypoint_key("flow_origin_occupancy"),
-    "flow": waypoint_key("flow"),
+# The Targets field of each of Waymo's waypoint grids.
+_TARGET_GRIDS = {
+    "observed": "observed_occupancy",
+    "occluded": "occluded_occupancy",
+    "flow_origin": "flow_origin_occupancy",
+    "flow": "flow",
 }
+
+
+def waypoint_keys(agents: str = "vehicles") -> dict[str, str]:
+    """The waypoint grids that one class's targets are made of, by Targets field: `waypoint/<agents>/...`."""
+    return {name: waypoint_key(grid, agents) for name, grid in _TARGET_GRIDS.items()}
+
+
+# The grids of the vehicles' targets (the challenge's class).
+WAYPOINT_KEYS = waypoint_keys()
 
 
 @dataclasses.dataclass
@@ -53,30 +62,52 @@ class Targets(TensorFields):
 
     - observed, occluded [B, K, H, W]: occupancy of currently observed / occluded vehicles (0 or 1);
     - flow_origin [B, K, H, W]: occupancy of all vehicles one waypoint earlier (what the flow warps);
-    - flow [B, K, 2, H, W]: backward flow (dx, dy) in grid cells, zero where no vehicle is.
+    - flow [B, K, 2, H, W]: backward flow (dx, dy) in grid cells, zero where no vehicle is;
+    - other_observed, other_occluded, other_flow_origin [B, C - 1, K, H, W], other_flow [B, C - 1, K, 2, H, W]:
+      the same of the classes after the vehicles (`build_targets`' `classes[1:]`), in their order; None
+      where only vehicles were asked for. `for_class(c)` gives class c's as a Targets of their own.
     """
 
     observed: torch.Tensor
     occluded: torch.Tensor
     flow_origin: torch.Tensor
     flow: torch.Tensor
+    other_observed: torch.Tensor | None = None
+    other_occluded: torch.Tensor | None = None
+    other_flow_origin: torch.Tensor | None = None
+    other_flow: torch.Tensor | None = None
 
     @classmethod
-    def from_grids(cls, grids: Grids, device: torch.device | str | None = None) -> Targets:
-        """From grids holding the `WAYPOINT_KEYS`: [B, K, H, W, C] grids -> Targets."""
-        def get(name: str) -> torch.Tensor:
-            return grids[WAYPOINT_KEYS[name]].to(device=device, dtype=torch.float32)
+    def from_grids(cls, grids: Grids, device: torch.device | str | None = None,
+                   classes: Sequence[str] = VEHICLES_ONLY) -> Targets:
+        """From grids holding the `waypoint_keys` of every class of `classes` (vehicles first):
+        [B, K, H, W, C] grids -> Targets."""
+        def class_fields(agents: str) -> tuple[torch.Tensor, ...]:
+            keys = waypoint_keys(agents)
+            get = lambda name: grids[keys[name]].to(device=device, dtype=torch.float32)  # noqa: E731
+            return (get("observed")[..., 0], get("occluded")[..., 0], get("flow_origin")[..., 0],
+                    get("flow").movedim(-1, 2).contiguous())
 
-        return cls(
-            observed=get("observed")[..., 0],
-            occluded=get("occluded")[..., 0],
-            flow_origin=get("flow_origin")[..., 0],
-            flow=get("flow").movedim(-1, 2).contiguous(),
-        )
+        others = [class_fields(agents) for agents in check_output_classes(classes)[1:]]
+        return cls(*class_fields("vehicles"), *(torch.stack(parts, dim=1) for parts in zip(*others)))
+
+    @property
+    def num_classes(self) -> int:
+        """How many classes these targets hold, the vehicles included."""
+        return 1 + (0 if self.other_flow is None else self.other_flow.shape[1])
+
+    def for_class(self, index: int) -> Targets:
+        """Class `index`'s targets (0: the vehicles) in the vehicle fields, with no other classes."""
+        if index == 0:
+            return Targets(self.observed, self.occluded, self.flow_origin, self.flow)
+        if not 0 < index < self.num_classes:
+            raise IndexError(f"class {index} of targets that hold {self.num_classes}")
+        return Targets(self.other_observed[:, index - 1], self.other_occluded[:, index - 1],
+                       self.other_flow_origin[:, index - 1], self.other_flow[:, index - 1])
 
     def truth_grids(self) -> dict[str, torch.Tensor]:
-        """The metrics' truth layout: observed, occluded and flow-origin occupancy [B, K, H, W, 1], flow
-        [B, K, H, W, 2] (`metrics.TRUE_KEYS`)."""
+        """The metrics' truth layout of the vehicles: observed, occluded and flow-origin occupancy
+        [B, K, H, W, 1], flow [B, K, H, W, 2] (`metrics.TRUE_KEYS`)."""
         return {
             "observed_occupancy": self.observed[..., None],
             "occluded_occupancy": self.occluded[..., None],
@@ -85,9 +116,12 @@ class Targets(TensorFields):
         }
 
 
-def build_targets(scenes: Scene | Sequence[Scene], task: TaskConfig) -> Targets:
-    """The Targets of a batch of scenes at `task`: Waymo's waypoint grids, rendered once."""
-    return Targets.from_grids(build_grids(scenes, task, keys=WAYPOINT_KEYS.values()))
+def build_targets(scenes: Scene | Sequence[Scene], task: TaskConfig,
+                  classes: Sequence[str] = VEHICLES_ONLY) -> Targets:
+    """The Targets of a batch of scenes at `task` for `classes` (vehicles first): Waymo's waypoint grids,
+    rendered once; only the classes asked for are rendered."""
+    keys = [key for agents in check_output_classes(classes) for key in waypoint_keys(agents).values()]
+    return Targets.from_grids(build_grids(scenes, task, keys=keys), classes=classes)
 
 
 @dataclasses.dataclass
@@ -122,13 +156,15 @@ class Batch:
                                    targets=None if self.targets is None else function(self.targets))
 
 
-def build_sample(scenes: Scene | Sequence[Scene], config: FeatureConfig, with_targets: bool = True) -> Batch:
-    """The Batch of some scenes at `config`: the model inputs and, `with_targets`, the training targets."""
+def build_sample(scenes: Scene | Sequence[Scene], config: FeatureConfig, with_targets: bool = True,
+                 classes: Sequence[str] = VEHICLES_ONLY) -> Batch:
+    """The Batch of some scenes at `config`: the model inputs and, `with_targets`, the training targets of
+    `classes` (a model's `output_classes`)."""
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
     return Batch(
         scenario_ids=[scene.scenario_id for scene in scenes],
         inputs=build_inputs(scenes, config),
-        targets=build_targets(scenes, config.task) if with_targets else None,
+        targets=build_targets(scenes, config.task, classes) if with_targets else None,
     )
 
 
@@ -153,21 +189,26 @@ def collate(items: Sequence[Batch | Tagged]) -> Batch:
 @dataclasses.dataclass(frozen=True)
 class SampleBuilder:
     """Scene -> its `Batch` of one at `config` (picklable: it runs in DataLoader workers), the transform
-    that `SceneShards` is handed. `with_targets=False` skips the targets (prediction)."""
+    that `SceneShards` is handed. `with_targets=False` skips the targets (prediction); `classes`: those the
+    targets hold (a model's `output_classes`)."""
 
     config: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
     with_targets: bool = True
+    classes: tuple[str, ...] = VEHICLES_ONLY
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "classes", check_output_classes(self.classes))
 
     def __call__(self, scene: Scene) -> Batch:
-        return build_sample(scene, self.config, self.with_targets)
+        return build_sample(scene, self.config, self.with_targets, self.classes)
 
 
 # Fields `SampleCache` bit-packs (0/1 values); the others stay float32. zlib then shrinks the mostly-zero
 # flows far below float16 or int8 (which would not be exact: flows have fractional cells): a challenge-config
 # sample of a simulated scene is 34-47 KB against 42 MB of float32, and reads back bit for bit in ~10 ms.
-_CACHE_FORMAT = 3
+_CACHE_FORMAT = 4  # 4: the other classes' targets, when asked for
 _PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "agent_valid", "observed", "occluded",
-                            "flow_origin"})
+                            "flow_origin", "other_observed", "other_occluded", "other_flow_origin"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,6 +256,8 @@ def _encode_sample(sample: Batch) -> dict[str, np.ndarray]:
     arrays = {}
     for part in (sample.inputs, sample.targets):
         for field in dataclasses.fields(part):
+            if getattr(part, field.name) is None:  # an optional field not asked for: absent from the entry
+                continue
             array = getattr(part, field.name).numpy()
             arrays[f"{field.name}.shape"] = np.array(array.shape, dtype=np.int64)
             if field.name in _PACKED_FIELDS:
@@ -237,6 +280,7 @@ def _decode_sample(path: Path, scenario_id: str) -> Batch:
             return torch.from_numpy(array.astype(np.float32).reshape(shape)).to(dtype)
 
         def build(cls: type[TensorFields]) -> TensorFields:
-            return cls(**{field.name: tensor(field.name) for field in dataclasses.fields(cls)})
+            return cls(**{field.name: tensor(field.name) for field in dataclasses.fields(cls)
+                          if field.name in arrays or field.default is dataclasses.MISSING})
 
         return Batch([scenario_id], build(ModelInputs), build(Targets))

@@ -5,18 +5,31 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
 from torch.utils.data._utils.pin_memory import pin_memory
 
-from ofmpnet.data import SceneShards, write_scenes
+from ofmpnet.data import SceneShards, read_scenes, write_scenes
 from ofmpnet.data.random_scenes import random_scene
-from ofmpnet.features import FeatureConfig
+from ofmpnet.data.scene import TYPE_VEHICLE
+from ofmpnet.errors import ConfigError
+from ofmpnet.features import VEHICLES_ONLY, FeatureConfig
 from ofmpnet.grids import build_grids
-from ofmpnet.samples import WAYPOINT_KEYS, Batch, SampleBuilder, SampleCache, Targets, build_sample, collate
+from ofmpnet.samples import (
+    WAYPOINT_KEYS,
+    Batch,
+    SampleBuilder,
+    SampleCache,
+    Targets,
+    build_sample,
+    build_targets,
+    collate,
+)
 from ofmpnet.task import TaskConfig
 
+ALL_CLASSES = ("vehicles", "pedestrians", "cyclists")
 SMALL = FeatureConfig(TaskConfig(grid_height_cells=64, grid_width_cells=64, sdc_y_in_grid=48, sdc_x_in_grid=32),
                       input_height_cells=96, input_width_cells=96)
 
@@ -88,16 +101,26 @@ def test_real_womd_sample(womd_dir: Path):
     assert targets.observed.sum() > 0 and inputs.agent_valid.any()
 
 
+def _tensors(part) -> dict[str, torch.Tensor]:
+    """The tensor fields of ModelInputs or Targets, those left None out."""
+    return {name: value for name, value in vars(part).items() if value is not None}
+
+
+@pytest.mark.parametrize("classes", [VEHICLES_ONLY, ALL_CLASSES], ids=["vehicles", "all_classes"])
 def test_sample_cache_reads_back_bit_for_bit_and_rebuilds_bad_entries(
         tmp_path: Path, one_file: tuple[str, list[str]], monkeypatch: pytest.MonkeyPatch,
-        caplog: pytest.LogCaptureFixture):
+        caplog: pytest.LogCaptureFixture, classes: tuple[str, ...]):
+    """An entry holds what was built, the other classes' targets too where asked for (and only then)."""
     pattern, _ = one_file
-    scene = next(iter(SceneShards(pattern)))
-    cache = SampleCache(SampleBuilder(SMALL), str(tmp_path))
+    scene = next(scene for scene in SceneShards(pattern) if (scene.agent_type != TYPE_VEHICLE).any())
+    cache = SampleCache(SampleBuilder(SMALL, classes=classes), str(tmp_path))
     built = cache(scene)
+    assert built.targets.num_classes == len(classes)
+    if classes == ALL_CLASSES:
+        assert built.targets.other_observed.shape == (1, 2, 8, 64, 64) and built.targets.other_flow.any()
     entry = cache.path(scene.scenario_id)
     parts = (built.inputs, built.targets)
-    raw_bytes = sum(value.numel() * value.element_size() for part in parts for value in vars(part).values())
+    raw_bytes = sum(value.numel() * value.element_size() for part in parts for value in _tensors(part).values())
     assert entry.is_file() and entry.stat().st_size < raw_bytes / 20
 
     def no_build(self, scene):
@@ -108,7 +131,8 @@ def test_sample_cache_reads_back_bit_for_bit_and_rebuilds_bad_entries(
         read = cache(scene)
     assert read.scenario_ids == built.scenario_ids
     for original, copy in zip(parts, (read.inputs, read.targets)):
-        for name, value in vars(original).items():
+        assert _tensors(original).keys() == _tensors(copy).keys()
+        for name, value in _tensors(original).items():
             assert torch.equal(value, getattr(copy, name)) and value.dtype == getattr(copy, name).dtype, name
 
     entry.write_bytes(b"not an npz")
@@ -117,6 +141,8 @@ def test_sample_cache_reads_back_bit_for_bit_and_rebuilds_bad_entries(
     assert "rebuilding cached sample" in caplog.text
     assert torch.equal(rebuilt.targets.flow, built.targets.flow)
     assert SampleCache(SampleBuilder(FeatureConfig()), str(tmp_path)).path(scene.scenario_id).parent != entry.parent
+    other = ALL_CLASSES if classes == VEHICLES_ONLY else VEHICLES_ONLY
+    assert SampleCache(SampleBuilder(SMALL, classes=other), str(tmp_path)).path(scene.scenario_id) != entry
 
 
 def test_a_builder_can_leave_out_the_targets(one_file: tuple[str, list[str]]):
@@ -125,3 +151,44 @@ def test_a_builder_can_leave_out_the_targets(one_file: tuple[str, list[str]]):
     batch = collate([SampleBuilder(SMALL, with_targets=False)(scene)] * 2)
     assert batch.targets is None and batch.scenario_ids == [ids[0]] * 2
     assert torch.equal(batch.inputs.agents[0], build_sample(scene, SMALL).inputs.agents[0])
+
+
+def test_targets_of_every_class_are_waymos_reference_grids(womd_dir: Path):
+    """Targets of all three classes of the real sample at the challenge config: each class's (`for_class`)
+    equal Waymo's `waypoint/<class>/*` grids cell for cell, in the order asked for; the vehicles' fields are
+    those of vehicles-only targets."""
+    (scene,) = read_scenes(womd_dir / "motion_data_one_example.tfrecord")
+    task = TaskConfig.from_textproto(womd_dir / "challenge_config.textproto")
+    golden = np.load(womd_dir / "golden" / "one_example_challenge_grids.npz")
+    order = ("vehicles", "cyclists", "pedestrians")
+    targets = build_targets(scene, task, order)
+    assert targets.num_classes == 3 and targets.other_flow.shape == (1, 2, 8, 2, 256, 256)
+    for index, agents in enumerate(order):
+        mine = targets.for_class(index)
+        for field, grid in (("observed", "observed_occupancy"), ("occluded", "occluded_occupancy"),
+                            ("flow_origin", "flow_origin_occupancy")):
+            np.testing.assert_array_equal(getattr(mine, field)[0].numpy(), golden[f"waypoint/{agents}/{grid}"][..., 0],
+                                          err_msg=f"{agents} {field}")
+        np.testing.assert_array_equal(mine.flow[0].movedim(1, -1).numpy(), golden[f"waypoint/{agents}/flow"],
+                                      err_msg=f"{agents} flow")
+        assert mine.observed.sum() > 0 and mine.flow.abs().sum() > 0, agents  # the comparison sees occupancy
+    vehicles = build_targets(scene, task)
+    assert vehicles.num_classes == 1 and vehicles.other_observed is None
+    assert all(torch.equal(getattr(vehicles, name), getattr(targets, name))
+               for name in ("observed", "occluded", "flow_origin", "flow"))
+
+
+def test_classes_are_checked_and_collate_keeps_the_other_classes(one_file: tuple[str, list[str]]):
+    pattern, _ = one_file
+    for wrong in (("pedestrians",), ("vehicles", "vehicles"), ("vehicles", "trucks")):
+        with pytest.raises(ConfigError, match="output_classes"):
+            SampleBuilder(SMALL, classes=wrong)
+    scenes = list(SceneShards(pattern))[:3]
+    batch = collate([SampleBuilder(SMALL, classes=ALL_CLASSES)(scene) for scene in scenes])
+    at_once = build_sample(scenes, SMALL, classes=ALL_CLASSES)
+    assert batch.targets.other_flow.shape == (3, 2, 8, 2, 64, 64)
+    for name in ("other_observed", "other_occluded", "other_flow_origin", "other_flow", "flow"):
+        assert torch.equal(getattr(batch.targets, name), getattr(at_once.targets, name)), name
+    moved = batch.to("cpu").targets
+    assert torch.equal(moved.other_flow, batch.targets.other_flow)
+    assert collate([SampleBuilder(SMALL)(scenes[0])]).targets.other_flow is None
