@@ -11,7 +11,7 @@ grid are left to the agent encoder of the models that have one.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -19,8 +19,10 @@ from torch import nn
 from ofmpnet.features import (
     HISTORY_OCCUPANCY_CHANNELS,
     ROAD_MAP_CHANNELS,
+    VEHICLES_ONLY,
     FeatureConfig,
     ModelInputs,
+    check_output_classes,
 )
 from ofmpnet.task import TaskConfig
 
@@ -29,11 +31,14 @@ FRAME_CHANNELS = len(HISTORY_OCCUPANCY_CHANNELS) + 2 + len(ROAD_MAP_CHANNELS)
 
 
 class OccupancyFlowModel(nn.Module):
-    """Base of every model: holds the `FeatureConfig` it was built for and makes matching inputs."""
+    """Base of every model: holds the `FeatureConfig` it was built for and the `output_classes` it predicts
+    (agent types of `grids.AGENT_TYPES`, vehicles first: its output is [B, K, 4 x classes, H, W], class-major,
+    `features.OUTPUT_CHANNELS`), and makes matching inputs."""
 
-    def __init__(self, feature_config: FeatureConfig) -> None:
+    def __init__(self, feature_config: FeatureConfig, output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
         super().__init__()
         self.feature_config = feature_config
+        self.output_classes = check_output_classes(output_classes)
 
     @property
     def num_waypoints(self) -> int:

@@ -20,18 +20,25 @@ grids, so it runs wherever a learned model does.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 
-from ofmpnet.features import FeatureConfig, ModelInputs
+from ofmpnet.features import VEHICLES_ONLY, FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel, build, output_window
 from ofmpnet.models.registry import register_model
 
 
 class ConstantVelocityGrid(OccupancyFlowModel):
-    """Moves every currently occupied vehicle cell along its history flow, one flow per waypoint."""
+    """Moves every currently occupied vehicle cell along its history flow, one flow per waypoint; it predicts
+    the vehicles only (`output_classes` naming another class is refused)."""
 
-    def __init__(self, feature_config: FeatureConfig, eps: float = 1e-4) -> None:
-        super().__init__(feature_config)
+    def __init__(self, feature_config: FeatureConfig, eps: float = 1e-4,
+                 output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
+        super().__init__(feature_config, output_classes)
+        if self.output_classes != VEHICLES_ONLY:
+            raise ValueError(f"the constant-velocity baseline moves the vehicles' cells only: output_classes must "
+                             f"be {list(VEHICLES_ONLY)}, not {list(self.output_classes)}")
         self.eps = eps
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:

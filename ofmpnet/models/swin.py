@@ -46,11 +46,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ofmpnet.features import HISTORY_OCCUPANCY_CHANNELS, ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
+from ofmpnet.features import (
+    HISTORY_OCCUPANCY_CHANNELS,
+    ROAD_MAP_CHANNELS,
+    VEHICLES_ONLY,
+    FeatureConfig,
+    ModelInputs,
+    vehicle_output,
+)
 from ofmpnet.models.base import OccupancyFlowModel, build, output_window
 from ofmpnet.models.layers.attention import WaypointCrossAttention
 from ofmpnet.models.layers.convlstm import ConvLSTM
 from ofmpnet.models.layers.deformable import FlowGuidedDeformableAttention
+from ofmpnet.models.layers.heads import join_classes
 from ofmpnet.models.layers.present import FLOW_SPREAD_CELLS, PresentSkip
 from ofmpnet.models.layers.resize import bilinear
 from ofmpnet.models.layers.swin import PatchEmbed, SwinStage
@@ -197,13 +205,16 @@ def _upsample(x: torch.Tensor) -> torch.Tensor:
 
 
 class OutputBranch(nn.Module):
-    """Stride 4 -> 1 for two output channels: 2x upsampling, a 3x3 conv, and a 3x3 conv to 2 x 4
-    channels shuffled into 2x2 sub-pixels (the full-resolution map is never convolved)."""
+    """Stride 4 -> 1 for two output channels of each of `num_classes` classes: 2x upsampling, a 3x3 conv, and a
+    3x3 conv to 2 x 4 channels a class shuffled into 2x2 sub-pixels (the full-resolution map is never
+    convolved)."""
 
-    def __init__(self, in_channels: int, channels: int) -> None:
+    def __init__(self, in_channels: int, channels: int, num_classes: int = 1) -> None:
         super().__init__()
         self.conv = WaypointConv(_conv(in_channels, channels))
-        self.out = WaypointConv(nn.Sequential(nn.Conv2d(channels, 2 * 4, 3, padding=1), nn.PixelShuffle(2)))
+        self.out = WaypointConv(
+            nn.Sequential(nn.Conv2d(channels, 2 * 4 * num_classes, 3, padding=1), nn.PixelShuffle(2))
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(self.conv(_upsample(x)))
@@ -228,7 +239,8 @@ def _waypoint_block(in_channels: int, out_channels: int, recurrent: bool) -> nn.
 
 
 class PyramidDecoder(nn.Module):
-    """Per-waypoint tokens [B, K, C, h, w] at stride 16 and the encoder's skips -> [B, K, 4, 16h, 16w].
+    """Per-waypoint tokens [B, K, C, h, w] at stride 16 and the encoder's skips -> [B, K, 4 N, 16h, 16w] for
+    `num_classes` N (class-major, `layers.heads.join_classes`).
 
     A block at stride 16 (`first`); upsampling, the stride-8 skip (per-waypoint projection), a 3D conv across
     waypoints and a block at stride 8 (`conv_8`); upsampling, the stride-4 skip, a 3D conv across waypoints and
@@ -240,6 +252,7 @@ class PyramidDecoder(nn.Module):
 
     def __init__(
         self, dim: int, skip_channels: Sequence[int], channels: Sequence[int], num_waypoints: int, recurrent: bool,
+        num_classes: int = 1,
     ) -> None:
         super().__init__()
         flow_skip, skip_4, skip_8 = skip_channels
@@ -252,8 +265,8 @@ class PyramidDecoder(nn.Module):
         self.conv_8 = _waypoint_block(c16, c8, recurrent)
         self.conv_4 = WaypointConv(_conv(c8, c4))
         self.flow_skip = SkipProjection(flow_skip, c4, num_waypoints)
-        self.occupancy = OutputBranch(c4, c2)
-        self.flow = OutputBranch(c4, c2)
+        self.occupancy = OutputBranch(c4, c2, num_classes)
+        self.flow = OutputBranch(c4, c2, num_classes)
 
     def forward(self, x: torch.Tensor, skips: Sequence[torch.Tensor]) -> torch.Tensor:
         flow_skip, skip_4, skip_8 = skips
@@ -262,12 +275,13 @@ class PyramidDecoder(nn.Module):
                                          (skip_4, self.skip_4, self.mix_4, self.conv_4)):
             x = _upsample(x) + project(skip)
             x = conv(x if mix is None else mix(x))
-        return torch.cat([self.occupancy(x), self.flow(x + self.flow_skip(flow_skip))], dim=2)
+        return join_classes(self.occupancy(x), self.flow(x + self.flow_skip(flow_skip)))
 
 
 class OFMPNetSwin(OccupancyFlowModel):
     """OFMPNet: Swin encoder, flow-guided deformable attention, agent cross-attention per waypoint,
-    pyramid decoder (module docstring). Returns [B, K, 4, H, W]."""
+    pyramid decoder (module docstring). Returns [B, K, 4 N, H, W] for its N `output_classes`; the present
+    and extrapolated skips act on the vehicles' channels (0..3) alone."""
 
     def __init__(
         self, feature_config: FeatureConfig, embed_dim: int = 96, depths: Sequence[int] = (2, 2, 2),
@@ -279,8 +293,9 @@ class OFMPNetSwin(OccupancyFlowModel):
         recurrent: bool = False, present_skip: bool = False, extrapolated_skip: bool = False, dropout: float = 0.1,
         trajectory_encoder: str = "attention", recurrent_cross_attention: bool = False,
         flow_spread_cells: int = FLOW_SPREAD_CELLS, history_flow_features: str = "dxdy_speed",
+        output_classes: Sequence[str] = VEHICLES_ONLY,
     ) -> None:
-        super().__init__(feature_config)
+        super().__init__(feature_config, output_classes)
         if len(depths) != 3:
             raise ValueError("the decoder takes skips at strides 4 and 8 and tokens at 16: three stages")
         if extrapolated_skip and not present_skip:
@@ -308,7 +323,8 @@ class OFMPNetSwin(OccupancyFlowModel):
             k, dim, dim, cross_attn_dim, cross_attn_heads, cross_attn_hidden, cross_attn_eps, dropout,
             recurrent_cross_attention,
         )
-        self.decoder = PyramidDecoder(dim, (flow_channels, skip_4, skip_8), decoder_channels, k, recurrent)
+        self.decoder = PyramidDecoder(dim, (flow_channels, skip_4, skip_8), decoder_channels, k, recurrent,
+                                      len(self.output_classes))
         # Without the extrapolation, zero at the start: the network begins as it would without the skip.
         self.present = PresentSkip(feature_config, extrapolated_skip, flow_spread_cells) if present_skip else None
 
@@ -325,8 +341,12 @@ class OFMPNetSwin(OccupancyFlowModel):
         if self.present is None:
             return output
         logits, flow = self.present(inputs)
-        flow = output[:, :, 2:] if flow is None else output[:, :, 2:] + flow
-        return torch.cat([output[:, :, :1] + logits[:, :, None], output[:, :, 1:2], flow], dim=2)
+        vehicles = vehicle_output(output)
+        flow = vehicles[:, :, 2:] if flow is None else vehicles[:, :, 2:] + flow
+        skipped = torch.cat([vehicles[:, :, :1] + logits[:, :, None], vehicles[:, :, 1:2], flow], dim=2)
+        if len(self.output_classes) == 1:
+            return skipped
+        return torch.cat([skipped, output[:, :, vehicles.shape[2]:]], dim=2)  # the other classes' as decoded
 
 
 _PRESETS = {

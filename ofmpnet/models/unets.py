@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ofmpnet.features import FeatureConfig, ModelInputs
+from ofmpnet.features import VEHICLES_ONLY, FeatureConfig, ModelInputs
 from ofmpnet.models.base import FRAME_CHANNELS, OccupancyFlowModel, build, grid_sequence, grid_stack, stacked_channels
 from ofmpnet.models.layers.convlstm import ConvLSTM
 from ofmpnet.models.layers.heads import ChannelHeads, make_head
@@ -60,14 +60,15 @@ class UNetLSTM(OccupancyFlowModel):
     def __init__(
         self, feature_config: FeatureConfig, widths: Sequence[int] = (64, 128, 256, 512),
         recurrent_levels: Sequence[int] = (1, 3), separate_heads: bool = False,
+        output_classes: Sequence[str] = VEHICLES_ONLY,
     ) -> None:
-        super().__init__(feature_config)
+        super().__init__(feature_config, output_classes)
         self.encoder = UNetEncoder(FRAME_CHANNELS, widths)
         self.recurrent = nn.ModuleDict(
             {str(level): ConvLSTM(widths[level], widths[level]) for level in recurrent_levels}
         )
         self.decoder = UNetDecoder(widths)
-        self.head = make_head(separate_heads, widths[0], self.num_waypoints)
+        self.head = make_head(separate_heads, widths[0], self.num_waypoints, len(self.output_classes))
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         frames = grid_sequence(inputs, self.feature_config)
@@ -87,15 +88,16 @@ class R2AttUNet(OccupancyFlowModel):
 
     def __init__(
         self, feature_config: FeatureConfig, widths: Sequence[int] = (64, 128, 256, 512, 1024), steps: int = 2,
-        separate_heads: bool = False, sliced_heads: bool = True,
+        separate_heads: bool = False, sliced_heads: bool = True, output_classes: Sequence[str] = VEHICLES_ONLY,
     ) -> None:
-        super().__init__(feature_config)
+        super().__init__(feature_config, output_classes)
         block = functools.partial(RRCNNBlock, steps=steps)
         self.encoder = UNetEncoder(stacked_channels(feature_config), widths, block)
         self.decoder = UNetDecoder(widths, block, gated=True)
+        classes = len(self.output_classes)
         self.head = (
-            ChannelHeads(widths[0], self.num_waypoints, sliced_heads) if separate_heads
-            else make_head(False, widths[0], self.num_waypoints)
+            ChannelHeads(widths[0], self.num_waypoints, sliced_heads, classes) if separate_heads
+            else make_head(False, widths[0], self.num_waypoints, classes)
         )
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
@@ -114,9 +116,9 @@ class UNeXt(OccupancyFlowModel):
     def __init__(
         self, feature_config: FeatureConfig, conv_widths: Sequence[int] = (64, 128, 256),
         token_widths: Sequence[int] = (512, 512), separate_heads: bool = True, dropout: float = 0.0,
-        drop_path: float = 0.0,
+        drop_path: float = 0.0, output_classes: Sequence[str] = VEHICLES_ONLY,
     ) -> None:
-        super().__init__(feature_config)
+        super().__init__(feature_config, output_classes)
         ins = [stacked_channels(feature_config), *conv_widths[:-1]]
         self.conv_stages = nn.ModuleList(conv_bn_relu(i, o) for i, o in zip(ins, conv_widths))
         ins = [conv_widths[-1], *token_widths[:-1]]
@@ -133,7 +135,7 @@ class UNeXt(OccupancyFlowModel):
             for i in range(len(widths) - 1)
         )
         self.final = conv_bn_relu(conv_widths[0], conv_widths[0])
-        self.head = make_head(separate_heads, conv_widths[0], self.num_waypoints)
+        self.head = make_head(separate_heads, conv_widths[0], self.num_waypoints, len(self.output_classes))
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         x = grid_stack(inputs, self.feature_config)

@@ -13,7 +13,8 @@ from ofmpnet.features import OUTPUT_CHANNELS
 
 
 def _check_model(model: nn.Module, batch_size: int = 2) -> torch.Tensor:
-    """Forward and backward on `example_inputs` in training mode: output [B, K, 4, H, W], float32 and
+    """Forward and backward on `example_inputs` in training mode: output [B, K, 4 C, H, W] (C = the model's
+    `output_classes`), float32 and
     finite; a random-projection backward giving every trainable parameter a finite, non-zero gradient (dead
     weights fail; a parameter-free model such as `cv` has none to check); equal outputs in eval mode twice.
     Returns the training-mode output."""
@@ -23,7 +24,7 @@ def _check_model(model: nn.Module, batch_size: int = 2) -> torch.Tensor:
     model.train()
     out = model(inputs)
     grid = (task.grid_height_cells, task.grid_width_cells)
-    assert out.shape == (batch_size, task.num_waypoints, len(OUTPUT_CHANNELS), *grid)
+    assert out.shape == (batch_size, task.num_waypoints, len(OUTPUT_CHANNELS) * len(model.output_classes), *grid)
     assert out.dtype == torch.float32
     assert torch.isfinite(out).all()
     trainable = [(name, p) for name, p in model.named_parameters() if p.requires_grad]

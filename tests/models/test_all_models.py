@@ -13,6 +13,8 @@ import torch
 from ofmpnet import models
 from ofmpnet.cli import main
 from ofmpnet.data.random_scenes import random_scene
+from ofmpnet.errors import ConfigError
+from ofmpnet.features import vehicle_output
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.samples import build_sample
@@ -73,6 +75,63 @@ def test_learns_on_a_fixed_batch(name, simulated_batch):
         history.append(total.item())
     assert all(torch.isfinite(torch.tensor(history)))
     assert min(history[-3:]) < 0.8 * history[0], history
+
+
+ALL_CLASSES = ("vehicles", "pedestrians", "cyclists")
+LEARNED = [name for name in MODELS if name != "cv"]
+# The state dict of each model at the small preset before models took `output_classes`: (entries, elements).
+STATE_AT_SMALL = {
+    "ofmpnet_ca_lstm": (216, 2071752), "ofmpnet_lstm": (212, 2038472), "ofmpnet_r2attu": (224, 2473274),
+    "ofmpnet_r2attu_h": (260, 2478143), "ofmpnet_swin_t": (216, 1522920), "ofmpnet_ulstm": (108, 1794241),
+    "ofmpnet_ulstm_h": (122, 1798979), "ofmpnet_unext": (98, 611960), "ofmpnet_unext_h": (112, 616698),
+}
+
+
+def _reached(model: torch.nn.Module, output: torch.Tensor) -> set[str]:
+    """The parameters that a random projection of `output` gives a non-zero gradient."""
+    model.zero_grad()
+    generator = torch.Generator().manual_seed(1)
+    (output * torch.randn(output.shape, generator=generator)).sum().backward(retain_graph=True)
+    return {name for name, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+
+
+@pytest.mark.parametrize("name", LEARNED)
+def test_predicts_every_class_asked_for_and_the_vehicles_as_before(name, check_model):
+    """`output_classes` of all three: [B, K, 12, H, W] passing the model check, the vehicles' channels 0..3
+    reached by the parameters that reach a default model's output; the default keeps its state dict (as
+    before the option: entries and elements) and the 3-class model has the same entries."""
+    default = _build(name)
+    torch.manual_seed(0)
+    model = models.create(name, preset="small", output_classes=list(ALL_CLASSES))
+    assert default.output_classes == ("vehicles",) and model.output_classes == ALL_CLASSES
+    state = default.state_dict()
+    assert (len(state), sum(value.numel() for value in state.values())) == STATE_AT_SMALL[name]
+    assert model.state_dict().keys() == state.keys()
+    out = check_model(model, batch_size=1)
+    assert out.shape[2] == 12
+    model.train(), default.train()
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(0))
+    out = model(inputs)
+    assert _reached(model, vehicle_output(out)) == _reached(default, default(inputs))
+
+
+def test_the_skips_act_on_the_vehicles_alone():
+    """Swin-T's present and extrapolated skips add to the vehicles' channels: the other classes' are the
+    decoder's alone, untouched by the skip's parameters."""
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
+                          output_classes=list(ALL_CLASSES))
+    out = model(model.example_inputs(1, generator=torch.Generator().manual_seed(0)))
+    skip = {f"present.{name}" for name, _ in model.present.named_parameters()}
+    assert skip <= _reached(model, vehicle_output(out))
+    assert not skip & _reached(model, out[:, :, 4:])
+
+
+def test_cv_refuses_other_classes():
+    with pytest.raises(ConfigError, match="vehicles"):
+        models.create("cv", preset="small", output_classes=["vehicles", "pedestrians"])
+    with pytest.raises(ConfigError, match="output_classes"):
+        models.create("ofmpnet_unext", preset="small", output_classes=["pedestrians", "vehicles"])
 
 
 def test_models_command_table(capsys):

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from ofmpnet import models
 from ofmpnet.features import OUTPUT_CHANNELS
-from ofmpnet.models.layers.heads import ChannelHeads
+from ofmpnet.models.layers.heads import ChannelHeads, join_classes, make_head
 from ofmpnet.models.layers.recurrent_conv import RecurrentConv
 from ofmpnet.models.layers.resize import bilinear
 from ofmpnet.models.layers.shifted_mlp import ShiftedMLPBlock, shift_groups
@@ -51,6 +51,40 @@ def test_channel_heads_are_separate(sliced):
         for channel, (name, head) in enumerate(heads.heads.items()):
             part = shared[:, 8 * channel: 8 * channel + 8] if sliced else shared
             assert torch.equal(heads(x)[:, :, channel], head(part))
+
+
+def test_join_classes_puts_each_classs_occupancy_and_flow_side_by_side():
+    occupancy = torch.arange(6.0).view(1, 1, 6, 1, 1)  # class c's pair at 2c, 2c + 1
+    assert join_classes(occupancy, occupancy + 10).flatten().tolist() == [0, 1, 10, 11, 2, 3, 12, 13, 4, 5, 14, 15]
+
+
+def _rows_reached(output: torch.Tensor, conv: torch.nn.Conv2d) -> list[int]:
+    """The output rows of `conv` whose weights a random projection of `output` gives a gradient."""
+    conv.zero_grad()
+    (output * torch.randn(output.shape)).sum().backward(retain_graph=True)
+    return (conv.weight.grad.abs().flatten(1).sum(1) > 0).nonzero().flatten().tolist()
+
+
+@pytest.mark.parametrize("head", ["channel_sliced", "channel", "separate", "joint"])
+def test_heads_of_three_classes_give_class_c_channels_4c_to_4c_plus_3(head):
+    """Output channel 4c + j of waypoint k comes from the last conv's rows of (k, c, j): the head of output
+    channel j (ChannelHeads), the occupancy or the flow head (SeparateHeads), or the joint conv."""
+    torch.manual_seed(0)
+    k, n = 8, 3
+    module = {"channel_sliced": lambda: ChannelHeads(6, k, True, n), "channel": lambda: ChannelHeads(6, k, False, n),
+              "separate": lambda: make_head(True, 6, k, n), "joint": lambda: make_head(False, 6, k, n)}[head]()
+    out = module(torch.randn(2, 6, 5, 5))
+    assert out.shape == (2, k, 4 * n, 5, 5)
+    for c in range(n):
+        for j, name in enumerate(OUTPUT_CHANNELS):
+            part = out[:, 3:4, 4 * c + j]  # waypoint 3
+            if head.startswith("channel"):
+                conv, row = module.heads[name][-1], 3 * n + c
+            elif head == "separate":
+                conv, row = (module.occupancy if j < 2 else module.flow)[-1], 3 * 2 * n + 2 * c + j % 2
+            else:
+                conv, row = module.conv, 3 * 4 * n + 4 * c + j
+            assert _rows_reached(part, conv) == [row], (c, name)
 
 
 def test_shifted_mlp_dropout_and_drop_path_act_on_the_residual_branch():
