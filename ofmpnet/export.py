@@ -2,11 +2,12 @@
 
     path = export_onnx(model, "model.onnx")                      # batch 1
     path = export_onnx(model, "model.onnx", dynamic_batch=True)  # any batch
-    output = run_onnx(onnx_session(path), inputs)                # [B, K, 4, H, W] float32, as model(inputs)
+    output = run_onnx(onnx_session(path), inputs)                # [B, K, 4, H, W] float32: the vehicles'
 
 The graph (ONNX opset OPSET, made by torch's dynamo exporter) has one input per `ModelInputs` field, named
 after it and in field order (INPUT_NAMES: agent_valid is bool, the others float32), and one output,
-OUTPUT_NAME, the model's output [B, K, 4, H, W] float32. The model is exported in eval mode. Before the
+OUTPUT_NAME, the vehicles' output [B, K, 4, H, W] float32 (`features.vehicle_output`: a model of several
+`output_classes` is exported for the challenge's class). The model is exported in eval mode. Before the
 file lands, onnx.checker checks it and ONNX Runtime runs it on the model's example inputs against the model
 in fp32 (with `dynamic_batch`, at two batch sizes): the largest absolute difference must be at most
 TOLERANCE.
@@ -33,7 +34,7 @@ from torch import nn
 
 from ofmpnet.atomic import atomic_path
 from ofmpnet.errors import ExportError
-from ofmpnet.features import ModelInputs
+from ofmpnet.features import ModelInputs, vehicle_output
 from ofmpnet.models.base import OccupancyFlowModel
 
 if TYPE_CHECKING:
@@ -75,15 +76,15 @@ def _quiet_exporter() -> Iterator[None]:
 
 
 class _FieldInputs(nn.Module):
-    """The model taking ModelInputs' fields as separate tensors: an ONNX graph's inputs are named tensors,
-    not a dataclass."""
+    """The model taking ModelInputs' fields as separate tensors (an ONNX graph's inputs are named tensors,
+    not a dataclass) and giving the vehicles' output."""
 
     def __init__(self, model: OccupancyFlowModel) -> None:
         super().__init__()
         self.model = model
 
     def forward(self, *fields: torch.Tensor) -> torch.Tensor:
-        return self.model(ModelInputs(*fields))
+        return vehicle_output(self.model(ModelInputs(*fields)))
 
 
 def export_onnx(model: OccupancyFlowModel, path: str | os.PathLike, batch_size: int = 1,
@@ -144,8 +145,8 @@ def run_onnx(session: onnxruntime.InferenceSession, inputs: ModelInputs) -> torc
 
 def onnxruntime_difference(session: onnxruntime.InferenceSession, model: OccupancyFlowModel,
                            inputs: ModelInputs) -> float:
-    """Largest |ONNX Runtime - torch fp32| over the output of a batch: the session against `model` (in its
-    current mode; eval mode is the export's)."""
+    """Largest |ONNX Runtime - torch fp32| over the output of a batch: the session against `model`'s vehicle
+    output (in its current mode; eval mode is the export's)."""
     with torch.inference_mode():
-        expected = model(inputs).float().cpu()
+        expected = vehicle_output(model(inputs)).float().cpu()
     return (run_onnx(session, inputs) - expected).abs().max().item()

@@ -30,7 +30,7 @@ from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec
 from ofmpnet.data.shards import SceneShards
 from ofmpnet.errors import CheckpointError, ConfigError, WorkerError
-from ofmpnet.features import FeatureConfig, ModelInputs
+from ofmpnet.features import FeatureConfig, ModelInputs, vehicle_output
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.samples import Batch, SampleBuilder, collate
 
@@ -122,9 +122,10 @@ def load_model(source: str | os.PathLike, *, preset: str = "paper",
 
 
 def to_predictions(output: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Model output [B, K, 4, H, W] (logits, flow) -> the metrics' prediction grids, float32: observed and
-    occluded occupancy probabilities [B, K, H, W, 1] and flow [B, K, H, W, 2]."""
-    output = output.float()
+    """Model output [B, K, 4 C, H, W] (logits, flow of C classes) -> the metrics' prediction grids of the
+    vehicles (the challenge's class), float32: observed and occluded occupancy probabilities [B, K, H, W, 1]
+    and flow [B, K, H, W, 2]."""
+    output = vehicle_output(output).float()
     probabilities = torch.sigmoid(output[:, :, :2])
     return {
         "observed_occupancy": probabilities[:, :, 0, ..., None],
@@ -140,7 +141,8 @@ class Predictor:
     """A model made ready to predict: eval mode, `inference_mode`, and with `precision="bf16"` bf16 autocast
     (on CPUs with AMX-BF16 and on GPUs, ~1.5x faster; the output stays float32), with `compile`
     `torch.compile` (CPU inductor needs gcc). Called on ModelInputs (moved to the model's device), it
-    returns the float32 output [B, K, 4, H, W]."""
+    returns the float32 output [B, K, 4 C, H, W] of the model's C `output_classes` (`to_predictions` takes
+    the vehicles')."""
 
     def __init__(self, model: OccupancyFlowModel, precision: str = "fp32", compile: bool = False) -> None:
         if precision not in PRECISIONS:

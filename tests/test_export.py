@@ -14,7 +14,15 @@ from ofmpnet import export, models
 from ofmpnet.cli import main
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import ExportError
-from ofmpnet.export import INPUT_NAMES, OUTPUT_NAME, TOLERANCE, export_onnx, onnx_session, onnxruntime_difference
+from ofmpnet.export import (
+    INPUT_NAMES,
+    OUTPUT_NAME,
+    TOLERANCE,
+    export_onnx,
+    onnx_session,
+    onnxruntime_difference,
+    run_onnx,
+)
 from ofmpnet.features import build_inputs
 from ofmpnet.inference import load_model
 
@@ -51,6 +59,19 @@ def test_every_registered_model_exports_and_agrees_in_onnxruntime(name, onnx, tm
     difference = onnxruntime_difference(onnx_session(path), model, inputs)
     print(f"{name}: max |onnxruntime - torch| = {difference:.2e}")
     assert difference <= TOLERANCE
+
+
+def test_a_model_of_three_classes_exports_its_vehicles_output(onnx, tmp_path):
+    """The graph of a [B, K, 12, H, W] model gives the vehicles' [B, K, 4, H, W], channels 0..3 of the model's."""
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_unext", preset="small", output_classes=["vehicles", "pedestrians", "cyclists"])
+    path = export_onnx(model.eval(), tmp_path / "three.onnx", optimize=False)
+    (output,) = onnx.load(path).graph.output
+    assert _dims(output) == [1, model.num_waypoints, 4, *model.output_size]
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        expected = model(inputs)[:, :, :4]
+    assert (run_onnx(onnx_session(path), inputs) - expected).abs().max() <= TOLERANCE
 
 
 def test_a_dynamic_batch_export_of_a_checkpoint_agrees_on_real_womd_scenes(onnx, womd_dir, small_checkpoint,

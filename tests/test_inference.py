@@ -6,15 +6,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from ofmpnet import models
 from ofmpnet.cli import main
+from ofmpnet.data import read_scenes
 from ofmpnet.errors import ConfigError
 from ofmpnet.evaluate import evaluate_models
 from ofmpnet.inference import Predictor, load_model, predict, to_predictions
-from ofmpnet.metrics import METRICS
+from ofmpnet.metrics import METRIC_NAMES, METRICS, compute_metrics
+from ofmpnet.samples import SampleBuilder
 
 
 def test_fp32_is_the_models_own_output_and_bf16_is_close_in_float32():
@@ -52,3 +55,49 @@ def test_the_commands_take_the_precision(sim_dataset: Path, small_checkpoint: Pa
     (row,) = json.loads((tmp_path / "metrics.json").read_text())
     expected = evaluate_models([small_checkpoint], data, precision="bf16")[0]
     assert all(row[metric.key] == expected[metric.key] for metric in METRICS)
+
+
+ALL_CLASSES = ["vehicles", "pedestrians", "cyclists"]
+
+
+def _vehicle_predictions(output: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The metrics' grids of channels 0..3 of an output, by hand."""
+    return {"observed_occupancy": torch.sigmoid(output[:, :, 0])[..., None],
+            "occluded_occupancy": torch.sigmoid(output[:, :, 1])[..., None],
+            "flow": output[:, :, 2:4].movedim(2, -1)}
+
+
+def test_a_model_of_three_classes_reloads_predicts_and_evaluates_its_vehicles(sim_dataset: Path, tmp_path: Path):
+    """A checkpoint of a 3-class model reloads as one (its overrides), and `to_predictions`, `predict` and
+    `evaluate_models` take the vehicles' channels 0..3 of its [B, K, 12, H, W] output."""
+    torch.manual_seed(0)
+    overrides = {"output_classes": ALL_CLASSES}
+    model = models.create("ofmpnet_unext", preset="small", **overrides).eval()
+    path = tmp_path / "three.ckpt"
+    torch.save({"state_dict": {f"model.{key}": value for key, value in model.state_dict().items()},
+                "hyper_parameters": {"model": {"name": "ofmpnet_unext", "preset": "small", "overrides": overrides}}},
+               path)
+    loaded = load_model(path)
+    assert list(loaded.output_classes) == ALL_CLASSES
+    inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        output = model(inputs)
+    assert output.shape[2] == 12 and not torch.equal(output[:, :, 2:4], output[:, :, 6:8])
+    expected = _vehicle_predictions(output)
+    for predictions in (to_predictions(output), predict(loaded, inputs)):
+        assert predictions.keys() == expected.keys()
+        assert all(torch.equal(predictions[key], expected[key]) for key in expected)
+
+    records = sorted((sim_dataset / "tf_example" / "validation").iterdir())
+    (row,) = evaluate_models([path], records, preset="small")
+    builder = SampleBuilder(model.feature_config)
+    singles = []
+    for scene in read_scenes(records):
+        sample = builder(scene)
+        with torch.no_grad():
+            scene_output = model(sample.inputs)
+        singles.append(compute_metrics(sample.targets.truth_grids(), _vehicle_predictions(scene_output),
+                                       model.feature_config.task))
+    for name in METRIC_NAMES:
+        mean = float(np.mean([single[name] for single in singles]))
+        assert row[name] == pytest.approx(mean, rel=1e-5, abs=1e-7), name
