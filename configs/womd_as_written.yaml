@@ -4,6 +4,14 @@
 # cites the paper and says what womd.yaml (the code) does instead. docs/recipes.md tables the switches.
 extends: womd.yaml
 name: womd_as_written
+model:
+  overrides:
+    # The loss summed over "K: all classes" (ofmpnet.tex:286-288), WOD's vehicles, pedestrians and cyclists
+    # (ofmpnet.tex:352): the model predicts each class's occupancy and flow and the loss sums each class's
+    # terms, with the same lambdas; metrics, submissions and exports take the vehicles'. womd.yaml: vehicles
+    # only, as the code (core/losses/loss.py:125-149 reads the vehicles' grids alone). The row configs'
+    # model.overrides merge over this one (run_config._merge), so every row predicts the three.
+    output_classes: [vehicles, pedestrians, cyclists]
 data:
   # "15 epochs on 6 Tesla V100 with a batch size of 3" (ofmpnet.tex:388), read as 3 a GPU, 18 in all; the
   # global batch, divided by the number of processes (which must divide it). womd.yaml: 3 per device, as
@@ -33,7 +41,5 @@ loss:
   occluded_weight: 1000.0
   flow_weight: 52.0
   trace_weight: 1000.0
-  # Not yet: the sum over all classes ("K: all classes", ofmpnet.tex:286-288) needs per-class model
-  # outputs; both recipes train vehicles only (the code's, loss.py:125-149) until one more key here.
 optimizer:
   name: adam             # "We use Adam optimizer" (ofmpnet.tex:387); womd.yaml: NAdam, as the code (tools/train.py:138)

@@ -6,6 +6,11 @@ vehicles), the loss is
     lambda_O * (occ(observed) + occ(occluded)) + lambda_F * flow + lambda_W * trace
         + lambda_I * iou(observed) + lambda_T * iou(trace)
 
+For a model of several `output_classes` (output [B, K, 4 C, H, W], class-major) and Targets of as many
+classes, each term is that sum over the classes, each class's computed as the vehicles' above (on its own
+grids: "all vehicles" below reads "all agents of the class"), as the paper sums over "K: all classes"
+(ofmpnet.tex:284-288).
+
 - occ: `occupancy_loss="focal_bce"` (the default), per-cell sigmoid focal loss (alpha, gamma) plus binary
   cross-entropy, as the original code (core/losses/loss.py:204-223); "bce", the binary cross-entropy
   alone, as the paper writes (ofmpnet.tex:253-257). Averaged over cells and waypoints;
@@ -36,8 +41,8 @@ vehicles), the loss is
 
 Under DDP the means over cells are the global batch's when every rank holds as many scenes, except the
 flow's mean over masked cells, whose count differs between ranks: training passes the global count
-(`OccupancyFlowLoss.flow_cells`, summed over the ranks). The "grid" average divides by a number of cells
-that is the same on every rank, so it needs no global count (`flow_cells` is None).
+(`OccupancyFlowLoss.flow_cells`, per class and waypoint, summed over the ranks). The "grid" average divides
+by a number of cells that is the same on every rank, so it needs no global count (`flow_cells` is None).
 
 Everything is computed in float32 (autocast off) and stays finite for empty scenes: no flow cells,
 no occupancy.
@@ -52,6 +57,8 @@ import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 
+from ofmpnet.errors import ConfigError
+from ofmpnet.features import OUTPUT_CHANNELS, class_output
 from ofmpnet.samples import Targets
 from ofmpnet.task import check_fields, one_of, within
 
@@ -226,48 +233,69 @@ def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor, over_ranks: bool = False
 
 
 class OccupancyFlowLoss(torch.nn.Module):
-    """`loss(output [B, K, 4, H, W], targets) -> dict` of the weighted terms "observed", "occluded",
-    "flow", "trace", those IoU terms whose weight is not zero ("observed_iou", "trace_iou"), and their sum
-    "total" (each a scalar tensor). Under DDP, training passes the global batch's `flow_cells` and
-    `over_ranks=True`, so that the ranks' mean gradient is that of one process holding the global batch
-    (the means over cells need every rank to hold the same number of scenes, as the planned DDP epochs do)."""
+    """`loss(output [B, K, 4 C, H, W], targets of C classes) -> dict` of the weighted terms "observed",
+    "occluded", "flow", "trace", those IoU terms whose weight is not zero ("observed_iou", "trace_iou"), each
+    summed over the C classes, and their sum "total" (each a scalar tensor). Under DDP, training passes the
+    global batch's `flow_cells` and `over_ranks=True`, so that the ranks' mean gradient is that of one process
+    holding the global batch (the means over cells need every rank to hold the same number of scenes, as the
+    planned DDP epochs do)."""
 
     def __init__(self, config: LossConfig | None = None) -> None:
         super().__init__()
         self.config = config or LossConfig()
 
     def flow_cells(self, targets: Targets) -> torch.Tensor | None:
-        """[K] float32: the sum of the flow mask per waypoint over this batch, which DDP sums over the ranks
-        for `forward`'s `flow_cells`; None for `flow_average="grid"`, whose divisor (the cells) is the same
-        on every rank, so that no global count is needed."""
+        """[C K] float32: the sum of the flow mask per class (class-major) and waypoint over this batch, which
+        DDP sums over the ranks for `forward`'s `flow_cells` ([K] for the vehicles alone); None for
+        `flow_average="grid"`, whose divisor (the cells) is the same on every rank, so that no global count is
+        needed."""
         if self.config.flow_average == "grid":
             return None
-        return flow_mask(targets, self.config.flow_mask).sum(dim=(0, 2, 3))
+        return torch.cat([flow_mask(targets.for_class(index), self.config.flow_mask).sum(dim=(0, 2, 3))
+                          for index in range(targets.num_classes)])
 
     def forward(self, output: torch.Tensor, targets: Targets, flow_cells: torch.Tensor | None = None,
                 over_ranks: bool = False) -> dict[str, torch.Tensor]:
-        """`flow_cells`: the `cell_counts` of `masked_flow_l1` (ignored by the "grid" average); `over_ranks`:
-        that of `soft_iou_loss` (a collective: every rank must call with it together)."""
-        c = self.config
+        """`flow_cells`: `flow_cells`' layout, the `cell_counts` of `masked_flow_l1` of each class (ignored by
+        the "grid" average); `over_ranks`: that of `soft_iou_loss` (a collective: every rank must call with it
+        together)."""
+        classes = targets.num_classes
+        if output.shape[2] != classes * len(OUTPUT_CHANNELS):
+            raise ConfigError(f"the model output has {output.shape[2]} channels a waypoint, {len(OUTPUT_CHANNELS)} "
+                              f"for each class, but the targets hold {classes} class(es): build the targets for "
+                              f"the model's output_classes (SampleBuilder(classes=model.output_classes))")
+        counts = None if flow_cells is None else flow_cells.view(classes, -1)
         with torch.autocast(output.device.type, enabled=False):
             output = output.float()
-            weights, mask = c.time_weights(output.shape[1], output.device), flow_mask(targets, c.flow_mask)
-            if c.flow_average == "grid":
-                flow = grid_flow_l1(output[:, :, 2:], targets.flow, weights, mask)
-            else:
-                flow = masked_flow_l1(output[:, :, 2:], targets.flow, weights, flow_cells, mask)
-            grounded = flow_grounded(output, targets, c.trace)
-            terms = {
-                "observed": c.observed_weight * occupancy_xe(output[:, :, 0], targets.observed, c),
-                "occluded": c.occluded_weight * occupancy_xe(output[:, :, 1], targets.occluded, c),
-                "flow": c.flow_weight * flow,
-                "trace": c.trace_weight * trace_bce(*grounded),
-            }
-            if c.observed_iou_weight:
-                terms["observed_iou"] = c.observed_iou_weight * soft_iou_loss(
-                    torch.sigmoid(output[:, :, 0]), targets.observed, over_ranks
-                )
-            if c.trace_iou_weight:
-                terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*grounded, over_ranks)
+            terms: dict[str, torch.Tensor] = {}
+            for index in range(classes):
+                class_terms = self._class_terms(class_output(output, index), targets.for_class(index),
+                                                None if counts is None else counts[index], over_ranks)
+                for name, value in class_terms.items():
+                    terms[name] = terms[name] + value if name in terms else value
         terms["total"] = sum(terms.values())
+        return terms
+
+    def _class_terms(self, output: torch.Tensor, targets: Targets, flow_cells: torch.Tensor | None,
+                     over_ranks: bool) -> dict[str, torch.Tensor]:
+        """The weighted terms of one class: its output [B, K, 4, H, W] (float32) against its targets."""
+        c = self.config
+        weights, mask = c.time_weights(output.shape[1], output.device), flow_mask(targets, c.flow_mask)
+        if c.flow_average == "grid":
+            flow = grid_flow_l1(output[:, :, 2:], targets.flow, weights, mask)
+        else:
+            flow = masked_flow_l1(output[:, :, 2:], targets.flow, weights, flow_cells, mask)
+        grounded = flow_grounded(output, targets, c.trace)
+        terms = {
+            "observed": c.observed_weight * occupancy_xe(output[:, :, 0], targets.observed, c),
+            "occluded": c.occluded_weight * occupancy_xe(output[:, :, 1], targets.occluded, c),
+            "flow": c.flow_weight * flow,
+            "trace": c.trace_weight * trace_bce(*grounded),
+        }
+        if c.observed_iou_weight:
+            terms["observed_iou"] = c.observed_iou_weight * soft_iou_loss(
+                torch.sigmoid(output[:, :, 0]), targets.observed, over_ranks
+            )
+        if c.trace_iou_weight:
+            terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*grounded, over_ranks)
         return terms

@@ -457,7 +457,7 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
         raise error.located(None, "data") from None
     L.seed_everything(run.seed, workers=True, verbose=False)
     module = OccupancyFlowModule(run.to_dict())
-    builder = SampleBuilder(module.model.feature_config)
+    builder = SampleBuilder(module.model.feature_config, classes=module.model.output_classes)
     data = ShardDataModule(run, builder if run.data.cache is None else SampleCache(builder, run.data.cache))
     run_dir = run.run_dir
     checkpoints = run_dir / "checkpoints"

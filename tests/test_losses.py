@@ -21,6 +21,7 @@ from torchmetrics.functional.classification import binary_average_precision
 
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import ConfigError
+from ofmpnet.features import class_output, vehicle_output
 from ofmpnet.losses import (
     LossConfig,
     OccupancyFlowLoss,
@@ -434,61 +435,79 @@ def _bilinear_backward_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Te
     return out
 
 
-def _paper_loss(output: torch.Tensor, observed: torch.Tensor, occluded: torch.Tensor, flow: torch.Tensor,
-                current: torch.Tensor, lambdas: tuple[float, float, float], w: torch.Tensor) -> dict[str, float]:
-    """ofmpnet.tex:253-288 for vehicles, term by term, in float64, with explicit sums over t, x and y:
+def _paper_loss(output: torch.Tensor, classes: list[tuple[torch.Tensor, ...]], lambdas: tuple[float, float, float],
+                w: torch.Tensor) -> dict[str, float]:
+    """ofmpnet.tex:253-288, term by term, in float64, with explicit sums over the classes K, t, x and y:
 
         L_O = sum_t,x,y CE(Ohat_t, O_t), for the observed and for the occluded grid (ofmpnet.tex:255)
-        L_F = sum_t,x,y w_t |Fhat_t - F_t|_1 O_t, O_t the true occupancy of all vehicles (ofmpnet.tex:269)
+        L_F = sum_t,x,y w_t |Fhat_t - F_t|_1 O_t, O_t the true occupancy of all agents of the class (ofmpnet.tex:269)
         W_t = Fhat_t o W_{t-1}, W_0 = O_0 (ofmpnet.tex:275-277)
         L_W = sum_t,x,y H(W_t Ohat_t, O_t), Ohat_t = clip(Ohat_b + Ohat_c, 0, 1) (ofmpnet.tex:281)
-        L = 1 / (H W T_f) (lambda_O L_O + lambda_F L_F + lambda_W L_W) (ofmpnet.tex:286), averaged over scenes.
+        L = sum_K 1 / (H W T_f) (lambda_O L_O + lambda_F L_F + lambda_W L_W), "K: all classes" (ofmpnet.tex:286-288),
+            averaged over scenes.
 
-    `output` [B, T_f, 4, H, W] logits and flow; truth [B, T_f, H, W] (flow [B, T_f, 2, H, W]), `current` [B, H, W];
-    `w` [T_f]. H of a probability of 0 where O_t = 1 is infinite, so W_t Ohat_t is clamped to [1e-6, 1 - 1e-6]."""
+    `output` [B, T_f, 4 C, H, W]: class c's logits and flow at channels 4c..4c+3; `classes`: per class its truth
+    (observed, occluded [B, T_f, H, W], flow [B, T_f, 2, H, W], current O_0 [B, H, W]); `w` [T_f]. H of a
+    probability of 0 where O_t = 1 is infinite, so W_t Ohat_t is clamped to [1e-6, 1 - 1e-6]."""
     output = output.double()
     batch, steps, _, height, width = output.shape
     lambda_o, lambda_f, lambda_w = lambdas
     terms = {"observed": 0.0, "occluded": 0.0, "flow": 0.0, "trace": 0.0}
-    for b in range(batch):
-        warped = current[b : b + 1].double()  # W_0 = O_0
-        sums = dict.fromkeys(terms, 0.0)
-        for t in range(steps):
-            p_b, p_c = torch.sigmoid(output[b, t, 0]), torch.sigmoid(output[b, t, 1])
-            o_b, o_c = observed[b, t].double(), occluded[b, t].double()
-            o_all = torch.clamp(o_b + o_c, 0, 1)
-            sums["observed"] += float(-(o_b * torch.log(p_b) + (1 - o_b) * torch.log(1 - p_b)).sum())
-            sums["occluded"] += float(-(o_c * torch.log(p_c) + (1 - o_c) * torch.log(1 - p_c)).sum())
-            l1 = (output[b, t, 2] - flow[b, t, 0].double()).abs() + (output[b, t, 3] - flow[b, t, 1].double()).abs()
-            sums["flow"] += float(w[t]) * float((l1 * o_all).sum())
-            warped = _bilinear_backward_warp(warped, output[b : b + 1, t, 2:])  # W_t = Fhat_t o W_{t-1}
-            q = (warped[0] * torch.clamp(p_b + p_c, 0, 1)).clamp(1e-6, 1 - 1e-6)
-            sums["trace"] += float(-(o_all * torch.log(q) + (1 - o_all) * torch.log(1 - q)).sum())
-        cells = height * width * steps
-        for term, weight in (("observed", lambda_o), ("occluded", lambda_o), ("flow", lambda_f), ("trace", lambda_w)):
-            terms[term] += weight * sums[term] / cells / batch
+    for c, (observed, occluded, flow, current) in enumerate(classes):  # sum_K
+        mine = output[:, :, 4 * c: 4 * c + 4]
+        for b in range(batch):
+            warped = current[b : b + 1].double()  # W_0 = O_0
+            sums = dict.fromkeys(terms, 0.0)
+            for t in range(steps):
+                p_b, p_c = torch.sigmoid(mine[b, t, 0]), torch.sigmoid(mine[b, t, 1])
+                o_b, o_c = observed[b, t].double(), occluded[b, t].double()
+                o_all = torch.clamp(o_b + o_c, 0, 1)
+                sums["observed"] += float(-(o_b * torch.log(p_b) + (1 - o_b) * torch.log(1 - p_b)).sum())
+                sums["occluded"] += float(-(o_c * torch.log(p_c) + (1 - o_c) * torch.log(1 - p_c)).sum())
+                l1 = (mine[b, t, 2] - flow[b, t, 0].double()).abs() + (mine[b, t, 3] - flow[b, t, 1].double()).abs()
+                sums["flow"] += float(w[t]) * float((l1 * o_all).sum())
+                warped = _bilinear_backward_warp(warped, mine[b : b + 1, t, 2:])  # W_t = Fhat_t o W_{t-1}
+                q = (warped[0] * torch.clamp(p_b + p_c, 0, 1)).clamp(1e-6, 1 - 1e-6)
+                sums["trace"] += float(-(o_all * torch.log(q) + (1 - o_all) * torch.log(1 - q)).sum())
+            cells = height * width * steps
+            for term, weight in (("observed", lambda_o), ("occluded", lambda_o), ("flow", lambda_f),
+                                 ("trace", lambda_w)):
+                terms[term] += weight * sums[term] / cells / batch
     terms["total"] = sum(terms.values())
     return terms
 
 
+ALL_CLASSES = ("vehicles", "pedestrians", "cyclists")
+
+
 @pytest.fixture(scope="module")
-def golden_batch(womd_dir) -> tuple[torch.Tensor, Targets, torch.Tensor]:
-    """Waymo's reference grids of the real WOMD sample (not the project's rendering) twice, as a batch of 2,
-    with two predictions: random logits and flows, and a noisy copy of the truth (flows near the true ones,
-    so that the recursive warp carries occupancy); and the current occupancy O_0."""
+def golden_batch(womd_dir) -> tuple[torch.Tensor, Targets, list[torch.Tensor]]:
+    """Waymo's reference grids of the real WOMD sample (not the project's rendering) twice, as a batch of 2, for
+    the three classes (ALL_CLASSES), with two predictions [2, K, 12, 256, 256]: random logits and flows, and a
+    noisy copy of the truth (flows near the true ones, so that the recursive warp carries occupancy); and each
+    class's current occupancy O_0."""
     grids = np.load(womd_dir / "golden" / "one_example_challenge_grids.npz")
-    grid = lambda key: torch.from_numpy(grids[f"waypoint/vehicles/{key}"])[None].repeat(2, 1, 1, 1, 1)  # noqa: E731
-    targets = Targets(grid("observed_occupancy")[..., 0], grid("occluded_occupancy")[..., 0],
-                      grid("flow_origin_occupancy")[..., 0], grid("flow").movedim(-1, 2).contiguous())
-    current = torch.from_numpy(grids["timestep/vehicles/current_occupancy"][..., 0])[None].repeat(2, 1, 1)
+
+    def class_targets(agents: str) -> Targets:
+        grid = lambda key: torch.from_numpy(grids[f"waypoint/{agents}/{key}"])[None].repeat(2, 1, 1, 1, 1)  # noqa: E731
+        return Targets(grid("observed_occupancy")[..., 0], grid("occluded_occupancy")[..., 0],
+                       grid("flow_origin_occupancy")[..., 0], grid("flow").movedim(-1, 2).contiguous())
+
+    vehicles, *others = (class_targets(agents) for agents in ALL_CLASSES)
+    stacked = (torch.stack([getattr(other, name) for other in others], dim=1)
+               for name in ("observed", "occluded", "flow_origin", "flow"))
+    targets = Targets(vehicles.observed, vehicles.occluded, vehicles.flow_origin, vehicles.flow, *stacked)
+    currents = [torch.from_numpy(grids[f"timestep/{agents}/current_occupancy"][..., 0])[None].repeat(2, 1, 1)
+                for agents in ALL_CLASSES]
     generator = torch.Generator().manual_seed(0)
-    noise = torch.randn(2, K, 4, 256, 256, generator=generator)
-    output = torch.empty(2, K, 4, 256, 256)
-    output[0] = noise[0] * 4
-    output[1, :, 0] = 8 * targets.observed[1] - 4 + 2 * noise[1, :, 0]
-    output[1, :, 1] = 8 * targets.occluded[1] - 4 + 2 * noise[1, :, 1]
-    output[1, :, 2:] = targets.flow[1] + 0.5 * noise[1, :, 2:]
-    return output, targets, current
+    noise = torch.randn(2, K, 4 * len(ALL_CLASSES), 256, 256, generator=generator)
+    output = noise * 4
+    for c in range(len(ALL_CLASSES)):
+        truth, mine, jitter = targets.for_class(c), output[1, :, 4 * c: 4 * c + 4], noise[1, :, 4 * c: 4 * c + 4]
+        mine[:, 0] = 8 * truth.observed[1] - 4 + 2 * jitter[:, 0]
+        mine[:, 1] = 8 * truth.occluded[1] - 4 + 2 * jitter[:, 1]
+        mine[:, 2:] = truth.flow[1] + 0.5 * jitter[:, 2:]
+    return output, targets, currents
 
 
 _PAPER_TERMS: dict[tuple, dict[str, float]] = {}
@@ -497,18 +516,23 @@ _PAPER_TERMS: dict[tuple, dict[str, float]] = {}
 @pytest.mark.parametrize("config_path", AS_WRITTEN_ROWS, ids=lambda path: path.stem)
 def test_as_written_loss_is_the_papers_equations_on_the_real_womd_sample(config_path, golden_batch):
     """Every as-written config's loss, on Waymo's grids of the real sample, equals a direct transcription of
-    ofmpnet.tex:253-288 (`_paper_loss`), term by term, to float32 rounding; the largest relative difference
-    is printed. W_0 = O_0 is the flow origin of waypoint 1 (checked), the lambdas and w_t the config's."""
-    output, targets, current = golden_batch
-    assert torch.equal(targets.flow_origin[:, 0], current)  # what losses.py starts the recursion from
-    config = load_run_config(config_path).loss
+    ofmpnet.tex:253-288 (`_paper_loss`), summed over the classes (the config's model predicts all three), term
+    by term, to float32 rounding; the largest relative difference is printed. W_0 = O_0 is the flow origin of
+    waypoint 1 (checked, each class), the lambdas and w_t the config's."""
+    output, targets, currents = golden_batch
+    run = load_run_config(config_path)
+    assert tuple(run.model.overrides["output_classes"]) == ALL_CLASSES  # the sum over "K: all classes"
+    classes = [targets.for_class(c) for c in range(len(ALL_CLASSES))]
+    for truth, current in zip(classes, currents):
+        assert torch.equal(truth.flow_origin[:, 0], current)  # what losses.py starts the recursion from
+    config = run.loss
     assert config.observed_weight == config.occluded_weight  # the paper's one lambda_O
     ours = OccupancyFlowLoss(config)(output, targets)
     lambdas, weights = (config.observed_weight, config.flow_weight, config.trace_weight), config.time_weights(K)
-    key = (lambdas, tuple(weights.tolist()))  # the rows share two losses: each transcribed once (~20 s)
+    key = (lambdas, tuple(weights.tolist()))  # the rows share two losses: each transcribed once (~5 s)
     if key not in _PAPER_TERMS:
-        _PAPER_TERMS[key] = _paper_loss(output, targets.observed, targets.occluded, targets.flow, current, lambdas,
-                                        weights)
+        truths = [(truth.observed, truth.occluded, truth.flow, current) for truth, current in zip(classes, currents)]
+        _PAPER_TERMS[key] = _paper_loss(output, truths, lambdas, weights)
     paper = _PAPER_TERMS[key]
     differences = {term: abs(ours[term].item() - paper[term]) / abs(paper[term]) for term in paper}
     print(f"{config_path.stem}: largest relative difference to the paper's equations "
@@ -526,11 +550,12 @@ def test_as_written_loss_is_the_papers_equations_on_the_real_womd_sample(config_
 def test_the_recursive_trace_is_the_transcriptions_warp_in_float64(golden_batch):
     """losses.recursive_trace (grid_sample) and the transcription's own bilinear warp give the same W_t to
     1e-12 in float64 on the real sample's O_0 and the batch's flows."""
-    output, _, current = golden_batch
-    exact = recursive_trace(current.double(), output[:, :, 2:].double())
-    mine = current.double()
+    output, _, currents = golden_batch
+    flow = vehicle_output(output)[:, :, 2:]
+    exact = recursive_trace(currents[0].double(), flow.double())
+    mine = currents[0].double()
     for t in range(K):
-        mine = _bilinear_backward_warp(mine, output[:, t, 2:])
+        mine = _bilinear_backward_warp(mine, flow[:, t])
         assert (exact[:, t] - mine).abs().max() < 1e-12, t
 
 
@@ -538,7 +563,7 @@ def test_as_written_flow_weight_keeps_the_codes_balance_on_the_real_womd_sample(
     """The as-written lambda_F (configs/womd_as_written.yaml: 52, the WL row 250) is the code recipe's flow
     weight re-measured for the grid average: at a zero flow prediction on the real sample, each as-written
     row's flow term is within 2% of its code row's (configs/womd/<row>.yaml)."""
-    _, targets, _ = golden_batch
+    targets = golden_batch[1].for_class(0)  # the vehicles: the code recipe's class
     output = torch.zeros(2, K, 4, 256, 256)
     for path in AS_WRITTEN_ROWS:
         written = OccupancyFlowLoss(load_run_config(path).loss)(output, targets)["flow"].item()
@@ -643,3 +668,43 @@ def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_gl
                 assert apart > 1e-3, apart
                 assert ranks[0]["terms"]["observed_iou"] != pytest.approx(ranks[1]["terms"]["observed_iou"],
                                                                           rel=1e-2)
+
+
+def _three_classes(seed: int) -> tuple[torch.Tensor, Targets]:
+    """`_moving_boxes` of three seeds as the output [2, K, 12, H, W] and Targets of three classes."""
+    (output, vehicles), *others = (_moving_boxes(seed + c) for c in range(3))
+    stacked = (torch.stack([getattr(targets, name) for _, targets in others], dim=1)
+               for name in ("observed", "occluded", "flow_origin", "flow"))
+    targets = Targets(vehicles.observed, vehicles.occluded, vehicles.flow_origin, vehicles.flow, *stacked)
+    return torch.cat([output, *(part for part, _ in others)], dim=2), targets
+
+
+@pytest.mark.parametrize("name", DDP_CONFIGS)
+def test_the_loss_of_three_classes_is_the_sum_of_each_classs_loss(name):
+    """Each term over three classes is the sum of three single-class losses (each class's output channels
+    against its targets alone), for the code recipe's terms, the masked flow over occupied cells and the
+    paper's switches; the flow-cell counts are the classes' in turn, and passing them changes nothing on
+    one process."""
+    loss = OccupancyFlowLoss(DDP_CONFIGS[name])
+    output, targets = _three_classes(3)
+    together = loss(output, targets)
+    alone = [loss(class_output(output, c), targets.for_class(c)) for c in range(3)]
+    assert together.keys() == alone[0].keys()
+    for term in together:
+        expected = alone[0][term] + alone[1][term] + alone[2][term]
+        torch.testing.assert_close(together[term], expected, rtol=1e-6, atol=0, msg=term)
+    assert all(single["flow"] > 0 and single["trace"] > 0 for single in alone)
+    cells = loss.flow_cells(targets)
+    if cells is not None:
+        assert torch.equal(cells, torch.cat([loss.flow_cells(targets.for_class(c)) for c in range(3)]))
+        assert cells.shape == (3 * K,) and not torch.equal(cells[:K], cells[K: 2 * K])
+        assert torch.equal(loss(output, targets, cells)["flow"], together["flow"])
+
+
+def test_output_and_targets_of_other_numbers_of_classes_are_refused():
+    output, targets = _three_classes(3)
+    loss = OccupancyFlowLoss()
+    with pytest.raises(ConfigError, match="output_classes"):
+        loss(vehicle_output(output), targets)
+    with pytest.raises(ConfigError, match="output_classes"):
+        loss(output, targets.for_class(0))

@@ -21,7 +21,7 @@ from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.cli import main
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
-from ofmpnet.inference import load_model
+from ofmpnet.inference import load_model, model_from_checkpoint
 from ofmpnet.run_config import load_run_config, max_time_delta
 from ofmpnet.train import OccupancyFlowModule, logged, train
 
@@ -199,12 +199,13 @@ WOMD = REPO / "configs" / "womd"
 CODE_ROWS = sorted(WOMD.glob("*.yaml"))
 AS_WRITTEN_ROWS = sorted((WOMD / "as_written").glob("*.yaml"))
 # What an as-written row may set otherwise than its code row: the switches of configs/womd_as_written.yaml
-# (docs/recipes.md), the Swin rows' history flow and Swin-T's depths, and the name.
+# (docs/recipes.md: the three classes among them), the Swin rows' history flow and Swin-T's depths, and the name.
 AS_WRITTEN_SWITCHES = {
     "name", "data.batch_size", "data.batch_size_scope", "optimizer.name", "loss.occupancy_loss", "loss.flow_mask",
     "loss.flow_average", "loss.trace", "loss.flow_weight", "model.overrides.history_flow_features",
-    "model.overrides.depths",
+    "model.overrides.depths", "model.overrides.output_classes",
 }
+ALL_CLASSES = ["vehicles", "pedestrians", "cyclists"]
 # The paper rows (README's table) that both recipes cover; configs/womd/ofmpnet_r2attu_h.yaml is not a row.
 PAPER_ROWS = ("ofmpnet_swin_t", "ofmpnet_swin_t_wl", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm",
               "ofmpnet_ulstm_h", "ofmpnet_unext_h", "ofmpnet_unext", "ofmpnet_r2attu")
@@ -239,16 +240,18 @@ def test_every_paper_row_has_an_as_written_twin_that_differs_by_the_switches_alo
         swin = written["model.name"] in ("ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm")
         assert written.get("model.overrides.history_flow_features") == ("dxdy" if swin else None), row
         assert written.get("model.overrides.depths") == ([2, 2, 6] if swin else None), row
+        assert written["model.overrides.output_classes"] == ALL_CLASSES and "model.overrides.output_classes" not in code
         weighting = "linear" if row.endswith("_wl") else "none"
         assert written["loss.time_weighting"] == code["loss.time_weighting"] == weighting, row
 
 
 @pytest.mark.parametrize("config_path", CODE_ROWS + AS_WRITTEN_ROWS, ids=lambda p: str(p.relative_to(WOMD)))
 def test_paper_row_config_trains_a_step_on_the_real_womd_sample(config_path: Path, tmp_path: Path, womd_dir: Path):
-    """Every paper-row config of both recipes as it stands (paper size, its loss, optimizer and dropout) takes a
-    training step on the real sample and checkpoints it, at a batch of 1 (the as-written global batch of 1
-    on one process); the U-Nets of over 100 GMACs a forward at the small preset, the rest of their config
-    kept (three steps of ofmpnet_ulstm at paper size take 4 minutes on 2 cores)."""
+    """Every paper-row config of both recipes as it stands (paper size, its loss, optimizer and dropout; the
+    as-written ones predicting and summing the loss over the three classes) takes a training step on the real
+    sample and checkpoints it, at a batch of 1 (the as-written global batch of 1 on one process), and the
+    checkpoint reloads the model of its classes; the U-Nets of over 100 GMACs a forward at the small preset,
+    the rest of their config kept (three steps of ofmpnet_ulstm at paper size take 4 minutes on 2 cores)."""
     records = str(womd_dir / "motion_data_one_example.tfrecord")
     slow_models = ("ofmpnet_ulstm", "ofmpnet_ulstm_h", "ofmpnet_r2attu", "ofmpnet_r2attu_h")
     slow = load_run_config(config_path).model.name in slow_models
@@ -258,13 +261,18 @@ def test_paper_row_config_trains_a_step_on_the_real_womd_sample(config_path: Pat
         "trainer.progress_bar=false", *(["model.preset=small"] if slow else []),
     ])
     L.seed_everything(run.seed, verbose=False)  # as the trainer builds the module
-    start = OccupancyFlowModule(run.to_dict()).state_dict()
+    module = OccupancyFlowModule(run.to_dict())
+    as_written = config_path.parent.name == "as_written"
+    assert list(module.model.output_classes) == (ALL_CLASSES if as_written else ["vehicles"])  # the sum over classes
+    start = module.state_dict()
     train(run)
     losses = _losses(run.run_dir)
     assert sorted(losses) == [0] and 0 < losses[0] < float("inf")
-    state = _state(run.run_dir / "checkpoints" / "last.ckpt")
+    last = run.run_dir / "checkpoints" / "last.ckpt"
+    state = _state(last)
     assert state["global_step"] == 1
     assert any(not torch.equal(value, start[key]) for key, value in state["state_dict"].items()), "nothing moved"
+    assert model_from_checkpoint(read_checkpoint(last), last).output_classes == module.model.output_classes
 
 
 def _cli(*args: str, env: dict | None = None, **popen) -> subprocess.Popen:

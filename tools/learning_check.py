@@ -57,7 +57,7 @@ def main() -> None:
         model = models.create(name, preset="small", **overrides)
         if count_parameters(model) == 0:
             continue
-        batch = build_sample(scenes, model.feature_config)
+        batch = build_sample(scenes, model.feature_config, classes=model.output_classes)
         inputs, targets = batch.inputs, batch.targets
         loss_fn = OccupancyFlowLoss(loss_config)
         optimiser = OPTIMIZERS[optimizer](model.parameters(), lr=args.lr)
