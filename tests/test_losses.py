@@ -606,6 +606,20 @@ def _forward(model: torch.nn.Module, inputs: torch.Tensor) -> torch.Tensor:
     return model(inputs).unflatten(1, (K, 4))
 
 
+def _one_thread_loss(config: LossConfig, model: torch.nn.Module, inputs: torch.Tensor,
+                     targets: Targets) -> dict[str, torch.Tensor]:
+    """The loss terms of one process on one intra-op thread, with the gradient in `model`: whatever threads
+    the test process has (2 without xdist), the float sums then run in the order of the one-thread workers."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        terms = OccupancyFlowLoss(config)(_forward(model, inputs), targets)
+        terms["total"].backward()
+    finally:
+        torch.set_num_threads(threads)
+    return terms
+
+
 _DDP_LOSS_WORKER = textwrap.dedent("""
     import json, sys
     import torch, torch.distributed as dist
@@ -645,8 +659,7 @@ def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_gl
     outputs = two_gloo_workers(_DDP_LOSS_WORKER)
     for name, config in DDP_CONFIGS.items():
         model, inputs, targets = _global_batch()
-        single = OccupancyFlowLoss(config)(_forward(model, inputs), targets)
-        single["total"].backward()
+        single = _one_thread_loss(config, model, inputs, targets)  # the workers' one thread: the same rounding
         expected = torch.cat([p.grad.flatten() for p in model.parameters()])
         assert single["observed_iou"] > 0 and single["trace_iou"] > 0 and single["flow"] > 0
         for over_ranks in (True, False) if name == "code" else (True,):
