@@ -87,6 +87,8 @@ def grid_and_build(scene: Scene) -> None:
     for part in (sample.inputs, sample.targets):
         for field in dataclasses.fields(part):
             tensor = getattr(part, field.name)
+            if tensor is None:  # the other classes' targets, of a sample built for the vehicles alone
+                continue
             assert not tensor.is_floating_point() or torch.isfinite(tensor).all(), f"{field.name} is not finite"
 
 
