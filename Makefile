@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint fuzz demo bench protos clean
+.PHONY: install test lint fuzz demo bench dist protos clean
 
 install: $(STAMP)
 
@@ -37,12 +37,19 @@ demo: install
 bench: install
 	$(BIN)/python benchmarks/grids.py
 
-# Regenerates ofmpnet/protos/*_pb2.py in a venv of its own. grpcio-tools 1.74 emits protobuf 6.31
+# The sdist and the wheel into dist/, in build's isolated environment, and the metadata an index shows checked.
+# tests/test_wheel.py installs such a wheel into a fresh venv and runs the toolkit from a folder outside the clone.
+dist: install
+	rm -rf dist
+	$(BIN)/python -m build --outdir dist .
+	$(BIN)/twine check --strict dist/*
+
+# Regenerates src/ofmpnet/protos/*_pb2.py in a venv of its own. grpcio-tools 1.74 emits protobuf 6.31
 # gencode, which runs on every protobuf runtime from 6.31.1 on (the floor in pyproject.toml).
 protos:
 	test -x .protoc-venv/bin/python || $(PYTHON) -m venv .protoc-venv
 	.protoc-venv/bin/pip install -q "grpcio-tools==1.74.*"
-	.protoc-venv/bin/python -m grpc_tools.protoc -I. --python_out=. --pyi_out=. ofmpnet/protos/*.proto
+	.protoc-venv/bin/python -m grpc_tools.protoc -Isrc --python_out=src --pyi_out=src src/ofmpnet/protos/*.proto
 
 clean:
-	rm -rf $(VENV) .protoc-venv build *.egg-info
+	rm -rf $(VENV) .protoc-venv build dist src/*.egg-info

@@ -10,7 +10,7 @@ actor_only=True, sep_actors=False, fg_msa=True, fg=True)` with the Swin-T cfg, `
 focal loss, weights 1000/1000/1/1000)` on its configs/waymo_ofp.config, NAdam at 1e-4. Its imports that the
 timed path never calls are stood in for: torchinfo's `summary` (a print), torchvision (its `ops` is imported,
 unused, and torchvision does not import beside this torch), sklearn where absent; Waymo's protos are ours,
-compiled from the same .proto files. Ours is `configs/womd/ofmpnet_swin_t.yaml`'s model, loss and optimizer;
+compiled from the same .proto files. Ours is the built-in config `womd/ofmpnet_swin_t`'s model, loss and optimizer;
 its forward is `inference.Predictor`'s. Inputs are random, of each side's own shapes, with sparse occupancy.
 Each figure is the best of `--repeat` runs after a warm-up run (`models.best_seconds`). Prints one JSON object.
 
@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from ofmpnet.samples import Targets
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER_ROW = REPO / "configs" / "womd" / "ofmpnet_swin_t.yaml"
+PAPER_ROW = "womd/ofmpnet_swin_t"  # a built-in config
 SWIN_T = dict(input_size=(512, 512), window_size=8, embed_dim=96, depths=[2, 2, 2], num_heads=[3, 6, 12])
 WAYPOINTS, CHANNELS = 8, 4
 CPU = torch.device("cpu")

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from ofmpnet.cli import main
+from ofmpnet.cli import main, parse_args
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.data import write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.errors import MetricsError
@@ -20,7 +21,7 @@ from ofmpnet.grids import TRAINING_KEYS, build_grids
 from ofmpnet.task import TaskConfig
 
 REPO = Path(__file__).resolve().parents[1]
-CHALLENGE_YAML = REPO / "configs" / "challenge.yaml"
+CHALLENGE_YAML = BUILTIN_CONFIGS / "challenge.yaml"
 
 
 def test_grids_command_writes_one_npz_per_scenario(tmp_path, capsys):
@@ -146,7 +147,7 @@ def test_a_device_this_machine_lacks_is_one_line(command, tmp_path, capsys):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the mistake is asking for a GPU where there is none")
 def test_training_mistakes_are_one_line(tmp_path, capsys, sim_dataset):
-    config = ["--config", str(REPO / "configs" / "small.yaml"), f"data.root={sim_dataset}", f"out_dir={tmp_path}"]
+    config = ["--config", str(BUILTIN_CONFIGS / "small.yaml"), f"data.root={sim_dataset}", f"out_dir={tmp_path}"]
     line = _one_line_error(["train", *config, "--devices", "0"], capsys)
     assert "argument --devices: a device count is at least 1; device 0 alone is written '0,'" in line
     line = _one_line_error(["train", *config, "trainer.accelerator=gpu"], capsys)
@@ -198,12 +199,25 @@ def test_selection_and_option_mistakes_are_one_line(mistake, tmp_path, capsys, s
         "no listed scene": (["visualize", "--model", "cv", "--preset", "small", "--data", data, "--out",
                              str(tmp_path / "viz"), "--scenario-ids", str(tmp_path / "other.txt")],
                             "no scene to visualize in"),
-        "model option": (["train", "--config", str(REPO / "configs" / "small.yaml"), f"data.root={sim_dataset}",
+        "model option": (["train", "--config", str(BUILTIN_CONFIGS / "small.yaml"), f"data.root={sim_dataset}",
                           f"out_dir={tmp_path}", "model.name=ofmpnet_unext", "model.overrides.no_such_option=1"],
-                         f"{REPO / 'configs' / 'small.yaml'}: model 'ofmpnet_unext' cannot be built with "
+                         f"{BUILTIN_CONFIGS / 'small.yaml'}: model 'ofmpnet_unext' cannot be built with "
                          "{'no_such_option': 1}"),
-        "model value": (["train", "--config", str(REPO / "configs" / "small.yaml"), f"data.root={sim_dataset}",
+        "model value": (["train", "--config", str(BUILTIN_CONFIGS / "small.yaml"), f"data.root={sim_dataset}",
                          f"out_dir={tmp_path}", "model.name=ofmpnet_swin_t", "model.overrides.embed_dim=-3"],
                         "cannot be built with {'embed_dim': -3}: Trying to create tensor with negative dimension"),
     }[mistake]
     assert message in _one_line_error(argv, capsys)
+
+
+def test_overrides_go_anywhere_on_the_line_and_never_into_resume(tmp_path, monkeypatch):
+    args = parse_args(["train", "--config", "small/ofmpnet_swin_t", "a.b=1", "--max-steps", "2", "name=zz"])
+    assert (args.overrides, args.max_steps, args.resume) == (["a.b=1", "name=zz"], 2, False)
+    args = parse_args(["train", "--config", "small/ofmpnet_swin_t", "--resume", "data.val_scenes=2", "seed=3"])
+    assert (args.resume, args.overrides) == (True, ["data.val_scenes=2", "seed=3"])
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "epoch=3-step=9.ckpt").write_bytes(b"")  # Lightning's checkpoint names hold '=': a path wins
+    args = parse_args(["train", "--config", "small/ofmpnet_swin_t", "--resume", "epoch=3-step=9.ckpt", "seed=3"])
+    assert (args.resume, args.overrides) == ("epoch=3-step=9.ckpt", ["seed=3"])
+    with pytest.raises(SystemExit):  # a word that is neither is still refused
+        parse_args(["train", "--config", "small/ofmpnet_swin_t", "--max-steps", "2", "stray"])

@@ -16,6 +16,7 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ofmpnet import configs
 from ofmpnet.commands.demo import DEFAULT_CONFIG
 from ofmpnet.errors import OfmpnetError
 from ofmpnet.run_config import load_run_config, run_config_from_dict
@@ -25,7 +26,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 FUZZ = settings(max_examples=150)
 REPO = Path(__file__).resolve().parents[1]
-DEMO = Path(DEFAULT_CONFIG)  # the config `make demo` trains: configs/small/ofmpnet_swin_t.yaml over ../small.yaml
+DEMO = configs.find(DEFAULT_CONFIG)  # the config `make demo` trains: small/ofmpnet_swin_t over small
 DEMO_CONFIG = load_run_config(DEMO).to_dict()  # every field of every section, defaults included
 TASK_CONFIG = TaskConfig().__dict__
 

@@ -28,6 +28,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ofmpnet import submission
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.errors import SubmissionError
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
 from ofmpnet.submission import (
@@ -83,7 +84,7 @@ def example_grids(index: int) -> dict[str, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def base() -> Base:
-    values = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "submission.example.yaml").read_text())
+    values = yaml.safe_load((BUILTIN_CONFIGS / "submission.example.yaml").read_text())
     shards = {}
     for index, name in enumerate(NAMES):
         shard = build_metadata(values | {"num_model_parameters": "1K"})

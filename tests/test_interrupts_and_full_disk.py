@@ -21,14 +21,15 @@ from ofmpnet import evaluate
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.cli import main
 from ofmpnet.commands import grids
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.inference import worker_error
 from ofmpnet.sim import writer
 from ofmpnet.train import OccupancyFlowModule
 
 REPO = Path(__file__).resolve().parents[1]
-CHALLENGE_YAML = REPO / "configs" / "challenge.yaml"
-METADATA = REPO / "configs" / "submission.example.yaml"
-SMALL = REPO / "configs" / "small.yaml"
+CHALLENGE_YAML = BUILTIN_CONFIGS / "challenge.yaml"
+METADATA = BUILTIN_CONFIGS / "submission.example.yaml"
+SMALL = BUILTIN_CONFIGS / "small.yaml"
 RATE = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 pytestmark = pytest.mark.usefixtures("one_thread")

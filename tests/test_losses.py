@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torchmetrics.functional.classification import binary_average_precision
 
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import ConfigError
 from ofmpnet.features import class_output, vehicle_output
@@ -317,7 +317,7 @@ def test_trace_iou_grounds_as_the_trace_does():
 
 
 # The paper-row configs and the original formula they must balance like.
-PAPER_ROWS = sorted((Path(__file__).resolve().parents[1] / "configs" / "womd").glob("*.yaml"))
+PAPER_ROWS = sorted(BUILTIN_CONFIGS / "womd".glob("*.yaml"))
 
 
 def _original_terms(output: torch.Tensor, targets: Targets, time_weighted: bool) -> dict[str, float]:
@@ -412,7 +412,7 @@ def test_paper_row_loss_balance_is_the_originals(config_path, balance_batches):
 
 
 # The as-written configs and the paper's equations (ofmpnet.tex:253-288) they must compute.
-AS_WRITTEN_ROWS = sorted((Path(__file__).resolve().parents[1] / "configs" / "womd" / "as_written").glob("*.yaml"))
+AS_WRITTEN_ROWS = sorted(BUILTIN_CONFIGS / "womd" / "as_written".glob("*.yaml"))
 
 
 def _bilinear_backward_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
@@ -560,9 +560,9 @@ def test_the_recursive_trace_is_the_transcriptions_warp_in_float64(golden_batch)
 
 
 def test_as_written_flow_weight_keeps_the_codes_balance_on_the_real_womd_sample(golden_batch):
-    """The as-written lambda_F (configs/womd_as_written.yaml: 52, the WL row 250) is the code recipe's flow
+    """The as-written lambda_F (src/ofmpnet/configs/womd_as_written.yaml: 52, the WL row 250) is the code recipe's flow
     weight re-measured for the grid average: at a zero flow prediction on the real sample, each as-written
-    row's flow term is within 2% of its code row's (configs/womd/<row>.yaml)."""
+    row's flow term is within 2% of its code row's (src/ofmpnet/configs/womd/<row>.yaml)."""
     targets = golden_batch[1].for_class(0)  # the vehicles: the code recipe's class
     output = torch.zeros(2, K, 4, 256, 256)
     for path in AS_WRITTEN_ROWS:

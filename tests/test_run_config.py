@@ -8,15 +8,18 @@ from pathlib import Path
 
 import pytest
 
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
 from ofmpnet.run_config import OptimizerSection, RunConfig, load_run_config, max_time_delta, run_config_from_dict
 from ofmpnet.task import FieldError, TaskConfig
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS = REPO / "configs"
+CONFIGS = BUILTIN_CONFIGS
 SMALL = CONFIGS / "small.yaml"
-NOT_RUN_CONFIGS = {"challenge.yaml": TaskConfig.load, "submission.example.yaml": None}  # a task; predict's metadata
+NOT_RUN_CONFIGS = {  # tasks; predict's metadata
+    "challenge.yaml": TaskConfig.load, "small_grid.yaml": TaskConfig.load, "submission.example.yaml": None,
+}
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.rglob("*.yaml")), ids=lambda path: str(path.relative_to(CONFIGS)))
@@ -67,10 +70,13 @@ def test_an_unknown_loss_key_lists_the_valid_ones(tmp_path: Path):
 
 def test_an_unreadable_base_names_the_file_that_extends_it(tmp_path: Path):
     (tmp_path / "a.yaml").write_text("extends: b.yaml\n")
-    assert (
-        _error(tmp_path / "a.yaml") == f"{tmp_path / 'a.yaml'} extends 'b.yaml', which cannot be read: "
-        "No such file or directory"
+    assert _error(tmp_path / "a.yaml") == (
+        f"{tmp_path / 'a.yaml'} extends 'b.yaml': no such file beside it and no built-in config "
+        "(`ofmpnet configs` lists the built-in ones)"
     )
+    (tmp_path / "b.yaml").mkdir()
+    assert _error(tmp_path / "a.yaml").startswith(f"{tmp_path / 'a.yaml'} extends 'b.yaml': no such file beside it")
+    (tmp_path / "b.yaml").rmdir()
     (tmp_path / "b.yaml").write_text("data: [\n")
     assert _error(tmp_path / "a.yaml").startswith(f"{tmp_path / 'a.yaml'} extends 'b.yaml', which is not valid YAML")
     (tmp_path / "b.yaml").write_text("- a list\n")
@@ -81,11 +87,11 @@ def test_an_unreadable_base_names_the_file_that_extends_it(tmp_path: Path):
     (tmp_path / "a.yaml").write_text("extends: [b.yaml]\n")
     assert _error(tmp_path / "a.yaml") == (
         f"{tmp_path / 'a.yaml'}: field 'extends' must be the path of a config, "
-        "relative to this one, got ['b.yaml'] (a list)"
+        "relative to this one, or a built-in name, got ['b.yaml'] (a list)"
     )
-    assert (
-        _error(tmp_path / "missing.yaml") == f"cannot read config {tmp_path / 'missing.yaml'}: "
-        "No such file or directory"
+    assert _error(tmp_path / "missing.yaml") == (
+        f"config '{tmp_path / 'missing.yaml'}' is no file and no built-in config "
+        "(`ofmpnet configs` lists the built-in ones)"
     )
 
 

@@ -19,6 +19,7 @@ import yaml
 
 from ofmpnet import submission
 from ofmpnet.cli import main
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.data import read_scenes
 from ofmpnet.inference import load_model, predict, read_scenario_ids, sample_batches
 from ofmpnet.metrics import METRIC_NAMES, MetricsAccumulator
@@ -40,7 +41,7 @@ from ofmpnet.submission import (
 )
 from ofmpnet.task import TaskConfig
 
-EXAMPLE_METADATA = Path(__file__).resolve().parents[1] / "configs" / "submission.example.yaml"
+EXAMPLE_METADATA = BUILTIN_CONFIGS / "submission.example.yaml"
 TINY = TaskConfig(grid_height_cells=8, grid_width_cells=6, sdc_y_in_grid=4, sdc_x_in_grid=3)
 
 
@@ -158,7 +159,7 @@ def test_predict_refuses_incomplete_metadata_and_writes_nothing(sim_dataset, tmp
     assert code == 2
     error = capsys.readouterr().err
     assert "required field(s) missing: unique_method_name, authors, uses_camera_data" in error
-    assert ("give them in the YAML of --metadata (see configs/submission.example.yaml) or as flags "
+    assert ("give them in the YAML of --metadata (`ofmpnet configs show submission.example` prints one) or as flags "
             "(--unique-method-name, --authors, --uses-camera-data, --uses-public-model-pretraining)") in error
     assert len(error.strip().splitlines()) == 1  # one line, no traceback
     assert not out.exists()
@@ -512,3 +513,18 @@ def test_an_error_mid_way_leaves_only_complete_shards(sim_dataset, tmp_path, mon
     assert len(read_submission(out, load_model("cv", preset="small").feature_config.task)) == 3
     with pytest.raises(SubmissionError, match=f"1 of 2 shards missing: {shard_name(1, 2)}"):
         pack_submission(out, archive)
+
+
+def test_check_of_an_archive_for_another_grid_says_so_once_and_passes_with_that_grid(tmp_path):
+    small = TaskConfig.load("small_grid")
+    folder = write_tiny_shards(tmp_path / "shards", [[encode_scenario(f"s{i}", tiny_grids(i, small))
+                                                      for i in range(2)]])
+    report = check_submission(folder)
+    assert len(report.malformed) == 2 and report.problems == [
+        "every scenario holds 128x128 grids where the task's are 256x256: an archive written for another grid "
+        "(`predict --allow-any-task`) is checked with that grid's --task (the built-in small_grid is the small "
+        "preset's)"]
+    assert check_submission(folder, task=small).ok
+    mixed = write_tiny_shards(tmp_path / "mixed", [[encode_scenario("s", tiny_grids(0, small)),
+                                                    encode_scenario("t", tiny_grids(1, TINY))]])
+    assert check_submission(mixed).problems == []  # sizes of two grids: no single other grid to name

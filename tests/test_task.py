@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.errors import ConfigError
 from ofmpnet.protos import occupancy_flow_metrics_pb2
 from ofmpnet.task import TaskConfig
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = BUILTIN_CONFIGS
 
 
 def test_defaults_are_waymos_proto_defaults():
@@ -38,7 +37,7 @@ def test_bad_configs_raise_naming_the_problem(tmp_path):
     (tmp_path / "bad.textproto").write_text("num_waypoints: eight\n")
     with pytest.raises(ConfigError, match="bad.textproto"):
         TaskConfig.load(tmp_path / "bad.textproto")
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(ConfigError, match="missing.textproto. is no file and no built-in config"):
         TaskConfig.load(tmp_path / "missing.textproto")
     with pytest.raises(ConfigError, match="multiple of num_waypoints"):
         TaskConfig(num_waypoints=7)

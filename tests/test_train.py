@@ -20,13 +20,14 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.cli import main
+from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.inference import load_model, model_from_checkpoint
 from ofmpnet.run_config import load_run_config, max_time_delta
 from ofmpnet.train import OccupancyFlowModule, logged, train
 
 REPO = Path(__file__).resolve().parents[1]
-SMALL = REPO / "configs" / "small.yaml"
+SMALL = BUILTIN_CONFIGS / "small.yaml"
 
 
 def _config(tmp_path: Path, data: Path, name: str, *overrides: str):
@@ -62,7 +63,7 @@ def _assert_same_training_state(a: dict, b: dict) -> None:
 
 def test_config_extends_overrides_and_strict_keys(tmp_path: Path):
     run = load_run_config(
-        REPO / "configs" / "small" / "ofmpnet_swin_t.yaml", ["data.batch_size=3", "trainer.max_time=2m"]
+        BUILTIN_CONFIGS / "small" / "ofmpnet_swin_t.yaml", ["data.batch_size=3", "trainer.max_time=2m"]
     )
     assert run.model.name == "ofmpnet_swin_t" and run.model.preset == "small"
     assert run.data.batch_size == 3 and max_time_delta(run.trainer.max_time).total_seconds() == 120
@@ -85,9 +86,9 @@ def test_every_variant_has_womd_and_small_configs():
     learned = [name for name in models.list_models() if name != "cv"]
     for folder, preset in (("womd", "paper"), ("small", "small")):
         for name in learned:
-            run = load_run_config(REPO / "configs" / folder / f"{name}.yaml")
+            run = load_run_config(BUILTIN_CONFIGS / folder / f"{name}.yaml")
             assert (run.model.name, run.model.preset) == (name, preset)
-    womd = load_run_config(REPO / "configs" / "womd" / "ofmpnet_swin_t.yaml")
+    womd = load_run_config(BUILTIN_CONFIGS / "womd" / "ofmpnet_swin_t.yaml")
     assert (womd.optimizer.name, womd.optimizer.lr, womd.optimizer.lr_step_epochs, womd.optimizer.lr_gamma,
             womd.trainer.max_epochs) == ("nadam", 1e-4, 3, 0.5, 15)
 
@@ -195,10 +196,10 @@ def test_trains_on_the_real_womd_sample(tmp_path: Path, womd_dir: Path):
     assert sorted(losses) == [0, 1] and all(0 < value < float("inf") for value in losses.values())
 
 
-WOMD = REPO / "configs" / "womd"
+WOMD = BUILTIN_CONFIGS / "womd"
 CODE_ROWS = sorted(WOMD.glob("*.yaml"))
 AS_WRITTEN_ROWS = sorted((WOMD / "as_written").glob("*.yaml"))
-# What an as-written row may set otherwise than its code row: the switches of configs/womd_as_written.yaml
+# What an as-written row may set otherwise than its code row: the switches of src/ofmpnet/configs/womd_as_written.yaml
 # (docs/recipes.md: the three classes among them), the Swin rows' history flow and Swin-T's depths, and the name.
 AS_WRITTEN_SWITCHES = {
     "name", "data.batch_size", "data.batch_size_scope", "optimizer.name", "loss.occupancy_loss", "loss.flow_mask",
@@ -206,7 +207,7 @@ AS_WRITTEN_SWITCHES = {
     "model.overrides.depths", "model.overrides.output_classes",
 }
 ALL_CLASSES = ["vehicles", "pedestrians", "cyclists"]
-# The paper rows (README's table) that both recipes cover; configs/womd/ofmpnet_r2attu_h.yaml is not a row.
+# The paper rows (README's table) that both recipes cover; src/ofmpnet/configs/womd/ofmpnet_r2attu_h.yaml is not a row.
 PAPER_ROWS = ("ofmpnet_swin_t", "ofmpnet_swin_t_wl", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm",
               "ofmpnet_ulstm_h", "ofmpnet_unext_h", "ofmpnet_unext", "ofmpnet_r2attu")
 
@@ -223,10 +224,9 @@ def _flat(mapping: dict, prefix: str = "") -> dict:
 
 
 def test_every_paper_row_has_an_as_written_twin_that_differs_by_the_switches_alone():
-    """configs/womd/as_written/<row>.yaml for each of the nine rows, the same run as configs/womd/<row>.yaml but
-    for the switches: model, preset, dropout, schedule, epochs, time weights and every other key agree. The
-    Swin-family rows take the paper's 2-channel history flow and Swin-T's depths 2-2-6, the U-Nets (which take
-    2 channels) neither."""
+    """womd/as_written/<row> for each of the nine rows, the same run as womd/<row> but for the switches: model,
+    preset, dropout, schedule, epochs, time weights and every other key agree. The Swin-family rows take the
+    paper's 2-channel history flow and Swin-T's depths 2-2-6, the U-Nets (which take 2 channels) neither."""
     assert [path.stem for path in AS_WRITTEN_ROWS] == sorted(PAPER_ROWS)
     for row in PAPER_ROWS:
         code = _flat(load_run_config(WOMD / f"{row}.yaml").to_dict())
@@ -323,7 +323,7 @@ def test_sigkill_then_resume_continues_from_last_checkpoint(tmp_path: Path, sim_
 # DDP on 2 gloo processes of batch 2 against 1 process of batch 4: the demo model's config (clipping at 5, the
 # soft-IoU terms on), 6 steps over 2 epochs, fp32 on the CPU, one thread each (the runs are bit-for-bit
 # reproducible only on equal thread counts), a checkpoint every step for the kill-and-resume test.
-SWIN_T = REPO / "configs" / "small" / "ofmpnet_swin_t.yaml"
+SWIN_T = BUILTIN_CONFIGS / "small" / "ofmpnet_swin_t.yaml"
 DDP = ("trainer.accelerator=cpu", "data.shuffle_buffer=0", "trainer.max_steps=6", "trainer.val_every_n_epochs=1000",
        "trainer.checkpoint_every_n_steps=1", "loss.trace_weight=0")
 ONE_THREAD = {"OMP_NUM_THREADS": "1"}
@@ -434,7 +434,7 @@ def test_two_torchrun_nodes_on_one_machine_train_as_two_processes_of_one_node(tm
 
 def test_cpu_ddp_of_a_batchnorm_model_with_sync_batchnorm_is_one_line(tmp_path: Path, sim_dataset: Path, capsys):
     args = _cli_args(tmp_path, sim_dataset, "unext", "model.name=ofmpnet_unext", "trainer.accelerator=cpu",
-                     "trainer.devices=2", config=REPO / "configs" / "small" / "ofmpnet_unext.yaml")
+                     "trainer.devices=2", config=BUILTIN_CONFIGS / "small" / "ofmpnet_unext.yaml")
     assert main(["train", *args]) == 2
     assert ("trainer.sync_batchnorm=true: ofmpnet_unext has BatchNorm layers, whose statistics torch syncs over GPU "
             "processes only; on CPU processes set trainer.sync_batchnorm=false") in capsys.readouterr().err

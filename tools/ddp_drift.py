@@ -1,6 +1,6 @@
 """How far does DDP drift from one process? 2 gloo processes of batch B against 1 process of batch 2B.
 
-    PYTHONPATH=. .venv/bin/python tools/ddp_drift.py [--config configs/small/ofmpnet_swin_t.yaml]
+    PYTHONPATH=. .venv/bin/python tools/ddp_drift.py [--config small/ofmpnet_swin_t]
         [--batch 2] [--steps 6] [--seed 3] [--floor] [key=value ...]
 
 Writes fresh simulated shards (`ofmpnet.sim.writer.write_dataset`, world seed `--seed`), trains both runs
@@ -32,7 +32,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
-def train_args(config: Path, data: Path, out: Path, name: str, batch: int, steps: int,
+def train_args(config: str | Path, data: Path, out: Path, name: str, batch: int, steps: int,
                *overrides: str) -> list[str]:
     """The `ofmpnet train` arguments of one run: CPU, fp32, no shuffle buffer, no validation, a checkpoint
     at the end only."""
@@ -42,7 +42,7 @@ def train_args(config: Path, data: Path, out: Path, name: str, batch: int, steps
             "trainer.num_images=0", "trainer.log_every_n_steps=1", "trainer.progress_bar=false", *overrides]
 
 
-def initial_weights(config: Path, overrides: list[str]) -> dict[str, torch.Tensor]:
+def initial_weights(config: str | Path, overrides: list[str]) -> dict[str, torch.Tensor]:
     """The module's weights as `ofmpnet train` builds them (seed_everything(seed), then the module)."""
     import lightning as L
 
@@ -73,7 +73,7 @@ def losses(run_dir: Path) -> list[float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", type=Path, default=REPO / "configs" / "small" / "ofmpnet_swin_t.yaml")
+    parser.add_argument("--config", default="small/ofmpnet_swin_t", help="run config: a path or a built-in name")
     parser.add_argument("--batch", type=int, default=2, help="B: the batch of each DDP rank")
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--batches", type=int, default=3, help="global batches in the training file")

@@ -1,7 +1,8 @@
 """Does every model learn? 200 optimiser steps of each model's small preset on a few scenes, JSON out.
 
     .venv/bin/python tools/learning_check.py [--records 'sim/tf_example/training/*'] [--steps 200]
-    .venv/bin/python tools/learning_check.py --configs configs/womd/*.yaml configs/womd/as_written/*.yaml
+    .venv/bin/python tools/learning_check.py --configs womd/ofmpnet_swin_t womd/as_written/ofmpnet_swin_t
+    .venv/bin/python tools/learning_check.py --configs src/ofmpnet/configs/womd/{,as_written/}*.yaml
 
 The issue's bar: the training loss falls by at least half. Scenes come from `--records` (simulated
 shards, say) or, without it, from the random WOMD-schema generator. By default each model (`--models`)

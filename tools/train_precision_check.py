@@ -1,6 +1,6 @@
 """Does bf16 autocast keep the CPU loss curve, and is it faster? fp32 against bf16-mixed training, as JSON.
 
-    PYTHONPATH=. .venv/bin/python tools/train_precision_check.py [--config configs/small/ofmpnet_swin_t.yaml]
+    PYTHONPATH=. .venv/bin/python tools/train_precision_check.py [--config small/ofmpnet_swin_t]
         [--steps 50] [--scenes 64] [--batch 4] [--seed 3] [--threads 2] [--floor] [key=value ...]
 
 Writes fresh simulated shards (world seed `--seed`), trains the config twice with `ofmpnet train` on the CPU
@@ -44,7 +44,7 @@ def samples_per_second(run_dir: Path) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", type=Path, default=REPO / "configs" / "small" / "ofmpnet_swin_t.yaml")
+    parser.add_argument("--config", default="small/ofmpnet_swin_t", help="run config: a path or a built-in name")
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--scenes", type=int, default=64, help="simulated training scenes")
     parser.add_argument("--batch", type=int, default=4)

@@ -7,7 +7,7 @@ the same simulated world, scored beside constant velocity on the same validation
 
 1. Simulates `--train-scenes` training and `--val-scenes` validation scenes (world seed `--seed`) into
    OUT/data, as `ofmpnet demo` does.
-2. Trains each model with its config `configs/small/<model>.yaml` (the small preset) for `--minutes` of wall
+2. Trains each model with its config `src/ofmpnet/configs/small/<model>.yaml` (the small preset) for `--minutes` of wall
    clock (`trainer.max_time`; the in-training validations count in it), validating every `--val-every` steps
    on the first `--curve-scenes` validation scenes; runs go to OUT/runs/<model>. `--reuse` keeps the runs
    that already have a last checkpoint (an interrupted zoo run with the same flags).
@@ -110,7 +110,7 @@ def main() -> None:
 
     runs: dict[str, Path] = {}
     for number, name in enumerate(names, start=1):
-        config = load_run_config(REPO / "configs" / "small" / f"{name}.yaml", [
+        config = load_run_config(f"small/{name}", [
             f"name={name}", f"out_dir={args.out / 'runs'}", f"data.root={data}", f"data.num_workers={args.workers}",
             f"seed={args.seed}", f"data.val_scenes={args.curve_scenes}", f"trainer.val_check_interval={args.val_every}",
             "trainer.num_images=0",

@@ -180,3 +180,11 @@ def test_write_scenes_is_atomic(tmp_path, make_scene):
     assert f"{path}, record 1" in str(caught.value)
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["out.tfrecord"]
+
+
+def test_write_scenes_with_its_arguments_swapped_says_so_and_writes_nothing(tmp_path, make_scene, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(TypeError, match=r"write_scenes\(path, scenes\): the first argument is the file to write, "
+                                        r"got list"):
+        write_scenes([make_scene(0)], "out.tfrecord")
+    assert os.listdir(tmp_path) == []

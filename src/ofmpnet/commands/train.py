@@ -24,9 +24,11 @@ def _devices(text: str) -> int | str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="run config YAML, e.g. configs/small/ofmpnet_swin_t.yaml")
+    parser.add_argument("--config", required=True, help="run config: a YAML file or a built-in name "
+                        "(`ofmpnet configs` lists them), e.g. small/ofmpnet_swin_t")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
-                        help="config overrides with dotted keys, e.g. data.batch_size=8 trainer.max_epochs=3")
+                        help="config overrides with dotted keys, anywhere on the line: data.batch_size=8 "
+                        "trainer.max_epochs=3")
     earlier = parser.add_mutually_exclusive_group()
     earlier.add_argument("--resume", nargs="?", const=True, default=False, metavar="CKPT",
                          help="continue from RUN/checkpoints/last.ckpt, or from CKPT")

@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 from google.protobuf import text_format
 
+from ofmpnet import configs
 from ofmpnet.errors import ConfigError
 from ofmpnet.protos import occupancy_flow_metrics_pb2
 
@@ -296,7 +297,7 @@ class TaskConfig:
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> TaskConfig:
-        """Reads a YAML mapping of the config fields, bare or as the one key `task:` (as configs/challenge.yaml)."""
+        """Reads a YAML mapping of the config fields, bare or as the one key `task:` (as the built-in `challenge`)."""
         try:
             data = yaml.safe_load(_read_text(path)) or {}
         except yaml.YAMLError as error:
@@ -312,8 +313,10 @@ class TaskConfig:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> TaskConfig:
-        """Reads a config by extension: `.yaml`/`.yml` as YAML, anything else as textproto."""
-        if Path(path).suffix.lower() in (".yaml", ".yml"):
+        """Reads a config file or built-in name (`challenge`; `ofmpnet.configs`) by extension: `.yaml`/`.yml`
+        as YAML, anything else as textproto."""
+        path = configs.find(path, what="task config")
+        if path.suffix.lower() in (".yaml", ".yml"):
             return cls.from_yaml(path)
         return cls.from_textproto(path)
 

@@ -157,6 +157,9 @@ def read_scenes(
 def write_scenes(path: str | os.PathLike, scenes: Iterable[Scene], *, compression: Compression = "auto") -> int:
     """Writes Scenes as motion tf.Examples into one TFRecord file, atomically (nothing is left at `path`
     if any scene fails); returns the number written. Compressed with GZIP for a .gz path by default."""
+    if not isinstance(path, (str, os.PathLike)):  # write_scenes(scenes, path), the easy slip
+        raise TypeError(f"write_scenes(path, scenes): the first argument is the file to write, got "
+                        f"{type(path).__name__}")
     with TFRecordWriter(path, compression=compression) as writer:
         for index, scene in enumerate(scenes):
             try:

@@ -20,15 +20,14 @@ from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
 from ofmpnet.viz import visualize
 
-# The repository's configs/ (the demo runs from a clone: `make demo`).
-DEFAULT_CONFIG = str(Path(__file__).resolve().parents[2] / "configs" / "small" / "ofmpnet_swin_t.yaml")
+DEFAULT_CONFIG = "small/ofmpnet_swin_t"  # a built-in config (`ofmpnet configs`)
 HELP = "the whole pipeline in ~15 minutes on a CPU: simulate, train, evaluate beside constant velocity, render"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     parser.add_argument("--config", default=DEFAULT_CONFIG,
-                        help="training config (default: the repository's configs/small/ofmpnet_swin_t.yaml)")
+                        help=f"training config, a file or a built-in name (default: {DEFAULT_CONFIG})")
     parser.add_argument("--train-scenes", type=positive_int, default=600,
                         help="simulated training scenes (default: 600)")
     parser.add_argument("--val-scenes", type=positive_int, default=200,
@@ -50,14 +49,14 @@ def run(args: argparse.Namespace) -> int:
     def step(number: int, text: str) -> None:
         print(f"\n[{number}/5] {text}  ({time.monotonic() - started:.0f} s so far)", flush=True)
 
+    config = load_run_config(args.config, [  # read and checked before any work
+        "name=run", f"out_dir={out}", f"data.root={data}", f"data.num_workers={args.workers}", f"seed={args.seed}",
+    ])
     step(1, f"simulating {args.train_scenes} training and {args.val_scenes} validation scenes into {data}")
     for split, scenes, shards in (("training", args.train_scenes, 4), ("validation", args.val_scenes, 2)):
         write_dataset(data, seed=args.seed, num_scenes=scenes, shards=min(shards, scenes), splits=[split],
                       workers=max(args.workers, 1), overwrite=True)
 
-    config = load_run_config(args.config, [
-        "name=run", f"out_dir={out}", f"data.root={data}", f"data.num_workers={args.workers}", f"seed={args.seed}",
-    ])
     step(2, f"training {config.model.name} ({config.model.preset}) for at most {args.train_time} (progress bar below)")
     run_dir = train(config, max_time=args.train_time, overwrite=True)
     checkpoint = last_checkpoint(run_dir)

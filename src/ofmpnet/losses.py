@@ -23,7 +23,7 @@ grids: "all vehicles" below reads "all agents of the class"), as the paper sums 
   over waypoints; "grid", over all cells, waypoints and scenes, the paper's 1/(H W T_f) (ofmpnet.tex:
   284-288). `time_weighting="linear"` is the time-weighted loss of the paper's Swin-T-WL row:
   w_k = k (1-based, the original's k + 1 from 0, loss.py:162), normalised to mean 1; "none" gives w_k = 1.
-  configs/womd.yaml puts the factors that the fixes take out (x2, x4.5) into the weights;
+  the built-in config womd puts the factors that the fixes take out (x2, x4.5) into the weights;
 - trace: the true flow-origin occupancy warped by the predicted flow, times the predicted occupancy of
   all vehicles (clip(sigmoid(observed) + sigmoid(occluded), 0, 1), as the metrics do), against the true
   occupancy of all vehicles, binary cross-entropy averaged over cells and waypoints. The prediction is

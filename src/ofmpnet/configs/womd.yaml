@@ -1,4 +1,4 @@
-# Base of the paper-row configs (configs/womd/*, one per row of the paper's results table; the README's
+# Base of the paper-row configs (womd/*, one per row of the paper's results table; the README's
 # "Paper rows" table maps them): the challenge grid at paper size, trained as the authors' code trained
 # (YoushaaMurhij/OFMPNet tools/train.py), with what the paper states noted where the two differ.
 # docs/fidelity.md has every source. Point data.root at the WOMD folder that holds

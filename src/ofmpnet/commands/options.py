@@ -80,8 +80,13 @@ def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = Fals
         source = parser.add_mutually_exclusive_group(required=True)
         source.add_argument("--checkpoint", type=checkpoint_path, metavar="CKPT", help=checkpoint_help)
         source.add_argument("--model", type=registered_model, metavar="NAME", help=model_help)
-    parser.add_argument("--preset", choices=PRESETS, default="paper",
-                        help="model size of a --model (default: paper, the challenge's 256x256 grid)")
+    if repeatable:
+        parser.add_argument("--preset", choices=PRESETS, default=None,
+                            help="model size of a --model (default: that of the checkpoints' grid, or of --task; "
+                                 "else paper, the challenge's 256x256 grid)")
+    else:
+        parser.add_argument("--preset", choices=PRESETS, default="paper",
+                            help="model size of a --model (default: paper, the challenge's 256x256 grid)")
     if precision:
         parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
                             help="bf16: bf16 autocast, faster on CPUs with AMX-BF16 and on GPUs (default: fp32)")

@@ -3,8 +3,9 @@
 The data flows one way: each layer imports only from the layers before it in this list
 (`tests/test_layering.py` checks it).
 
-    errors, task, checkpoint
-                          OfmpnetError and its kinds; TaskConfig (grid, waypoints); safe checkpoint files
+    errors, configs, task, checkpoint
+                          OfmpnetError and its kinds; the built-in configs by name; TaskConfig (grid,
+                          waypoints); safe checkpoint files
     data/                 WOMD records <-> Scene; SceneShards splits record files over workers and ranks
     grids                 Scene -> Waymo's exact ground-truth grids
     extrapolation, sim/   constant-velocity extrapolation of Scenes (the floor to beat); a synthetic world

@@ -1,9 +1,10 @@
 """Experiment configs of `ofmpnet train`: YAML files (with `extends`) plus `key=value` overrides, checked
 against typed sections so that a misspelt key is an error, not a silently ignored setting.
 
-    config = load_run_config("configs/small/ofmpnet_swin_t.yaml", ["data.batch_size=2", "trainer.max_steps=50"])
+    config = load_run_config("small/ofmpnet_swin_t", ["data.batch_size=2", "trainer.max_steps=50"])
 
-A file may name a base with `extends: <path relative to it>`; its keys are merged over the base's, section
+A config is a YAML path or a built-in name (`ofmpnet.configs`: a path wins). A file may name a base with
+`extends: <path relative to it, or a built-in name>`; its keys are merged over the base's, section
 by section. Data paths are record files or globs; `data.root` names a folder in WOMD's layout, whose
 `tf_example/training/*` and `tf_example/validation/*` are the default train and validation sets.
 
@@ -26,7 +27,7 @@ from typing import Any
 import torch
 import yaml
 
-from ofmpnet import models
+from ofmpnet import configs, models
 from ofmpnet.data.errors import OfmpnetDataError
 from ofmpnet.data.io import expand_paths
 from ofmpnet.errors import ConfigError
@@ -238,9 +239,10 @@ class RunConfig(_Section):
 
 
 def load_run_config(path: str | os.PathLike, overrides: typing.Sequence[str] = ()) -> RunConfig:
-    """The RunConfig of a YAML file (following `extends`), with `key=value` overrides (dotted keys, YAML
-    values: `trainer.max_steps=100`, `data.train=[a/*, b/*]`). Errors name the file or override at fault."""
-    path = Path(path)
+    """The RunConfig of a YAML file or built-in config name (following `extends`), with `key=value` overrides
+    (dotted keys, YAML values: `trainer.max_steps=100`, `data.train=[a/*, b/*]`). Errors name the file or
+    override at fault."""
+    path = configs.find(path)
     raw, origins = _read_yaml(path, seen=())
     for override in overrides:
         key, sep, value = override.partition("=")
@@ -264,6 +266,17 @@ def load_run_config(path: str | os.PathLike, overrides: typing.Sequence[str] = (
         )
 
     return config_from_mapping(RunConfig, raw, source)
+
+
+# A `key=value` override: a dotted key of identifiers, then `=`. `epoch=3-step=9.ckpt` matches too, so a word
+# that names an existing file is not an override (`is_override`).
+_OVERRIDE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*=.*", re.DOTALL)
+
+
+def is_override(word: str) -> bool:
+    """Whether a command-line word is a `key=value` config override rather than a path (an existing file, or a
+    word whose part before `=` is not a dotted key)."""
+    return bool(_OVERRIDE.fullmatch(word)) and not os.path.exists(word)
 
 
 def run_config_from_dict(raw: dict[str, Any], source: str = "config") -> RunConfig:
@@ -320,8 +333,8 @@ def _read_yaml(
     if base is None:
         return data, origins
     if not isinstance(base, str):
-        raise FieldError("extends", "the path of a config, relative to this one", base, str(path))
-    base_data, base_origins = _read_yaml(path.parent / base, seen + (resolved,), (path, base))
+        raise FieldError("extends", "the path of a config, relative to this one, or a built-in name", base, str(path))
+    base_data, base_origins = _read_yaml(configs.resolve_base(base, path), seen + (resolved,), (path, base))
     return _merge(base_data, data), {**base_origins, **origins}
 
 

@@ -36,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="folder for the binproto shards")
     add_scenario_ids(parser, "predict only the scenarios listed in FILE (e.g. testing_scenario_ids.txt)")
     parser.add_argument("--archive", help="also pack the shards into this .tar.gz")
-    parser.add_argument("--metadata", help="YAML of submission metadata (see configs/submission.example.yaml)")
+    parser.add_argument("--metadata", help="YAML of submission metadata, a file or a built-in name "
+                        "(`ofmpnet configs show submission.example` prints one to edit)")
     metadata = parser.add_argument_group("submission metadata (override --metadata)")
     for name, (kind, repeated) in METADATA_FIELDS.items():
         flag = "--" + name.replace("_", "-")

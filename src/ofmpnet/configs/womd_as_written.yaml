@@ -1,4 +1,4 @@
-# Base of the as-written configs (configs/womd/as_written/*, one per paper-row config of configs/womd/):
+# Base of the as-written configs (womd/as_written/*, one per paper-row config of womd/):
 # each row trained as the paper's text says wherever the text and the authors' code disagree. It extends
 # ../womd.yaml (the code recipe), so that what is not below is the same in both recipes; every key below
 # cites the paper and says what womd.yaml (the code) does instead. docs/recipes.md tables the switches.

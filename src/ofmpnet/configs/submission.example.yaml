@@ -1,4 +1,4 @@
-# Submission metadata for `ofmpnet predict --metadata configs/submission.example.yaml`: the fields of
+# Submission metadata for `ofmpnet predict --metadata submission.example`: the fields of
 # Waymo's ChallengeSubmission proto. Flags of the same name (--account-name, --authors, ...) override.
 # Required: account_name, unique_method_name, authors, uses_lidar_data, uses_camera_data,
 # uses_public_model_pretraining, and num_model_parameters (default: the model's count, e.g. "13M").

@@ -26,6 +26,7 @@ from ofmpnet.signals import raising_signals
 # add_arguments(parser) and run(args) -> exit status.
 COMMANDS = (
     "grids", "metrics", "simulate", "train", "evaluate", "predict", "submit", "visualize", "export", "demo", "models",
+    "configs",
 )
 
 
@@ -45,11 +46,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    args, unknown = build_parser().parse_known_args(argv)
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The command line's namespace. A command with `key=value` overrides takes them anywhere on the line, in
+    their order, and never as a flag's value (`--resume data.val_scenes=2` resumes from last.ckpt)."""
+    parser = build_parser()
+    words = list(sys.argv[1:] if argv is None else argv)
+    args, unknown = parser.parse_known_args(words)
+    if hasattr(args, "overrides"):
+        from ofmpnet.run_config import is_override
+
+        args, unknown = parser.parse_known_args([word for word in words if not is_override(word)])
+        unknown += args.overrides  # the positional now holds only words that are not overrides
+        args.overrides = [word for word in words if is_override(word)]
     if unknown:  # the subcommand's usage, not the top level's
         args.parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    args = parse_args(argv)
     debug = getattr(args, "debug", False)
     try:
         with raising_signals():

@@ -22,6 +22,7 @@ import collections
 import dataclasses
 import logging
 import lzma
+import math
 import os
 import re
 import tarfile
@@ -38,9 +39,10 @@ from google.protobuf.message import DecodeError, Message
 from google.protobuf.unknown_fields import UnknownFieldSet
 from tqdm import tqdm
 
+from ofmpnet import configs
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import expand_paths
-from ofmpnet.errors import OfmpnetError, SubmissionError
+from ofmpnet.errors import ConfigError, OfmpnetError, SubmissionError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
     Predictor,
@@ -126,8 +128,8 @@ def build_metadata(values: Mapping[str, Any]) -> submission_pb2.ChallengeSubmiss
     missing = _missing_metadata(message)
     if missing:  # the first problem: say where the fields come from
         flags = ", ".join("--" + name.replace("_", "-") for name in missing)
-        problems[0] += (f"; give them in the YAML of --metadata (see configs/submission.example.yaml) or as flags "
-                        f"({flags})")
+        problems[0] += ("; give them in the YAML of --metadata (`ofmpnet configs show submission.example` prints "
+                        f"one) or as flags ({flags})")
     if problems:
         raise SubmissionError("submission metadata: " + "; ".join(problems))
     return message
@@ -162,10 +164,11 @@ def metadata_problems(submission: submission_pb2.ChallengeSubmission) -> list[st
 
 
 def read_metadata_file(path: str | os.PathLike) -> dict[str, Any]:
-    """The metadata mapping of a YAML file (keys: the proto's field names, as configs/submission.example.yaml)."""
+    """The metadata mapping of a YAML file or built-in name (keys: the proto's field names, as the built-in
+    `submission.example`)."""
     try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as error:
+        data = yaml.safe_load(configs.find(path, what="submission metadata").read_text())
+    except (OSError, yaml.YAMLError, ConfigError) as error:
         raise SubmissionError(f"cannot read submission metadata {path}: {error}") from error
     if not isinstance(data, dict):
         raise SubmissionError(f"{path}: expected a mapping of submission metadata fields")
@@ -542,6 +545,24 @@ class SubmissionReport:
         }
 
 
+_DECODED_SIZE = re.compile(r"decodes to (\d+) bytes, expected \d+ \(\d+x\d+x1\)")
+
+
+def _another_grid(report: SubmissionReport, task: TaskConfig) -> list[str]:
+    """Why, in one problem, where every scenario is malformed by the size of one other square grid: an
+    archive that `predict --allow-any-task` wrote for another task, checked against this one."""
+    sizes = {match.group(1) if (match := _DECODED_SIZE.search(text)) else None for text in report.malformed.values()}
+    if not report.malformed or len(report.malformed) != report.scenarios or len(sizes) != 1 or None in sizes:
+        return []
+    cells = int(sizes.pop())
+    side = math.isqrt(cells)
+    if side * side != cells:
+        return []
+    return [f"every scenario holds {side}x{side} grids where the task's are {task.grid_height_cells}x"
+            f"{task.grid_width_cells}: an archive written for another grid (`predict --allow-any-task`) is checked "
+            "with that grid's --task (the built-in small_grid is the small preset's)"]
+
+
 def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | None = None,
                      task: TaskConfig = CHALLENGE_TASK) -> SubmissionReport:
     """Decodes every scenario of an archive (or shard folder) and reports missing and extra scenarios
@@ -580,6 +601,7 @@ def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | N
     if Path(source).is_file() and not _is_gzip(source):
         report.problems.insert(0, f"{source}: not gzip-compressed; the server takes a gzip tar (tar czf)")
     report.scenarios = sum(seen.values())
+    report.problems.extend(_another_grid(report, task))
     report.duplicate = sorted(scenario for scenario, count in seen.items() if count > 1)
     if scenario_ids is not None:
         report.missing = sorted(scenario_ids - seen.keys())

@@ -1,4 +1,5 @@
-"""`ofmpnet models`: the model zoo as a table of parameters, multiply-adds and CPU latency."""
+"""`ofmpnet models`: the model zoo as a table of parameters and multiply-adds, and with `--repeat N` the CPU
+latency (best of N forwards)."""
 
 from __future__ import annotations
 
@@ -46,7 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=PRESETS, default="paper",
                         help="model size (default: paper, the 256x256 challenge grid)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for the latency (default: 2)")
-    parser.add_argument("--repeat", type=int, default=3, help="timed forwards, best kept; 0: no latency (default: 3)")
+    parser.add_argument("--repeat", type=int, default=0,
+                        help="time N forwards for the CPU latency, best kept (default: 0, no latency column: the "
+                             "full timing of every model takes minutes)")
     parser.add_argument("--quick", action="store_true",
                         help="seconds, not minutes: the small preset, no latency (--preset small --repeat 0)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")

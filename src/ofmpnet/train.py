@@ -27,6 +27,7 @@ have them off): their draws come from each rank's own stream.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import functools
 import itertools
@@ -38,6 +39,7 @@ import shutil
 import signal
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +62,7 @@ from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.metrics import METRIC_BY_KEY, METRIC_NAMES, MetricsAccumulator
+from ofmpnet.models.registry import count_parameters
 from ofmpnet.run_config import (
     OPTIMIZERS,
     RunConfig,
@@ -75,10 +78,48 @@ logger = logging.getLogger(__name__)
 
 LAST = "last"
 BEST = "best"
-# ShardLoader's length is exact (planned per consumer), which Lightning cannot know for an IterableDataset.
-warnings.filterwarnings("ignore", message="Your `IterableDataset` has `__len__` defined")
-# The data position is resumed by the DataPosition callback, which Lightning does not see.
-warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch ended")
+# Warnings that tell a user of `ofmpnet train` nothing to act on, silenced while it trains (`_one_clean_log`).
+_SILENCED = (
+    # ShardLoader's length is exact (planned per consumer), which Lightning cannot know for an IterableDataset.
+    "Your `IterableDataset` has `__len__` defined",
+    # The data position is resumed by the DataPosition callback, which Lightning does not see.
+    "You're resuming from a checkpoint that ended before the epoch ended",
+    # Lightning's own use of a torch API that torch has deprecated.
+    r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+    # An epoch shorter than the logging interval logs at its end; a run that stops before its first
+    # validation has no best.ckpt yet (the README says so).
+    "The number of training batches .* is smaller than the logging interval",
+    r"`ModelCheckpoint\(monitor=.*could not find the monitored key",
+)
+
+
+class _NoTips(logging.Filter):
+    """Drops Lightning's advertisements ("Tip: ... try installing ...")."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Tip: " not in record.getMessage()
+
+
+@contextlib.contextmanager
+def _one_clean_log() -> Iterator[None]:
+    """Lightning's INFO lines once (by its own handler, not again by the root logger's), without its tips, and
+    without the warnings of `_SILENCED`; as before afterwards."""
+    lightning = logging.getLogger("lightning")
+    no_tips = _NoTips()
+    propagate = lightning.propagate
+    lightning.propagate = propagate and not lightning.handlers
+    handlers = lightning.handlers or logging.getLogger().handlers
+    for handler in handlers:
+        handler.addFilter(no_tips)
+    try:
+        with warnings.catch_warnings():
+            for message in _SILENCED:
+                warnings.filterwarnings("ignore", message=message)
+            yield
+    finally:
+        lightning.propagate = propagate
+        for handler in handlers:
+            handler.removeFilter(no_tips)
 
 
 class ShardLoader(DataLoader):
@@ -502,7 +543,7 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
         use_distributed_sampler=False,
         deterministic=section.deterministic,
         enable_progress_bar=section.progress_bar,
-        enable_model_summary=section.progress_bar,
+        enable_model_summary=False,  # train() prints one line instead (Lightning's table counts no FLOPs)
         default_root_dir=run_dir,
     )
     return trainer, module, data
@@ -517,21 +558,26 @@ def train(run: RunConfig, *, resume: str | os.PathLike | bool = False, overwrite
     logs and config first."""
     if not resume:
         _clear_earlier_run(run.run_dir, overwrite)
-    trainer, module, data = build_trainer(run, **bounds)
-    ckpt_path = None
-    if resume:
-        ckpt_path = Path(resume) if not isinstance(resume, bool) else last_checkpoint(run.run_dir)
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"nothing to resume: {ckpt_path} does not exist")
-    if trainer.is_global_zero:
-        with atomic_path(run.run_dir / "config.yaml") as temp:
-            temp.write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
-    last = next(callback for callback in trainer.callbacks if isinstance(callback, LastCheckpoint))
-    with deferred_signals() as last.signals:
-        try:
-            trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
-        except _Signalled as stop:
-            raise Interrupted(stop.signum, f"after step {stop.step}, saved in {last.path}") from None
+    with _one_clean_log():
+        trainer, module, data = build_trainer(run, **bounds)
+        ckpt_path = None
+        if resume:
+            ckpt_path = Path(resume) if not isinstance(resume, bool) else last_checkpoint(run.run_dir)
+            if not ckpt_path.is_file():
+                raise FileNotFoundError(f"nothing to resume: {ckpt_path} does not exist")
+        if trainer.is_global_zero:
+            with atomic_path(run.run_dir / "config.yaml") as temp:
+                temp.write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
+        if trainer.is_global_zero and run.trainer.progress_bar:
+            parameters = count_parameters(module.model) / 1e6
+            print(f"{run.model.name} ({run.model.preset}): {parameters:.2f} M parameters, training into {run.run_dir}",
+                  flush=True)
+        last = next(callback for callback in trainer.callbacks if isinstance(callback, LastCheckpoint))
+        with deferred_signals() as last.signals:
+            try:
+                trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
+            except _Signalled as stop:
+                raise Interrupted(stop.signum, f"after step {stop.step}, saved in {last.path}") from None
     return run.run_dir
 
 

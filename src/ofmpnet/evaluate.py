@@ -117,15 +117,24 @@ def _task_differences(first: TaskConfig, second: TaskConfig) -> str:
                      for field in first.differing_fields(second))
 
 
+def _as_task(config: TaskConfig | str | os.PathLike) -> TaskConfig:
+    return config if isinstance(config, TaskConfig) else TaskConfig.load(config)
+
+
+def _fitting_preset(task: TaskConfig | None) -> str:
+    """The preset whose models predict on `task`; paper where none does or no task is known."""
+    return next((preset for preset in PRESETS if task is not None and feature_config_for(preset).task == task),
+                "paper")
+
+
 def _common_task(candidates: Sequence[_Candidate], config: TaskConfig | str | os.PathLike | None) -> TaskConfig:
     """The task all candidates predict on; they and `config` (a TaskConfig or its file), when given, must
     agree on it."""
     if config is None:
         reference, label = candidates[0].model.feature_config.task, f"model {candidates[0].name!r}"
-    elif isinstance(config, TaskConfig):
-        reference, label = config, "the given config"
     else:
-        reference, label = TaskConfig.load(config), f"config {os.fspath(config)}"
+        reference = _as_task(config)
+        label = "the given config" if isinstance(config, TaskConfig) else f"config {os.fspath(config)}"
     for candidate in candidates:
         task = candidate.model.feature_config.task
         if task != reference:
@@ -198,7 +207,7 @@ def evaluate_models(
     *,
     names: Sequence[str] | None = None,
     config: TaskConfig | str | os.PathLike | None = None,
-    preset: str = "paper",
+    preset: str | None = None,
     scenario_ids: frozenset[str] | None = None,
     batch_size: int = 4,
     num_workers: int = 0,
@@ -210,18 +219,24 @@ def evaluate_models(
     the scenes of `data` (record paths or globs), only those in `scenario_ids` when given, predicted at
     `precision` (`inference.Predictor`).
 
-    `sources` are registered model names (built at `preset`) or checkpoint paths; `names` override the
-    rows' names, one per source. Models that take the same inputs share one pass over the data. Errors:
-    no source, data that matches no file, unreadable checkpoints, a task mismatch (`config` against the
-    models, or between them) and an empty selection; listed scenario ids missing from the data are a
-    warning.
+    `sources` are registered model names (built at `preset`; by default the preset of the checkpoints' task,
+    or of `config`, else paper) or checkpoint paths; `names` override the rows' names, one per source.
+    Models that take the same inputs share one pass over the data. Errors: no source, data that matches no
+    file, unreadable checkpoints, a task mismatch (`config` against the models, or between them) and an empty
+    selection; listed scenario ids missing from the data are a warning.
     """
     if not sources:
         raise EvaluationError("nothing to evaluate: give at least one model or checkpoint")
     if names is not None and len(names) != len(sources):
         raise EvaluationError(f"{len(names)} row name(s) for {len(sources)} model(s): give one per model or none")
     files = expand_paths(data)
-    candidates = [_load(source, preset, device, None if names is None else names[index], precision)
+    loaded = {index: _load(source, "paper", device, None if names is None else names[index], precision)
+              for index, source in enumerate(sources) if not is_model_name(source)}
+    if preset is None:
+        preset = _fitting_preset(next((c.model.feature_config.task for c in loaded.values()), None)
+                                 or (None if config is None else _as_task(config)))
+    candidates = [loaded.get(index) or _load(source, preset, device, None if names is None else names[index],
+                                             precision)
                   for index, source in enumerate(sources)]
     _distinct_names(candidates, given=names is not None)
     task = _common_task(candidates, config)
