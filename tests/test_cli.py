@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+import ofmpnet
 from ofmpnet.cli import main, parse_args
 from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.data import write_scenes
@@ -175,7 +176,7 @@ def test_version(capsys):
     with pytest.raises(SystemExit) as done:
         main(["--version"])
     assert done.value.code == 0
-    assert capsys.readouterr().out == f"ofmpnet {version('ofmpnet')}\n"
+    assert capsys.readouterr().out == f"ofmpnet {version('ofmpnet')}\n" == f"ofmpnet {ofmpnet.__version__}\n"
 
 
 def test_a_closed_pipe_ends_quietly():

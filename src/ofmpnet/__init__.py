@@ -24,3 +24,7 @@ The data flows one way: each layer imports only from the layers before it in thi
 step's end) and `reference_math` (TensorFlow's float32 sine and cosine) serve every layer;
 `protos/` holds the generated Waymo protobuf modules.
 """
+
+from importlib.metadata import version as _version
+
+__version__ = _version("ofmpnet")  # the one place of the version is pyproject.toml
