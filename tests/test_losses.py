@@ -317,7 +317,7 @@ def test_trace_iou_grounds_as_the_trace_does():
 
 
 # The paper-row configs and the original formula they must balance like.
-PAPER_ROWS = sorted(BUILTIN_CONFIGS / "womd".glob("*.yaml"))
+PAPER_ROWS = sorted((BUILTIN_CONFIGS / "womd").glob("*.yaml"))
 
 
 def _original_terms(output: torch.Tensor, targets: Targets, time_weighted: bool) -> dict[str, float]:
@@ -412,7 +412,7 @@ def test_paper_row_loss_balance_is_the_originals(config_path, balance_batches):
 
 
 # The as-written configs and the paper's equations (ofmpnet.tex:253-288) they must compute.
-AS_WRITTEN_ROWS = sorted(BUILTIN_CONFIGS / "womd" / "as_written".glob("*.yaml"))
+AS_WRITTEN_ROWS = sorted((BUILTIN_CONFIGS / "womd" / "as_written").glob("*.yaml"))
 
 
 def _bilinear_backward_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
