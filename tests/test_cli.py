@@ -222,3 +222,20 @@ def test_overrides_go_anywhere_on_the_line_and_never_into_resume(tmp_path, monke
     assert (args.resume, args.overrides) == ("epoch=3-step=9.ckpt", ["seed=3"])
     with pytest.raises(SystemExit):  # a word that is neither is still refused
         parse_args(["train", "--config", "small/ofmpnet_swin_t", "--max-steps", "2", "stray"])
+
+
+def test_train_prints_one_clean_log(tmp_path, sim_dataset):
+    """As a user sees it, in a process of its own: Lightning's INFO lines once each (not again through the
+    root logger), no tips, no third-party warnings, one line for the model, fresh and resumed."""
+    args = ["train", "--config", "small/ofmpnet_swin_t", "--max-steps", "2", f"data.root={sim_dataset}",
+            "data.batch_size=2", "data.num_workers=0", f"out_dir={tmp_path}", "name=log", "trainer.num_images=0"]
+    for argv in (args, [*args[:4], "3", *args[5:], "--resume"]):
+        result = subprocess.run([sys.executable, "-m", "ofmpnet.cli", *argv], capture_output=True, text=True,
+                                timeout=300)
+        log = result.stdout + result.stderr
+        assert result.returncode == 0, log
+        lines = [line.strip() for line in log.replace("\r", "\n").splitlines() if line.strip()]
+        said = [line for line in lines if line.startswith("INFO")]
+        assert said and len(said) == len(set(said)), said
+        assert not any("Tip:" in line or "Warning" in line or ".py:" in line for line in lines), lines
+        assert "ofmpnet_swin_t (small): 1.52 M parameters, training into" in log and "┃" not in log

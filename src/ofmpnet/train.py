@@ -90,6 +90,8 @@ _SILENCED = (
     # validation has no best.ckpt yet (the README says so).
     "The number of training batches .* is smaller than the logging interval",
     r"`ModelCheckpoint\(monitor=.*could not find the monitored key",
+    # A resumed run writes into its own checkpoints; train() refuses a fresh run into another's.
+    "Checkpoint directory .* exists and is not empty",
 )
 
 
