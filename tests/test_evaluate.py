@@ -226,9 +226,14 @@ def test_two_checkpoints_of_one_name_get_their_run_folders_in_their_rows(sim_dat
         evaluate_models(sources, data, names=["x", "x"])
 
 
-def test_a_model_on_another_grid_than_the_checkpoints_suggests_the_preset(sim_dataset: Path, small_checkpoint: Path,
-                                                                            capsys) -> None:
-    code = main(["evaluate", "--checkpoint", str(small_checkpoint), "--model", "cv",
-                 "--data", str(sim_dataset / "tf_example" / "validation" / "*"), "--quiet"])
-    assert code == 2
+def test_a_model_is_built_at_the_checkpoints_preset_and_another_preset_is_refused_with_a_hint(
+    sim_dataset: Path, small_checkpoint: Path, tmp_path: Path, capsys
+) -> None:
+    data = ["--data", str(sim_dataset / "tf_example" / "validation" / "*"), "--quiet"]
+    assert main(["evaluate", "--checkpoint", str(small_checkpoint), "--model", "cv", *data,
+                 "--out", str(tmp_path)]) == 0  # cv at the small checkpoint's preset, as the README prints it
+    rows = json.loads((tmp_path / "metrics.json").read_text())
+    assert [row["name"] for row in rows] == ["ofmpnet_swin_t (small)", "cv"]
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(small_checkpoint), "--model", "cv", "--preset", "paper", *data]) == 2
     assert "--preset small builds --model cv on that task" in capsys.readouterr().err
