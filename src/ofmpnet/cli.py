@@ -1,4 +1,5 @@
-"""`ofmpnet` command line: one subcommand per module of `ofmpnet.commands` (`ofmpnet <command> --help`).
+"""`ofmpnet` command line: one subcommand per module of `ofmpnet.commands`, found there (`ofmpnet <command>
+--help`).
 
 Errors of the user's making (`OfmpnetError`, `OSError`) end in one line on stderr and exit status 2 (a
 usage mistake as argparse's do: the usage line, then the message), and so does a DataLoader worker that
@@ -11,7 +12,6 @@ before or after the subcommand, shows the traceback of any error. A reader that 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
 import signal
@@ -19,15 +19,9 @@ import sys
 from collections.abc import Sequence
 from importlib.metadata import version
 
+from ofmpnet.commands import command_modules
 from ofmpnet.errors import OfmpnetError, UsageError
 from ofmpnet.signals import raising_signals
-
-# The subcommands in the order `--help` lists them: each module of ofmpnet.commands has HELP,
-# add_arguments(parser) and run(args) -> exit status.
-COMMANDS = (
-    "grids", "metrics", "simulate", "train", "evaluate", "predict", "submit", "visualize", "export", "demo", "models",
-    "configs",
-)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,8 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      parents=[debug])
     parser.add_argument("--version", action="version", version=f"ofmpnet {version('ofmpnet')}")
     subcommands = parser.add_subparsers(dest="command", required=True)
-    for name in COMMANDS:
-        module = importlib.import_module(f"ofmpnet.commands.{name}")
+    for name, module in command_modules().items():
         command = subcommands.add_parser(name, help=module.HELP, description=module.HELP, parents=[debug])
         module.add_arguments(command)
         command.set_defaults(run=module.run, parser=command)

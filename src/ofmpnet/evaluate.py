@@ -43,6 +43,7 @@ from tqdm import tqdm
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec, expand_paths
+from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import EvaluationError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
@@ -52,7 +53,6 @@ from ofmpnet.inference import (
     model_from_checkpoint,
     model_spec,
     predict,
-    rank_and_world_size,
     sample_batches,
 )
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from ofmpnet import models
@@ -195,12 +194,6 @@ def worker_error(error: BaseException) -> WorkerError | None:
 def _raised_in_a_data_loader(error: BaseException) -> bool:
     return any(Path(frame.f_code.co_filename).match("torch/utils/data/dataloader.py")
                for frame, _ in traceback.walk_tb(error.__traceback__))
-
-
-def rank_and_world_size() -> tuple[int, int]:
-    """This process's rank and the number of processes: torch.distributed's when it is initialised (under
-    torchrun), else (0, 1)."""
-    return (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
 
 
 def sample_batches(

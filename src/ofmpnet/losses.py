@@ -54,9 +54,9 @@ import dataclasses
 import warnings
 
 import torch
-import torch.distributed as dist
 import torch.nn.functional as F
 
+from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import ConfigError
 from ofmpnet.features import OUTPUT_CHANNELS, class_output
 from ofmpnet.samples import Targets
@@ -221,7 +221,7 @@ def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor, over_ranks: bool = False
     global batch, with no further scaling."""
     intersection = (p * truth).sum(dim=(0, 2, 3))
     union = p.sum(dim=(0, 2, 3)) + truth.sum(dim=(0, 2, 3)) - intersection
-    if over_ranks and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+    if over_ranks and rank_and_world_size()[1] > 1:
         from torch.distributed.nn.functional import all_reduce
 
         with warnings.catch_warnings():  # torch 2.13 deprecates it for a private module

@@ -42,12 +42,12 @@ from tqdm import tqdm
 from ofmpnet import configs
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import expand_paths
+from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import ConfigError, OfmpnetError, SubmissionError
 from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
     Predictor,
     predict,
-    rank_and_world_size,
     sample_batches,
 )
 from ofmpnet.metrics import PRED_KEYS
@@ -373,14 +373,14 @@ def _merge_ranks(predictions: _Predictions, failure: OfmpnetError | None,
                  ) -> tuple[_Predictions, list[str], OfmpnetError | None]:
     """One file's predictions of every rank, on the first (the others keep none); and, on every rank, the
     scenario ids of them all and the error of the first rank that failed, if any (then nothing is gathered)."""
-    world_size = dist.get_world_size()
+    rank, world_size = rank_and_world_size()
     statuses: list[tuple[OfmpnetError | None, list[str]] | None] = [None] * world_size
     dist.all_gather_object(statuses, (failure, [prediction.scenario_id for _, prediction in predictions]))
     ids = [scenario_id for _, share in statuses for scenario_id in share]
     failure = next((error for error, _ in statuses if error is not None), None)
     if failure is not None:
         return [], ids, failure
-    shares: list[_Predictions | None] | None = [None] * world_size if dist.get_rank() == 0 else None
+    shares: list[_Predictions | None] | None = [None] * world_size if rank == 0 else None
     dist.gather_object(predictions, shares, dst=0)
     return ([item for share in shares for item in share] if shares is not None else []), ids, None
 

@@ -57,6 +57,7 @@ from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint, write_checkpoint
 from ofmpnet.data.shards import SceneShards
+from ofmpnet.distributed import collective_device, is_first_process, launched_world_size, rank_and_world_size
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
@@ -185,8 +186,8 @@ class DataPosition(Callback):
 
     def state_dict(self) -> dict[str, Any]:
         delivered = self.delivered.clone()
-        if dist.is_available() and dist.is_initialized():  # each rank holds its own consumers' counts only
-            on_device = delivered.to(_collective_device())
+        if rank_and_world_size()[1] > 1:  # each rank holds its own consumers' counts only
+            on_device = delivered.to(collective_device())
             dist.all_reduce(on_device)
             delivered = on_device.cpu()
         return {"epoch": self.epoch, "delivered": delivered}
@@ -301,7 +302,7 @@ class LastCheckpoint(ModelCheckpoint):
         """The stop signal received (0 if none); under DDP the largest of the ranks', so that all stop here."""
         signum = (self.signals.signum or 0) if self.signals is not None else 0
         if trainer.world_size > 1:
-            agreed = torch.tensor([signum], device=_collective_device())
+            agreed = torch.tensor([signum], device=collective_device())
             dist.all_reduce(agreed, op=dist.ReduceOp.MAX)
             signum = int(agreed.item())
         return signum
@@ -601,7 +602,7 @@ def _clear_earlier_run(run_dir: Path, overwrite: bool) -> None:
     if earlier and not overwrite:
         raise OutputExistsError(f"{run_dir} holds the checkpoints of an earlier run ({', '.join(earlier)}): "
                                 f"--resume continues it, --overwrite replaces it, name=OTHER starts another")
-    if overwrite and int(os.environ.get("RANK", os.environ.get("SLURM_PROCID", 0))) == 0:
+    if overwrite and is_first_process():
         for folder in ("checkpoints", "tensorboard", "csv"):
             shutil.rmtree(run_dir / folder, ignore_errors=True)
         (run_dir / "config.yaml").unlink(missing_ok=True)
@@ -609,9 +610,8 @@ def _clear_earlier_run(run_dir: Path, overwrite: bool) -> None:
 
 def _world_size(section: TrainerSection) -> int:
     """The number of processes: as a launcher (torchrun, SLURM) set it, else from the config's devices."""
-    for key in ("WORLD_SIZE", "SLURM_NTASKS"):
-        if int(os.environ.get(key, 1)) > 1:
-            return int(os.environ[key])
+    if launched_world_size() > 1:
+        return launched_world_size()
     devices = section.devices
     if isinstance(devices, int):
         count = devices
@@ -677,6 +677,3 @@ def _plain(value: Any) -> Any:
         return [_plain(item) for item in value]
     return value
 
-
-def _collective_device() -> torch.device:
-    return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")

@@ -32,11 +32,12 @@ def test_simulate_writes_a_dataset_and_describes_it(tmp_path, capsys):
     (["--scenes", "2"], "needs --out and --scenes"),
     (["--out", "X", "--scenes", "2", "--shards", "3"], "3 shards for 2 scenes"),
     (["--out", "X", "--scenes", "2", "--splits", "train"], "unknown or no splits"),
-    (["--out", "X", "--scenes", "0"], "must be >= 1"),
+    (["--out", "X", "--scenes", "0"], "argument --scenes: must be at least 1, got 0"),
 ])
 def test_simulate_rejects_bad_arguments(tmp_path, capsys, arguments, message):
     arguments = [str(tmp_path / a) if a == "X" else a for a in arguments]
-    with pytest.raises(SystemExit) if "needs" in message else contextlib.nullcontext() as usage:
+    argparse_refuses = "needs" in message or message.startswith("argument")
+    with pytest.raises(SystemExit) if argparse_refuses else contextlib.nullcontext() as usage:
         assert main(["simulate", *arguments, "--quiet"]) == 2
     assert usage is None or usage.value.code == 2  # a usage error exits as argparse's do
     assert message in capsys.readouterr().err

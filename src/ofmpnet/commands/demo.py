@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from ofmpnet.commands.options import positive_int
+from ofmpnet.commands.options import count, positive_int
 from ofmpnet.evaluate import BASELINE, evaluate_models, format_table, write_results
 from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
@@ -33,8 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-scenes", type=positive_int, default=200,
                         help="simulated validation scenes (default: 200)")
     parser.add_argument("--train-time", default="9m", help="training time bound (default: 9m)")
-    parser.add_argument("--workers", type=int, default=1, help="data-loader workers and simulator processes")
-    parser.add_argument("--seed", type=int, default=0, help="world and training seed (default: 0)")
+    parser.add_argument("--workers", type=count, default=1, help="data-loader workers and simulator processes")
+    parser.add_argument("--seed", type=count, default=0, help="world and training seed (default: 0)")
     parser.add_argument("--pictures", type=positive_int, default=6, help="validation scenes to render (default: 6)")
 
 

@@ -13,9 +13,9 @@ from ofmpnet.commands.options import (
     device_of,
     process_group,
 )
+from ofmpnet.distributed import is_first_process
 from ofmpnet.errors import UsageError
 from ofmpnet.evaluate import evaluate_models, format_report, write_results
-from ofmpnet.inference import rank_and_world_size, read_scenario_ids
 
 HELP = "the seven Waymo metrics of models over a data set, as one table"
 
@@ -38,10 +38,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.sources:
         raise UsageError("evaluate needs --checkpoint CKPT or --model NAME (each repeatable)")
     with process_group(device_of(args)) as device:
-        first = rank_and_world_size()[0] == 0
+        first = is_first_process()
         rows = evaluate_models(
             args.sources, args.data, names=args.names, config=args.task, preset=args.preset,
-            scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
+            scenario_ids=args.scenario_ids,
             batch_size=args.batch_size, num_workers=args.workers, device=device, precision=args.precision,
             progress=not args.quiet and first,
         )

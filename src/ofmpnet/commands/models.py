@@ -11,6 +11,7 @@ import torch
 from tqdm import tqdm
 
 from ofmpnet import models
+from ofmpnet.commands.options import add_quiet, count, positive_int
 from ofmpnet.models.registry import PRESETS, count_macs, count_parameters
 
 HELP = "table of every model: parameters, multiply-adds, CPU latency"
@@ -46,14 +47,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("names", nargs="*", help="models to show (default: all registered)")
     parser.add_argument("--preset", choices=PRESETS, default="paper",
                         help="model size (default: paper, the 256x256 challenge grid)")
-    parser.add_argument("--threads", type=int, default=2, help="CPU threads for the latency (default: 2)")
-    parser.add_argument("--repeat", type=int, default=0,
+    parser.add_argument("--threads", type=positive_int, default=2, help="CPU threads for the latency (default: 2)")
+    parser.add_argument("--repeat", type=count, default=0,
                         help="time N forwards for the CPU latency, best kept (default: 0, no latency column: the "
                              "full timing of every model takes minutes)")
     parser.add_argument("--quick", action="store_true",
                         help="seconds, not minutes: the small preset, no latency (--preset small --repeat 0)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -14,8 +14,9 @@ import torch
 import torch.distributed as dist
 
 from ofmpnet import models
-from ofmpnet.errors import UsageError
-from ofmpnet.inference import PRECISIONS, is_model_name
+from ofmpnet.distributed import launched_world_size, local_rank
+from ofmpnet.errors import OfmpnetError, UsageError
+from ofmpnet.inference import PRECISIONS, is_model_name, read_scenario_ids
 from ofmpnet.models.registry import PRESETS
 
 AUTO_DEVICE = "auto"
@@ -43,6 +44,17 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def count(text: str) -> int:
+    """argparse type of a count that may be 0 (workers, a seed)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {value}")
     return value
 
 
@@ -97,9 +109,19 @@ def add_data(parser: argparse.ArgumentParser, help: str = "TFRecord files or glo
     parser.add_argument("--data", nargs="+", required=True, type=records, metavar="GLOB", help=help)
 
 
+def scenario_id_list(path: str) -> frozenset[str]:
+    """argparse type of a `--scenario-ids FILE` flag: the ids the file lists, read as the line is parsed, so
+    that an unreadable or empty list is a usage error before any work."""
+    try:
+        return read_scenario_ids(path)
+    except (OfmpnetError, OSError) as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def add_scenario_ids(parser: argparse.ArgumentParser, help: str = "only the scenarios listed in FILE") -> None:
-    """`--scenario-ids FILE`: a list of scenario ids, one a line (as Waymo's `validation_scenario_ids.txt`)."""
-    parser.add_argument("--scenario-ids", metavar="FILE",
+    """`--scenario-ids FILE` into `args.scenario_ids`: the frozenset of ids of a list, one a line (as Waymo's
+    `validation_scenario_ids.txt`), or None."""
+    parser.add_argument("--scenario-ids", metavar="FILE", type=scenario_id_list,
                         help=f"{help} (one id a line, as validation_scenario_ids.txt)")
 
 
@@ -114,8 +136,13 @@ def add_runtime(parser: argparse.ArgumentParser, *, batches: bool = True) -> Non
     parser.add_argument("--device", default=AUTO_DEVICE,
                         help="torch device: cpu, cuda, cuda:1, ... (default: auto, cuda if available, else cpu)")
     if batches:
-        parser.add_argument("--batch-size", type=int, default=4, help="scenes per batch (default: 4)")
-        parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: 0)")
+        parser.add_argument("--batch-size", type=positive_int, default=4, help="scenes per batch (default: 4)")
+        parser.add_argument("--workers", type=count, default=0, help="DataLoader worker processes (default: 0)")
+    add_quiet(parser)
+
+
+def add_quiet(parser: argparse.ArgumentParser) -> None:
+    """`--quiet`: no progress bar."""
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -140,12 +167,12 @@ def process_group(device: str) -> Iterator[str]:
     """Yields the device this process runs on. Launched by torchrun (WORLD_SIZE > 1), it joins the process
     group for the block (nccl on this process's GPU, LOCAL_RANK, when `device` is CUDA; else gloo) and
     leaves it after; one process: `device`, and no group."""
-    if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
+    if launched_world_size() <= 1:
         yield device
         return
     cuda = torch.device(device).type == "cuda"
     if cuda:
-        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+        device = f"cuda:{local_rank()}"
         torch.cuda.set_device(device)
     dist.init_process_group("nccl" if cuda else "gloo")
     try:

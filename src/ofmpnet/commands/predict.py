@@ -15,7 +15,8 @@ from ofmpnet.commands.options import (
     device_of,
     process_group,
 )
-from ofmpnet.inference import load_model, rank_and_world_size, read_scenario_ids
+from ofmpnet.distributed import is_first_process
+from ofmpnet.inference import load_model
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.submission import (
     METADATA_FIELDS,
@@ -56,14 +57,13 @@ def run(args: argparse.Namespace) -> int:
     writes the shards one process would write, packs the archive and prints the summary."""
     values = read_metadata_file(args.metadata) if args.metadata else {}
     values.update({name: getattr(args, name) for name in METADATA_FIELDS if getattr(args, name) is not None})
-    ids = read_scenario_ids(args.scenario_ids) if args.scenario_ids else None  # input errors before the model loads
     with process_group(device_of(args)) as device:
         model = load_model(args.checkpoint or args.model, preset=args.preset, device=device)
         if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
             values["num_model_parameters"] = format_parameter_count(count_parameters(model))
         metadata = build_metadata(values)
-        first = rank_and_world_size()[0] == 0
-        summary = write_submission(model, args.data, args.out, metadata, scenario_ids=ids,
+        first = is_first_process()
+        summary = write_submission(model, args.data, args.out, metadata, scenario_ids=args.scenario_ids,
                                    batch_size=args.batch_size, num_workers=args.workers,
                                    allow_any_task=args.allow_any_task, precision=args.precision,
                                    progress=not args.quiet and first)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ofmpnet.commands.options import add_task
+from ofmpnet.commands.options import add_quiet, add_task, count, positive_int
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import UsageError
 from ofmpnet.sim.stats import scene_statistics
@@ -23,21 +23,22 @@ HELP = "write a synthetic WOMD-like data set; --stats PATH describes one"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="data set folder to write (WOMD layout)")
-    parser.add_argument("--scenes", type=int, help="scenes per split")
-    parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
-    parser.add_argument("--shards", type=int, default=1, help="shards per split (default: 1)")
+    parser.add_argument("--scenes", type=positive_int, help="scenes per split")
+    parser.add_argument("--seed", type=count, default=0, help="world seed (default: 0)")
+    parser.add_argument("--shards", type=positive_int, default=1, help="shards per split (default: 1)")
     parser.add_argument("--recipe", choices=sorted(RECIPES), default="default",
                         help="world recipe: which road layouts, how much traffic (default: default)")
     parser.add_argument("--format", choices=FORMATS, default="tf_example", help="record type (default: tf_example)")
     parser.add_argument("--splits", default=",".join(SPLITS), help="comma-separated splits to write (default: all)")
-    parser.add_argument("--workers", type=int, default=1, help="processes, one shard at a time each (default: 1)")
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="processes, one shard at a time each (default: 1)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace the shards and id lists of these splits that --out already holds")
     parser.add_argument("--stats", metavar="PATH",
                         help="instead of writing: figures of a data set folder (its validation split) or of TFRecords")
     parser.add_argument("--real", metavar="PATH", help="with --stats: real WOMD records to describe alongside")
     add_task(parser, "with --stats, the grid of the figures (default: the challenge's)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(parser)
 
 
 def _records(path: str) -> list[str]:

@@ -8,7 +8,6 @@ import sys
 
 from ofmpnet.commands.options import add_scenario_ids, add_task
 from ofmpnet.errors import UsageError
-from ofmpnet.inference import read_scenario_ids
 from ofmpnet.submission import CHALLENGE_TASK, check_submission, pack_submission
 from ofmpnet.task import TaskConfig
 
@@ -31,9 +30,8 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         if args.folder or args.out:
             raise UsageError("submit --check takes no folder or --out")
-        ids = read_scenario_ids(args.scenario_ids) if args.scenario_ids else None
         task = TaskConfig.load(args.task) if args.task else CHALLENGE_TASK
-        report = check_submission(args.check, ids, task)
+        report = check_submission(args.check, args.scenario_ids, task)
         print(json.dumps(report.to_dict(), indent=2))
         if not report.ok:
             print(f"ofmpnet submit: {args.check} is not a valid submission", file=sys.stderr)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 
+from ofmpnet.commands.options import positive_int
 from ofmpnet.run_config import load_run_config
 
 HELP = "train a model on record shards (PyTorch Lightning)"
@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     earlier.add_argument("--overwrite", action="store_true",
                          help="a fresh run where one is already: remove its checkpoints, logs and config.yaml first")
     parser.add_argument("--max-time", default=None, help="stop after this long: 90s, 30m, 2h, DD:HH:MM:SS")
-    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
+    parser.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimizer steps")
     parser.add_argument("--devices", type=_devices, default=None,
                         help="devices per node: a count, 'auto', or device ids like '0,1'")
 
@@ -54,13 +54,14 @@ def run(args: argparse.Namespace) -> int:
     """Trains and prints where the outputs are (on the first process of a multi-process run). A stop signal,
     a checkpoint that cannot be written or a data-loading worker that dies ends it with one line that says
     what `last.ckpt` holds and the command that resumes from it."""
+    from ofmpnet.distributed import is_first_process
     from ofmpnet.errors import ConfigError, WriteError
     from ofmpnet.inference import worker_error
     from ofmpnet.signals import Interrupted
     from ofmpnet.train import saved_step, train  # Lightning loads only for training
 
     run_config = load_run_config(args.config, args.overrides)
-    first = int(os.environ.get("LOCAL_RANK", 0)) == 0 and int(os.environ.get("NODE_RANK", 0)) == 0
+    first = is_first_process()
     try:
         run_dir = train(run_config, resume=args.resume, overwrite=args.overwrite, max_time=args.max_time,
                         max_steps=args.max_steps, devices=args.devices)

@@ -13,7 +13,6 @@ from ofmpnet.commands.options import (
     device_of,
     positive_int,
 )
-from ofmpnet.inference import read_scenario_ids
 from ofmpnet.viz import visualize
 
 HELP = "PNG frames, GIFs and an index page of predictions beside the truth"
@@ -27,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=positive_int, default=8,
                         help="at most this many scenes, in file order (default: 8)")
     add_scenario_ids(parser, "only the scenes listed in FILE")
-    parser.add_argument("--scale", type=int, help="pixels per grid cell (default: panels about 384 pixels wide)")
+    parser.add_argument("--scale", type=positive_int,
+                        help="pixels per grid cell (default: panels about 384 pixels wide)")
     add_runtime(parser, batches=False)
 
 
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     """Renders the scenes and prints where they are."""
     index, shown = visualize(args.checkpoint or args.model, args.data, args.out, scenes=args.scenes,
                              preset=args.preset,
-                             scenario_ids=read_scenario_ids(args.scenario_ids) if args.scenario_ids else None,
+                             scenario_ids=args.scenario_ids,
                              scale=args.scale, device=device_of(args), precision=args.precision,
                              progress=not args.quiet)
     print(json.dumps({"scenes": len(shown), "out": str(index.parent), "index": str(index)}))

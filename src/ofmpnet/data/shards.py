@@ -21,7 +21,6 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
-import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from ofmpnet.data.errors import ErrorPolicy, OfmpnetDataError, RecordError
@@ -29,6 +28,7 @@ from ofmpnet.data.io import PathSpec, expand_paths, scenes_of_file
 from ofmpnet.data.scenario import ConversionConfig
 from ofmpnet.data.scene import Scene
 from ofmpnet.data.tfrecord import Compression, count_records
+from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import ConfigError
 
 logger = logging.getLogger(__name__)
@@ -95,11 +95,9 @@ class SceneShards(IterableDataset):
         self.shuffle = shuffle
         self.shuffle_buffer = shuffle_buffer
         self.seed = seed
-        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
-        self.rank = rank if rank is not None else (torch.distributed.get_rank() if distributed else 0)
-        self.world_size = world_size if world_size is not None else (
-            torch.distributed.get_world_size() if distributed else 1
-        )
+        group_rank, group_size = rank_and_world_size()
+        self.rank = group_rank if rank is None else rank
+        self.world_size = group_size if world_size is None else world_size
         if not 0 <= self.rank < self.world_size:
             raise ValueError(f"rank {self.rank} is not in [0, world_size={self.world_size})")
         self.conversion = conversion

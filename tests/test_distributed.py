@@ -1,0 +1,55 @@
+"""ofmpnet.distributed: the process group answers once there is one; before, the launcher's environment
+(torchrun, SLURM, Lightning's children); a stray WORLD_SIZE never gives a lone process a share of the data."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.distributed as dist
+
+from ofmpnet.distributed import (
+    collective_device,
+    is_first_process,
+    launched_world_size,
+    local_rank,
+    rank_and_world_size,
+)
+
+LAUNCHER_KEYS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID", "SLURM_NTASKS")
+
+
+@pytest.fixture
+def bare_environment(monkeypatch: pytest.MonkeyPatch) -> pytest.MonkeyPatch:
+    for key in LAUNCHER_KEYS:
+        monkeypatch.delenv(key, raising=False)
+    return monkeypatch
+
+
+def test_a_lone_process_is_rank_0_of_1(bare_environment):
+    assert rank_and_world_size() == (0, 1) and launched_world_size() == 1 and local_rank() == 0
+    assert is_first_process()
+
+
+@pytest.mark.parametrize("environment, world_size, first", [
+    ({"RANK": "2", "WORLD_SIZE": "4", "LOCAL_RANK": "0"}, 4, False),  # torchrun, first on its node
+    ({"RANK": "0", "WORLD_SIZE": "4", "LOCAL_RANK": "0"}, 4, True),
+    ({"SLURM_PROCID": "1", "SLURM_NTASKS": "3"}, 3, False),
+    ({"SLURM_PROCID": "0", "SLURM_NTASKS": "3"}, 3, True),
+    ({"LOCAL_RANK": "1", "NODE_RANK": "0", "WORLD_SIZE": "2"}, 2, False),  # Lightning's child: no RANK
+    ({"LOCAL_RANK": "0", "NODE_RANK": "1", "WORLD_SIZE": "4"}, 4, False),
+])
+def test_before_a_group_the_launcher_says(bare_environment, environment, world_size, first):
+    for key, value in environment.items():
+        bare_environment.setenv(key, value)
+    assert launched_world_size() == world_size and is_first_process() is first
+    assert rank_and_world_size() == (0, 1)  # no group: no share of the data
+
+
+def test_a_group_answers_once_initialised(bare_environment):
+    bare_environment.setenv("RANK", "3")  # the group, not the environment, decides
+    dist.init_process_group("gloo", store=dist.HashStore(), rank=0, world_size=1)
+    try:
+        assert rank_and_world_size() == (0, 1) and is_first_process()
+        assert collective_device() == torch.device("cpu")
+    finally:
+        dist.destroy_process_group()
