@@ -139,6 +139,21 @@ def test_resume_mid_epoch_is_exact(tmp_path: Path, sim_dataset: Path):
     assert len(events.Tags()["images"]) == 1  # one validation scene rendered, at each validation
 
 
+def test_resume_at_an_epochs_end_is_exact(tmp_path: Path, sim_dataset: Path):
+    # As above, 4 steps an epoch: stopping at step 4 stops on the epoch's last batch. Lightning would resume a
+    # checkpoint taken between that batch and the epoch's end as one epoch more (epoch 2 at step 7, not 1):
+    # the schedule (a step a epoch) and the shuffled order of the next epoch would follow the wrong epoch.
+    shared = ("data.num_workers=2", "model.overrides.drop_path=0.3", "optimizer.lr_step_epochs=1",
+              "trainer.val_every_n_epochs=1000")
+    straight = train(_config(tmp_path, sim_dataset, "straight", "trainer.max_steps=7", *shared))
+    stopped = _config(tmp_path, sim_dataset, "stopped", "trainer.max_steps=4", *shared)
+    train(stopped)
+    assert _state(stopped.run_dir / "checkpoints" / "last.ckpt")["global_step"] == 4
+    train(_config(tmp_path, sim_dataset, "stopped", "trainer.max_steps=7", *shared), resume=True)
+    _assert_same_training_state(_state(straight / "checkpoints" / "last.ckpt"),
+                                _state(stopped.run_dir / "checkpoints" / "last.ckpt"))
+
+
 def test_validations_log_the_training_seconds_so_far_across_a_resume(tmp_path: Path, sim_dataset: Path):
     quick = ("data.batch_size=1", "data.val_scenes=1", "trainer.val_check_interval=1",
              "trainer.checkpoint_every_n_steps=1")
