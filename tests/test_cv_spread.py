@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 def test_the_spread_moves_only_the_epe():
     result = subprocess.run(
         [sys.executable, "tools/cv_spread.py", "--seed", "3", "--scenes", "6", "--cells", "8", "--json"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=600,
+        cwd=REPO, capture_output=True, text=True, timeout=600,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     cv, spread = json.loads(result.stdout)

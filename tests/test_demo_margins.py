@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -28,7 +27,7 @@ def _demo(folder: Path, seed: int, **model: float) -> Path:
 
 def _run(*folders: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "tools/demo_margins.py", "--json", *map(str, folders)], cwd=REPO,
-                          env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120)
 
 
 def test_margins_are_measured_against_cv_and_a_miss_fails(tmp_path: Path):

@@ -13,6 +13,7 @@ from ofmpnet.distributed import (
     launched_world_size,
     local_rank,
     rank_and_world_size,
+    torchrun_world_size,
 )
 
 LAUNCHER_KEYS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID", "SLURM_NTASKS")
@@ -42,6 +43,7 @@ def test_before_a_group_the_launcher_says(bare_environment, environment, world_s
     for key, value in environment.items():
         bare_environment.setenv(key, value)
     assert launched_world_size() == world_size and is_first_process() is first
+    assert torchrun_world_size() == (world_size if "WORLD_SIZE" in environment else 1)
     assert rank_and_world_size() == (0, 1)  # no group: no share of the data
 
 
@@ -53,3 +55,14 @@ def test_a_group_answers_once_initialised(bare_environment):
         assert collective_device() == torch.device("cpu")
     finally:
         dist.destroy_process_group()
+
+
+def test_a_command_in_a_slurm_job_of_several_tasks_without_torchrun_is_one_process(bare_environment, tmp_path,
+                                                                                   capsys, sim_dataset):
+    from ofmpnet.cli import main
+
+    bare_environment.setenv("SLURM_NTASKS", "3")
+    bare_environment.setenv("SLURM_PROCID", "0")
+    data = str(sim_dataset / "tf_example" / "validation" / "*")
+    assert main(["evaluate", "--model", "cv", "--preset", "small", "--data", data, "--quiet"]) == 0
+    assert "| cv |" in capsys.readouterr().out and not dist.is_initialized()

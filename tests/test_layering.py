@@ -12,7 +12,7 @@ import pytest
 
 import ofmpnet
 
-# The layers in the order of `ofmpnet/__init__.py`'s map: a module imports only from its own layer and
+# The layers in the order of `src/ofmpnet/__init__.py`'s map: a module imports only from its own layer and
 # the ones before it.
 LAYERS = (
     ("errors", "configs", "distributed", "task", "atomic", "signals", "reference_math", "protos", "checkpoint"),
@@ -69,7 +69,7 @@ def test_every_module_imports_only_its_layer_and_the_ones_before():
         module = path.relative_to(package).with_suffix("").parts[0]
         if module == "__init__" or module == "protos":
             continue
-        assert module in rank, f"{module} is in no layer: add it to LAYERS and to ofmpnet/__init__.py's map"
+        assert module in rank, f"{module} is in no layer: add it to LAYERS and to src/ofmpnet/__init__.py's map"
         backwards += [f"{path.relative_to(package)}:{line} imports ofmpnet.{target}"
                       for line, target in _package_imports(path) if rank.get(target, -1) > rank[module]]
     assert not backwards, "imports against the data flow: " + "; ".join(backwards)

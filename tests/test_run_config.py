@@ -1,5 +1,5 @@
-"""Run configs: every config under configs/ loads; the loss section is typed; wrong types, unknown keys and
-absurd values are errors that name the file (or override), the field and what it must be."""
+"""Run configs: every built-in config (src/ofmpnet/configs) loads; the loss section is typed; wrong types,
+unknown keys and absurd values are errors that name the file (or override), the field and what it must be."""
 
 from __future__ import annotations
 

@@ -525,6 +525,10 @@ def test_check_of_an_archive_for_another_grid_says_so_once_and_passes_with_that_
         "(`predict --allow-any-task`) is checked with that grid's --task (the built-in small_grid is the small "
         "preset's)"]
     assert check_submission(folder, task=small).ok
+    assert check_submission(folder, task=TINY).problems == [  # and the other way round
+        "every scenario holds grids larger than the task's 8x6: an archive written for another grid "
+        "(`predict --allow-any-task`) is checked with that grid's --task (the built-in small_grid is the small "
+        "preset's)"]
     mixed = write_tiny_shards(tmp_path / "mixed", [[encode_scenario("s", tiny_grids(0, small)),
                                                     encode_scenario("t", tiny_grids(1, TINY))]])
     assert check_submission(mixed).problems == []  # sizes of two grids: no single other grid to name

@@ -18,7 +18,7 @@ def test_zoo_table_trains_scores_and_plots_a_model_beside_cv(tmp_path: Path):
     command = [sys.executable, "tools/zoo_table.py", "--minutes", "0.1", "--out", str(out), "--models",
                "ofmpnet_unext", "--train-scenes", "8", "--val-scenes", "4", "--curve-scenes", "2", "--val-every", "1",
                "--workers", "0"]
-    result = subprocess.run(command, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True,
+    result = subprocess.run(command, cwd=REPO, capture_output=True,
                             text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     report = json.loads((out / "zoo.json").read_text())

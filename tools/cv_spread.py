@@ -1,7 +1,7 @@
 """What spreading constant velocity's flow around its boxes does to its metrics, with no training: the
 measurement behind `layers.present.FLOW_SPREAD_CELLS` (docs/demo.md).
 
-    PYTHONPATH=. .venv/bin/python tools/cv_spread.py --seed 11 --scenes 200 [--cells 0,4,8,16,32] [--json]
+    .venv/bin/python tools/cv_spread.py --seed 11 --scenes 200 [--cells 0,4,8,16,32] [--json]
 
 It simulates the validation split of world `--seed` (or reads `--data`, a folder in WOMD's layout) and
 scores, on the small preset's grid, cv as it is and cv with its flow spread by each `--cells`. It prints

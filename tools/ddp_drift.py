@@ -1,6 +1,6 @@
 """How far does DDP drift from one process? 2 gloo processes of batch B against 1 process of batch 2B.
 
-    PYTHONPATH=. .venv/bin/python tools/ddp_drift.py [--config small/ofmpnet_swin_t]
+    .venv/bin/python tools/ddp_drift.py [--config small/ofmpnet_swin_t]
         [--batch 2] [--steps 6] [--seed 3] [--floor] [key=value ...]
 
 Writes fresh simulated shards (`ofmpnet.sim.writer.write_dataset`, world seed `--seed`), trains both runs

@@ -1,7 +1,7 @@
 """The demo's margins over constant velocity, across runs: `make demo` (or `ofmpnet demo --seed S --out D`)
 on several world seeds, then
 
-    PYTHONPATH=. .venv/bin/python tools/demo_margins.py runs/demo_s21 runs/demo_s22 runs/demo_s23
+    .venv/bin/python tools/demo_margins.py runs/demo_s21 runs/demo_s22 runs/demo_s23
 
 prints a markdown table: per run (its world seed from run/config.yaml, and the training steps its 9 minutes
 reached, from run/checkpoints/last.ckpt: a slower or busier machine trains fewer) the model's and cv's seven

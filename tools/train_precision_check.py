@@ -1,6 +1,6 @@
 """Does bf16 autocast keep the CPU loss curve, and is it faster? fp32 against bf16-mixed training, as JSON.
 
-    PYTHONPATH=. .venv/bin/python tools/train_precision_check.py [--config small/ofmpnet_swin_t]
+    .venv/bin/python tools/train_precision_check.py [--config small/ofmpnet_swin_t]
         [--steps 50] [--scenes 64] [--batch 4] [--seed 3] [--threads 2] [--floor] [key=value ...]
 
 Writes fresh simulated shards (world seed `--seed`), trains the config twice with `ofmpnet train` on the CPU

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -82,6 +83,7 @@ def main() -> int:
     work = args.keep or Path(tempfile.mkdtemp(prefix="ofmpnet-wheel-"))
     work.mkdir(parents=True, exist_ok=True)
     env = {key: value for key, value in os.environ.items() if key not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    shutil.rmtree(work / "dist", ignore_errors=True)  # a kept folder's earlier wheel is not this one
     report: dict = {"steps": build(work / "dist", env)}
     ok = all(step["status"] == 0 for step in report["steps"])
     if ok:

@@ -1,7 +1,7 @@
 """The zoo on the synthetic world: every registered learned model, trained for the same wall-clock budget on
 the same simulated world, scored beside constant velocity on the same validation scenes.
 
-    PYTHONPATH=. .venv/bin/python tools/zoo_table.py --minutes 10 [--out runs/zoo] [--seed 7]
+    .venv/bin/python tools/zoo_table.py --minutes 10 [--out runs/zoo] [--seed 7]
         [--models ofmpnet_swin_t,ofmpnet_unext] [--train-scenes 600] [--val-scenes 200] [--curve-scenes 32]
         [--val-every 50] [--workers 1] [--reuse]
 

@@ -26,6 +26,10 @@ place), `signals` (SIGINT and SIGTERM as exceptions, or deferred to a step's end
 modules.
 """
 
+from importlib.metadata import PackageNotFoundError as _NotInstalled
 from importlib.metadata import version as _version
 
-__version__ = _version("ofmpnet")  # the one place of the version is pyproject.toml
+try:
+    __version__ = _version("ofmpnet")  # the one place of the version is pyproject.toml
+except _NotInstalled:  # imported from a source tree that was never installed
+    __version__ = "0+unknown"

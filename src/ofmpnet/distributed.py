@@ -5,7 +5,8 @@ Two sources, for two moments:
   `rank_and_world_size`, which is (0, 1) without one, so that a stray `WORLD_SIZE` in the environment never
   makes a lone process score a share of the data;
 - the launcher's environment, before a group exists (deciding to start one, or which process clears a run
-  folder before Lightning launches): `launched_world_size`, `local_rank` and `is_first_process`.
+  folder before Lightning launches): `torchrun_world_size`, `launched_world_size`, `local_rank` and
+  `is_first_process`.
 
 `collective_device` is where a tensor must be for the group's collectives.
 """
@@ -25,10 +26,18 @@ def rank_and_world_size() -> tuple[int, int]:
     return 0, 1
 
 
+def torchrun_world_size() -> int:
+    """The number of processes torchrun started (WORLD_SIZE, which it sets with RANK and the rendezvous
+    address), else 1: what a command needs to join them in a process group. SLURM's task count alone is no
+    such launch: one `ofmpnet evaluate` in an `sbatch --ntasks=4` job is one process."""
+    return int(os.environ.get("WORLD_SIZE", 1))
+
+
 def launched_world_size() -> int:
-    """The number of processes the launcher started: torchrun's (and Lightning's) WORLD_SIZE, SLURM's
-    SLURM_NTASKS, else 1."""
-    return int(os.environ.get("WORLD_SIZE", os.environ.get("SLURM_NTASKS", 1)))
+    """The number of processes the launcher started, as Lightning counts them: torchrun's (and Lightning's)
+    WORLD_SIZE where above 1, else SLURM's SLURM_NTASKS, else 1."""
+    torchrun = torchrun_world_size()
+    return torchrun if torchrun > 1 else int(os.environ.get("SLURM_NTASKS", 1))
 
 
 def local_rank() -> int:

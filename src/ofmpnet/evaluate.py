@@ -235,8 +235,8 @@ def evaluate_models(
     if preset is None:
         preset = _fitting_preset(next((c.model.feature_config.task for c in loaded.values()), None)
                                  or (None if config is None else _as_task(config)))
-    candidates = [loaded.get(index) or _load(source, preset, device, None if names is None else names[index],
-                                             precision)
+    candidates = [loaded[index] if index in loaded
+                  else _load(source, preset, device, None if names is None else names[index], precision)
                   for index, source in enumerate(sources)]
     _distinct_names(candidates, given=names is not None)
     task = _common_task(candidates, config)

@@ -168,7 +168,9 @@ def read_metadata_file(path: str | os.PathLike) -> dict[str, Any]:
     `submission.example`)."""
     try:
         data = yaml.safe_load(configs.find(path, what="submission metadata").read_text())
-    except (OSError, yaml.YAMLError, ConfigError) as error:
+    except ConfigError as error:  # says the file and why already
+        raise SubmissionError(str(error)) from error
+    except (OSError, yaml.YAMLError) as error:
         raise SubmissionError(f"cannot read submission metadata {path}: {error}") from error
     if not isinstance(data, dict):
         raise SubmissionError(f"{path}: expected a mapping of submission metadata fields")
@@ -545,22 +547,25 @@ class SubmissionReport:
         }
 
 
-_DECODED_SIZE = re.compile(r"decodes to (\d+) bytes, expected \d+ \(\d+x\d+x1\)")
+_DECODED_SIZE = re.compile(r"decodes to (more than )?(\d+) bytes, expected \d+ \(\d+x\d+x1\)")
 
 
 def _another_grid(report: SubmissionReport, task: TaskConfig) -> list[str]:
-    """Why, in one problem, where every scenario is malformed by the size of one other square grid: an
-    archive that `predict --allow-any-task` wrote for another task, checked against this one."""
-    sizes = {match.group(1) if (match := _DECODED_SIZE.search(text)) else None for text in report.malformed.values()}
+    """Why, in one problem, where every scenario is malformed by one size of its grids, smaller or larger
+    than the task's: an archive that `predict --allow-any-task` wrote for another task, checked against
+    this one."""
+    sizes = {match.groups() if (match := _DECODED_SIZE.search(text)) else None for text in report.malformed.values()}
     if not report.malformed or len(report.malformed) != report.scenarios or len(sizes) != 1 or None in sizes:
         return []
-    cells = int(sizes.pop())
-    side = math.isqrt(cells)
-    if side * side != cells:
-        return []
-    return [f"every scenario holds {side}x{side} grids where the task's are {task.grid_height_cells}x"
-            f"{task.grid_width_cells}: an archive written for another grid (`predict --allow-any-task`) is checked "
-            "with that grid's --task (the built-in small_grid is the small preset's)"]
+    larger, cells = sizes.pop()
+    side, grid = math.isqrt(int(cells)), f"{task.grid_height_cells}x{task.grid_width_cells}"
+    if larger:
+        held = f"grids larger than the task's {grid}"
+    else:
+        held = f"{side}x{side} grids where the task's are {grid}" if side * side == int(cells) else (
+            f"grids smaller than the task's {grid}")
+    return [f"every scenario holds {held}: an archive written for another grid (`predict --allow-any-task`) is "
+            "checked with that grid's --task (the built-in small_grid is the small preset's)"]
 
 
 def check_submission(source: str | os.PathLike, scenario_ids: frozenset[str] | None = None,

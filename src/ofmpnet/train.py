@@ -277,9 +277,11 @@ class LastCheckpoint(ModelCheckpoint):
     a `deferred_signals` block around the fit), a stop signal ends the fit after the step under way, saved:
     every rank agrees on the step.
 
-    The epoch's last batch is saved at the epoch's end, never before: Lightning resumes a checkpoint taken
+    The epoch's last batch is saved at the epoch's end, not before: Lightning resumes a checkpoint taken
     between that batch and the epoch's end as one more epoch (a run cut at step 3 of epochs of 3 ended at
-    epoch 2 where the straight run ended at epoch 1, and its schedule a step ahead)."""
+    epoch 2 where the straight run ended at epoch 1, and its schedule a step ahead). A stop signal on that
+    batch is the exception: waiting for the epoch's end would wait out its validation, longer than a
+    scheduler's grace period, so the batch is saved at once and its resume counts that one epoch more."""
 
     def __init__(self, dirpath: Path, every_n_steps: int) -> None:
         super().__init__(dirpath=dirpath, filename=LAST, save_top_k=0)
@@ -287,7 +289,6 @@ class LastCheckpoint(ModelCheckpoint):
         self.every_n_steps = every_n_steps
         self.signals: DeferredSignals | None = None
         self._saved_step: int | None = None
-        self._signal_at_epoch_end = 0
 
     def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         if self.signals is not None:  # Lightning's own SIGTERM handler, set by now, would stop mid-validation
@@ -297,8 +298,7 @@ class LastCheckpoint(ModelCheckpoint):
     def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
         signum = self._signalled(trainer)
-        if batch_idx + 1 >= trainer.num_training_batches:  # the epoch's last: saved at its end
-            self._signal_at_epoch_end = signum
+        if batch_idx + 1 >= trainer.num_training_batches and not signum:  # the epoch's last: saved at its end
             return
         stopping = signum or trainer.should_stop or 0 < trainer.max_steps <= trainer.global_step
         if stopping or trainer.global_step % self.every_n_steps == 0:
@@ -317,9 +317,6 @@ class LastCheckpoint(ModelCheckpoint):
 
     def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         self._save(trainer)
-        signum, self._signal_at_epoch_end = self._signal_at_epoch_end, 0
-        if signum:
-            raise _Signalled(signum, trainer.global_step)
 
     def on_validation_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         """No saving at validation: `best.ckpt` is the other checkpoint's."""

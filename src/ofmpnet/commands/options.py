@@ -14,7 +14,7 @@ import torch
 import torch.distributed as dist
 
 from ofmpnet import models
-from ofmpnet.distributed import launched_world_size, local_rank
+from ofmpnet.distributed import local_rank, torchrun_world_size
 from ofmpnet.errors import OfmpnetError, UsageError
 from ofmpnet.inference import PRECISIONS, is_model_name, read_scenario_ids
 from ofmpnet.models.registry import PRESETS
@@ -126,9 +126,10 @@ def add_scenario_ids(parser: argparse.ArgumentParser, help: str = "only the scen
 
 
 def add_task(parser: argparse.ArgumentParser, help: str, required: bool = False) -> None:
-    """`--task FILE`: a task config, Waymo's textproto or our YAML."""
+    """`--task FILE`: a task config, Waymo's textproto or our YAML, or a built-in name (`ofmpnet.configs`)."""
     parser.add_argument("--task", metavar="FILE", required=required,
-                        help=f"task config, Waymo's textproto or our YAML: {help}")
+                        help=f"task config, Waymo's textproto, our YAML or a built-in name (challenge, small_grid): "
+                             f"{help}")
 
 
 def add_runtime(parser: argparse.ArgumentParser, *, batches: bool = True) -> None:
@@ -167,7 +168,7 @@ def process_group(device: str) -> Iterator[str]:
     """Yields the device this process runs on. Launched by torchrun (WORLD_SIZE > 1), it joins the process
     group for the block (nccl on this process's GPU, LOCAL_RANK, when `device` is CUDA; else gloo) and
     leaves it after; one process: `device`, and no group."""
-    if launched_world_size() <= 1:
+    if torchrun_world_size() <= 1:
         yield device
         return
     cuda = torch.device(device).type == "cuda"

@@ -5,8 +5,8 @@
     ofmpnet configs                                # lists them; `ofmpnet configs show NAME` prints one
 
 A reference is a path where a file of that name exists (a path wins), else a built-in name: a file's path
-under this folder, without `.yaml`. A leading `configs/` and the `.yaml` may be given too, so a clone's
-`src/ofmpnet/configs/womd/ofmpnet_swin_t.yaml` of earlier READMEs still names the same file. An unknown reference is a
+under this folder, without `.yaml`. A leading `configs/` and the `.yaml` may be given too, so the
+`configs/womd/ofmpnet_swin_t.yaml` of earlier READMEs still names the same file. An unknown reference is a
 `ConfigError` that lists the close matches. `extends:` in a run config follows the same rule (relative to the
 file that says it, then a built-in name), so a user's own YAML can say `extends: womd/ofmpnet_swin_t`.
 """
