@@ -18,7 +18,7 @@ from ofmpnet.run_config import load_run_config
 from ofmpnet.submission import read_metadata_file
 from ofmpnet.task import TaskConfig
 
-RUN_CONFIGS = [name for name in configs.names() if name not in ("challenge", "small_grid", "submission.example")]
+RUN_CONFIGS = [name for name in configs.names() if configs.kind(configs.find(name)) == configs.RUN]
 
 
 def test_every_builtin_name_is_a_file_of_the_package_and_every_spelling_finds_it():

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from ofmpnet import configs
 from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
@@ -17,18 +18,16 @@ from ofmpnet.task import FieldError, TaskConfig
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = BUILTIN_CONFIGS
 SMALL = CONFIGS / "small.yaml"
-NOT_RUN_CONFIGS = {  # tasks; predict's metadata
-    "challenge.yaml": TaskConfig.load, "small_grid.yaml": TaskConfig.load, "submission.example.yaml": None,
-}
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.rglob("*.yaml")), ids=lambda path: str(path.relative_to(CONFIGS)))
 def test_every_config_loads(path: Path):
-    if path.name not in NOT_RUN_CONFIGS:
+    kind = configs.kind(path)
+    if kind == configs.RUN:
         run = load_run_config(path)
         assert isinstance(run.loss, LossConfig) and run_config_from_dict(run.to_dict()) == run
-    elif NOT_RUN_CONFIGS[path.name] is not None:
-        NOT_RUN_CONFIGS[path.name](path)
+    elif kind == configs.TASK:
+        TaskConfig.load(path)
 
 
 def test_the_loss_section_is_typed():

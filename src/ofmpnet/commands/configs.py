@@ -10,21 +10,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from pathlib import Path
 
 import yaml
 
 from ofmpnet import configs
-from ofmpnet.errors import ConfigError
 from ofmpnet.run_config import load_run_config
 from ofmpnet.task import TaskConfig
 
 HELP = "list the built-in configs, or print one resolved (`configs show NAME`)"
 
-# The built-in files that are not run configs, by the kind `ofmpnet configs` calls them.
-_OTHER_KINDS = {
-    "challenge": "task config", "small_grid": "task config", "submission.example": "submission metadata",
-}
 _LINE = 132  # a listing line's most characters
 
 
@@ -54,31 +48,22 @@ def resolved_text(reference: str) -> str:
     resolved = path.resolve()
     inside = resolved.is_relative_to(configs.ROOT)
     name = resolved.relative_to(configs.ROOT).with_suffix("").as_posix() if inside else None
-    kind = _OTHER_KINDS.get(name, "run") if name else _kind_of_file(path)
-    if kind == "submission metadata":
+    kind = configs.kind(path)
+    if kind == configs.METADATA:
         return path.read_text()
     header = f"# {name or path} as `ofmpnet configs show` resolves it: `extends` followed, every default filled in"
-    if kind == "task config":
+    if kind == configs.TASK:
         body = {"task": dataclasses.asdict(TaskConfig.load(path))}
     else:
         body = load_run_config(path).to_dict()
     return f"{header}\n{yaml.safe_dump(body, sort_keys=False)}"
 
 
-def _kind_of_file(path: Path) -> str:
-    """A user's file: a task config where its one top-level key is `task`, else a run config ("run")."""
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as error:
-        raise ConfigError(f"cannot read config {path}: {error}") from error
-    return "task config" if isinstance(data, dict) and list(data) == ["task"] else "run"
-
-
 def _row(name: str) -> tuple[str, str, str]:
     """(name, what it is: its model and preset or its kind, the first line of its comment) of a built-in
     config."""
-    kind = _OTHER_KINDS.get(name, "run")
-    if kind == "run":
+    kind = configs.kind(configs.find(name))
+    if kind == configs.RUN:
         run_config = load_run_config(name)
         kind = f"{run_config.model.name} ({run_config.model.preset})"
     return name, kind, configs.summary(name)

@@ -17,6 +17,8 @@ import difflib
 import os
 from pathlib import Path
 
+import yaml
+
 from ofmpnet.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent
@@ -83,3 +85,18 @@ def summary(name: str) -> str:
         if line.strip():
             break
     return ""
+
+
+RUN, TASK, METADATA = "run config", "task config", "submission metadata"
+
+
+def kind(path: str | os.PathLike) -> str:
+    """What a config file holds, by its content: a task config (its one top-level key is `task`), submission
+    metadata (it names an `account_name`), else a run config."""
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
+        raise ConfigError(f"cannot read config {path}: {error}") from error
+    if isinstance(data, dict) and list(data) == ["task"]:
+        return TASK
+    return METADATA if isinstance(data, dict) and "account_name" in data else RUN
