@@ -22,7 +22,8 @@ import torch
 
 from ofmpnet.data import SceneShards, TFRecordReader, parse_scene, write_scenes
 from ofmpnet.data.random_scenes import random_scene
-from ofmpnet.features import FeatureConfig, build_inputs
+from ofmpnet.features import build_inputs
+from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.samples import SampleBuilder, build_targets
 
 

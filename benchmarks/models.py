@@ -25,9 +25,9 @@ import torch
 
 from ofmpnet import models
 from ofmpnet.export import export_onnx, onnx_session, run_onnx
-from ofmpnet.features import ModelInputs
 from ofmpnet.inference import Predictor
 from ofmpnet.losses import OccupancyFlowLoss
+from ofmpnet.model_inputs import ModelInputs
 from ofmpnet.samples import Targets
 
 

@@ -35,8 +35,8 @@ import torch
 from models import best_seconds, random_targets, training_step  # benchmarks/models.py, this script's neighbour
 
 if TYPE_CHECKING:
-    from ofmpnet.features import ModelInputs
     from ofmpnet.losses import OccupancyFlowLoss
+    from ofmpnet.model_inputs import ModelInputs
     from ofmpnet.models.base import OccupancyFlowModel
     from ofmpnet.run_config import RunConfig
     from ofmpnet.samples import Targets

@@ -38,8 +38,8 @@ import torch
 
 from ofmpnet import models
 from ofmpnet.data import SceneShards
-from ofmpnet.features import FeatureConfig
 from ofmpnet.losses import OccupancyFlowLoss
+from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import feature_config_for
 from ofmpnet.run_config import OptimizerSection, TrainerSection
 from ofmpnet.samples import Batch, SampleBuilder, collate

@@ -14,15 +14,9 @@ import torch
 from ofmpnet.data import read_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
-from ofmpnet.features import (
-    AGENT_SCALES,
-    ROAD_MAP_CHANNELS,
-    FeatureConfig,
-    ModelInputs,
-    build_inputs,
-    input_task,
-)
+from ofmpnet.features import AGENT_SCALES, build_inputs, input_task
 from ofmpnet.grids import build_grids
+from ofmpnet.model_inputs import ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
 from ofmpnet.task import TaskConfig
 
 TASK = TaskConfig(grid_height_cells=128, grid_width_cells=128, sdc_y_in_grid=96, sdc_x_in_grid=64)

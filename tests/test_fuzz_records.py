@@ -22,8 +22,8 @@ from ofmpnet.data import Scene, TFRecordReader, read_scenes
 from ofmpnet.data.scene import MAX_ABS_ANGLE_RAD, MAX_ABS_POSITION_M, MAX_ABS_SPEED_M_S, MAX_SIZE_M
 from ofmpnet.data.tfrecord import frame_record
 from ofmpnet.errors import OfmpnetError
-from ofmpnet.features import FeatureConfig
 from ofmpnet.grids import TRAINING_KEYS, build_grids
+from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.protos import example_pb2, scenario_pb2
 from ofmpnet.samples import build_sample
 from ofmpnet.task import TaskConfig

@@ -16,9 +16,9 @@ import ofmpnet
 # the ones before it.
 LAYERS = (
     ("errors", "configs", "distributed", "task", "atomic", "signals", "reference_math", "protos", "checkpoint"),
-    ("data",), ("grids",),
-    ("extrapolation", "sim"), ("features",), ("samples",), ("models",), ("losses", "metrics"), ("inference", "export"),
-    ("evaluate", "submission", "viz"), ("run_config", "train"), ("commands", "cli"),
+    ("data",), ("grids",), ("extrapolation", "sim"), ("model_inputs", "features"), ("samples",), ("models",),
+    ("losses", "metrics"), ("inference", "export"), ("evaluate", "submission", "viz"), ("run_config", "train"),
+    ("commands", "cli"),
 )
 
 # Each layer and the package modules it must not load (directly or through anything it imports).
@@ -26,7 +26,8 @@ ABOVE = {
     "ofmpnet.data": ["ofmpnet.grids", "ofmpnet.features", "ofmpnet.samples", "ofmpnet.losses", "ofmpnet.metrics",
                      "ofmpnet.models", "ofmpnet.inference", "ofmpnet.train"],
     "ofmpnet.samples": ["ofmpnet.models", "ofmpnet.losses", "ofmpnet.metrics", "ofmpnet.inference", "ofmpnet.train"],
-    "ofmpnet.models": ["ofmpnet.samples", "ofmpnet.losses", "ofmpnet.metrics", "ofmpnet.inference", "ofmpnet.train"],
+    "ofmpnet.models": ["ofmpnet.grids", "ofmpnet.extrapolation", "ofmpnet.features", "ofmpnet.samples",
+                       "ofmpnet.losses", "ofmpnet.metrics", "ofmpnet.inference", "ofmpnet.train"],
     "ofmpnet.metrics": ["ofmpnet.models", "ofmpnet.losses", "ofmpnet.inference", "ofmpnet.train"],
 }
 

@@ -21,7 +21,6 @@ from torchmetrics.functional.classification import binary_average_precision
 from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.data import read_scenes
 from ofmpnet.errors import ConfigError
-from ofmpnet.features import class_output, vehicle_output
 from ofmpnet.losses import (
     LossConfig,
     OccupancyFlowLoss,
@@ -32,6 +31,7 @@ from ofmpnet.losses import (
     soft_iou_loss,
     warp,
 )
+from ofmpnet.model_inputs import class_output, vehicle_output
 from ofmpnet.run_config import load_run_config
 from ofmpnet.samples import Targets, build_targets
 from ofmpnet.task import TaskConfig

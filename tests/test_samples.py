@@ -15,8 +15,8 @@ from ofmpnet.data import SceneShards, read_scenes, write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import TYPE_VEHICLE
 from ofmpnet.errors import ConfigError
-from ofmpnet.features import VEHICLES_ONLY, FeatureConfig
 from ofmpnet.grids import build_grids
+from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig
 from ofmpnet.samples import (
     WAYPOINT_KEYS,
     Batch,

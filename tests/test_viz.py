@@ -13,9 +13,9 @@ from PIL import Image
 
 from ofmpnet import viz
 from ofmpnet.cli import main
-from ofmpnet.features import ROAD_MAP_CHANNELS
 from ofmpnet.inference import load_model, predict, sample_batches
 from ofmpnet.metrics import METRIC_NAMES, compute_metrics
+from ofmpnet.model_inputs import ROAD_MAP_CHANNELS
 
 
 def _wheel(hue: float, saturation: float = 1.0) -> np.ndarray:

@@ -9,7 +9,9 @@ The data flows one way: each layer imports only from the layers before it in thi
     data/                 WOMD records <-> Scene; SceneShards splits record files over workers and ranks
     grids                 Scene -> Waymo's exact ground-truth grids
     extrapolation, sim/   constant-velocity extrapolation of Scenes (the floor to beat); a synthetic world
-    features              Scene -> ModelInputs, the one input of every model
+    model_inputs, features
+                          ModelInputs, the one input of every model, and its sizes (all that models
+                          import); the builder Scene -> ModelInputs
     samples               Scene -> Batch (inputs and Targets): SampleBuilder, SampleCache, collate
     models/               the zoo: registry, families, blocks in layers/; ModelInputs -> [B, K, 4, H, W]
     losses, metrics       the training loss; Waymo's challenge metrics and METRICS (what each means)

@@ -45,7 +45,6 @@ from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import EvaluationError
-from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
     Predictor,
     is_model_name,
@@ -56,6 +55,7 @@ from ofmpnet.inference import (
     sample_batches,
 )
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
+from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import OccupancyFlowModel, feature_config_for
 from ofmpnet.models.registry import PRESETS
 from ofmpnet.task import TaskConfig

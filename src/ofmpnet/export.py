@@ -6,7 +6,7 @@
 
 The graph (ONNX opset OPSET, made by torch's dynamo exporter) has one input per `ModelInputs` field, named
 after it and in field order (INPUT_NAMES: agent_valid is bool, the others float32), and one output,
-OUTPUT_NAME, the vehicles' output [B, K, 4, H, W] float32 (`features.vehicle_output`: a model of several
+OUTPUT_NAME, the vehicles' output [B, K, 4, H, W] float32 (`model_inputs.vehicle_output`: a model of several
 `output_classes` is exported for the challenge's class). The model is exported in eval mode. Before the
 file lands, onnx.checker checks it and ONNX Runtime runs it on the model's example inputs against the model
 in fp32 (with `dynamic_batch`, at two batch sizes): the largest absolute difference must be at most
@@ -34,7 +34,7 @@ from torch import nn
 
 from ofmpnet.atomic import atomic_path
 from ofmpnet.errors import ExportError
-from ofmpnet.features import ModelInputs, vehicle_output
+from ofmpnet.model_inputs import ModelInputs, vehicle_output
 from ofmpnet.models.base import OccupancyFlowModel
 
 if TYPE_CHECKING:

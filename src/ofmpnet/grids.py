@@ -26,16 +26,11 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 import torch
 
-from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.data.scene import AGENT_TYPES, CURRENT_STEP, Scene
 from ofmpnet.errors import ConfigError
 from ofmpnet.reference_math import HALF_PI_FLOAT32, eigen_sincos, libm_sincos
 from ofmpnet.task import TaskConfig
 
-AGENT_TYPES: dict[str, int] = {
-    "vehicles": TYPE_VEHICLE,
-    "pedestrians": TYPE_PEDESTRIAN,
-    "cyclists": TYPE_CYCLIST,
-}
 TIMESTEP_FIELDS = (
     "current_occupancy",
     "past_occupancy",

@@ -29,7 +29,7 @@ from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec
 from ofmpnet.data.shards import SceneShards
 from ofmpnet.errors import CheckpointError, ConfigError, WorkerError
-from ofmpnet.features import FeatureConfig, ModelInputs, vehicle_output
+from ofmpnet.model_inputs import FeatureConfig, ModelInputs, vehicle_output
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.samples import Batch, SampleBuilder, collate
 

@@ -1,6 +1,6 @@
 """Training loss of OFMPNet (occupancy + flow + flow trace), with the original's defects fixed.
 
-For model output [B, K, 4, H, W] (`features.OUTPUT_CHANNELS`) and `Targets` (Waymo's waypoint grids of
+For model output [B, K, 4, H, W] (`model_inputs.OUTPUT_CHANNELS`) and `Targets` (Waymo's waypoint grids of
 vehicles), the loss is
 
     lambda_O * (occ(observed) + occ(occluded)) + lambda_F * flow + lambda_W * trace
@@ -58,7 +58,7 @@ import torch.nn.functional as F
 
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import ConfigError
-from ofmpnet.features import OUTPUT_CHANNELS, class_output
+from ofmpnet.model_inputs import OUTPUT_CHANNELS, class_output
 from ofmpnet.samples import Targets
 from ofmpnet.task import check_fields, one_of, within
 

@@ -32,8 +32,9 @@ import torch
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data.scene import Scene
 from ofmpnet.data.shards import Tagged
-from ofmpnet.features import VEHICLES_ONLY, FeatureConfig, ModelInputs, TensorFields, build_inputs, check_output_classes
+from ofmpnet.features import build_inputs
 from ofmpnet.grids import Grids, build_grids, waypoint_key
+from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig, ModelInputs, TensorFields, check_output_classes
 from ofmpnet.task import TaskConfig
 
 logger = logging.getLogger(__name__)

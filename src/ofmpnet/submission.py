@@ -44,13 +44,13 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import expand_paths
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import ConfigError, OfmpnetError, SubmissionError
-from ofmpnet.features import FeatureConfig
 from ofmpnet.inference import (
     Predictor,
     predict,
     sample_batches,
 )
 from ofmpnet.metrics import PRED_KEYS
+from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
 from ofmpnet.task import TaskConfig

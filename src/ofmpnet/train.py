@@ -59,10 +59,10 @@ from ofmpnet.checkpoint import read_checkpoint, write_checkpoint
 from ofmpnet.data.shards import SceneShards
 from ofmpnet.distributed import collective_device, is_first_process, launched_world_size, rank_and_world_size
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
-from ofmpnet.features import ModelInputs
 from ofmpnet.inference import to_predictions
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.metrics import METRIC_BY_KEY, METRIC_NAMES, MetricsAccumulator
+from ofmpnet.model_inputs import ModelInputs
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.run_config import (
     OPTIMIZERS,

@@ -47,7 +47,6 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.data.scene import STEP_SECONDS
 from ofmpnet.errors import ConfigError
-from ofmpnet.features import ROAD_MAP_CHANNELS, FeatureConfig
 from ofmpnet.inference import (
     Predictor,
     is_model_name,
@@ -57,6 +56,7 @@ from ofmpnet.inference import (
 )
 from ofmpnet.losses import grounded_occupancy
 from ofmpnet.metrics import METRICS, MetricsAccumulator
+from ofmpnet.model_inputs import ROAD_MAP_CHANNELS, FeatureConfig
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.samples import Batch
 from ofmpnet.task import TaskConfig

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from ofmpnet.features import OUTPUT_CHANNELS
+from ofmpnet.model_inputs import OUTPUT_CHANNELS
 
 
 def _check_model(model: nn.Module, batch_size: int = 2) -> torch.Tensor:

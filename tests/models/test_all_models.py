@@ -14,8 +14,8 @@ from ofmpnet import models
 from ofmpnet.cli import main
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.errors import ConfigError
-from ofmpnet.features import vehicle_output
 from ofmpnet.losses import OccupancyFlowLoss
+from ofmpnet.model_inputs import vehicle_output
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.samples import build_sample
 

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from ofmpnet import models
-from ofmpnet.features import OUTPUT_CHANNELS
+from ofmpnet.model_inputs import OUTPUT_CHANNELS
 from ofmpnet.models.layers.heads import ChannelHeads, join_classes, make_head
 from ofmpnet.models.layers.recurrent_conv import RecurrentConv
 from ofmpnet.models.layers.resize import bilinear

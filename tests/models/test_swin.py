@@ -12,7 +12,7 @@ import torch
 
 from ofmpnet import models
 from ofmpnet.errors import ConfigError
-from ofmpnet.features import FeatureConfig
+from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import crop_to_output
 from ofmpnet.models.layers.attention import WaypointCrossAttention
 from ofmpnet.models.layers.convlstm import ConvLSTM, ConvLSTMCell

@@ -8,7 +8,7 @@ import torch
 from torch.nn import functional as F
 
 from ofmpnet import models
-from ofmpnet.features import OUTPUT_CHANNELS
+from ofmpnet.model_inputs import OUTPUT_CHANNELS
 from ofmpnet.models.layers.heads import ChannelHeads, JointHead, SeparateHeads
 from ofmpnet.models.layers.recurrent_conv import RecurrentConv
 from ofmpnet.models.layers.shifted_mlp import ShiftedMLPBlock

@@ -22,6 +22,8 @@ STEP_SECONDS = 0.1  # WOMD's 10 Hz
 
 # Waymo's Track.ObjectType values, as stored in `state/type`.
 TYPE_UNSET, TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER = 0, 1, 2, 3, 4
+# The agent classes that Waymo's grids render and models predict, by name, vehicles first.
+AGENT_TYPES: dict[str, int] = {"vehicles": TYPE_VEHICLE, "pedestrians": TYPE_PEDESTRIAN, "cyclists": TYPE_CYCLIST}
 
 
 class SceneError(OfmpnetDataError):

@@ -6,10 +6,10 @@
     out = model(model.example_inputs(2))                     # [B, K, 4, H, W]
 
 Every model is an `nn.Module` taking `ModelInputs` and returning [B, K, 4, H, W]: logits of observed and
-occluded occupancy and backward flow (dx, dy) in grid cells (`features.OUTPUT_CHANNELS`). It has a
+occluded occupancy and backward flow (dx, dy) in grid cells (`model_inputs.OUTPUT_CHANNELS`). It has a
 `feature_config` (the input sizes it was built for), `example_inputs(batch_size)` and `output_classes`:
 the vehicles by default; a learned model built with `output_classes=["vehicles", "pedestrians", "cyclists"]`
-returns [B, K, 12, H, W], each class's four channels in turn (`features.vehicle_output` takes the first four).
+returns [B, K, 12, H, W], each class's four channels in turn (`model_inputs.vehicle_output` takes the first four).
 """
 
 from ofmpnet.models.registry import create, list_models, register_model

@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
-from ofmpnet.features import (
+from ofmpnet.model_inputs import (
     HISTORY_OCCUPANCY_CHANNELS,
     ROAD_MAP_CHANNELS,
     VEHICLES_ONLY,
@@ -33,7 +33,7 @@ FRAME_CHANNELS = len(HISTORY_OCCUPANCY_CHANNELS) + 2 + len(ROAD_MAP_CHANNELS)
 class OccupancyFlowModel(nn.Module):
     """Base of every model: holds the `FeatureConfig` it was built for and the `output_classes` it predicts
     (agent types of `grids.AGENT_TYPES`, vehicles first: its output is [B, K, 4 x classes, H, W], class-major,
-    `features.OUTPUT_CHANNELS`), and makes matching inputs."""
+    `model_inputs.OUTPUT_CHANNELS`), and makes matching inputs."""
 
     def __init__(self, feature_config: FeatureConfig, output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
         super().__init__()

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ofmpnet.features import VEHICLES_ONLY, FeatureConfig, ModelInputs
+from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel, build, output_window
 from ofmpnet.models.registry import register_model
 

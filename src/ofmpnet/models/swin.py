@@ -46,7 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ofmpnet.features import (
+from ofmpnet.model_inputs import (
     HISTORY_OCCUPANCY_CHANNELS,
     ROAD_MAP_CHANNELS,
     VEHICLES_ONLY,

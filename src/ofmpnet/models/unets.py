@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ofmpnet.features import VEHICLES_ONLY, FeatureConfig, ModelInputs
+from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig, ModelInputs
 from ofmpnet.models.base import FRAME_CHANNELS, OccupancyFlowModel, build, grid_sequence, grid_stack, stacked_channels
 from ofmpnet.models.layers.convlstm import ConvLSTM
 from ofmpnet.models.layers.heads import ChannelHeads, make_head

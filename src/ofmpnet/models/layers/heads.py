@@ -1,4 +1,4 @@
-"""Output heads: features [B, C, H, W] -> [B, K, 4 N, H, W] (`features.OUTPUT_CHANNELS` per waypoint for each
+"""Output heads: features [B, C, H, W] -> [B, K, 4 N, H, W] (`model_inputs.OUTPUT_CHANNELS` per waypoint for each
 of N classes, class-major). `JointHead` (one 1x1 conv), `SeparateHeads` (occupancy and flow heads), `make_head`
 choosing between the two, and OFPNet's per-output-channel `ChannelHeads`; `to_waypoints` unflattens
 waypoint-major channels, `join_classes` interleaves per-class occupancy and flow pairs."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ofmpnet.features import OUTPUT_CHANNELS
+from ofmpnet.model_inputs import OUTPUT_CHANNELS
 from ofmpnet.models.layers.unet import conv_bn_relu
 
 

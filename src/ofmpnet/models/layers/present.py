@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ofmpnet.features import HISTORY_OCCUPANCY_CHANNELS, FeatureConfig, ModelInputs
+from ofmpnet.model_inputs import HISTORY_OCCUPANCY_CHANNELS, FeatureConfig, ModelInputs
 from ofmpnet.models.base import crop_to_output
 
 # The skip's logits are in these units, so that Adam's steps of about lr reach a confident logit in

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ofmpnet.features import AGENT_FEATURES, AGENT_TYPE_CHANNELS
+from ofmpnet.model_inputs import AGENT_FEATURES, AGENT_TYPE_CHANNELS
 from ofmpnet.models.layers.attention import TransformerBlock
 
 TEMPORAL_ENCODERS = ("attention", "lstm")
