@@ -23,7 +23,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from ofmpnet.data import womd
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
+from ofmpnet.data.womd import CROSSWALK_TYPE, STOP_SIGN_TYPE
 from ofmpnet.extrapolation import constant_velocity_prediction
 from ofmpnet.grids import SceneBatch, SdcFrame, build_grids, stack_padded
 from ofmpnet.model_inputs import (
@@ -43,15 +45,19 @@ ROAD_TYPES = {
     "lane_center": (1, 2, 3),  # freeway, surface street, bike lane
     "road_line": (6, 7, 8, 9, 10, 11, 12, 13),
     "road_edge": (15, 16),  # boundary, median
-    "crosswalk": (18,),
-    "stop_sign": (17,),
+    "crosswalk": (CROSSWALK_TYPE,),
+    "stop_sign": (STOP_SIGN_TYPE,),
 }
-_POLYGON_TYPES = (18,)  # closed outlines: the last sample joins the first
+_POLYGON_TYPES = (CROSSWALK_TYPE,)  # closed outlines: the last sample joins the first
 _NUM_ROAD_TYPES = 32  # type codes below this are looked up (WOMD's go to 20); others are not drawn
-# TrafficSignalLaneState.State -> light channel: 0 unknown, 1-3 arrow stop/caution/go, 4-6 stop/caution/go,
-# 7-8 flashing stop/caution.
-_LIGHT_CHANNEL_OF_STATE = ("light_unknown", "light_stop", "light_caution", "light_go", "light_stop",
-                           "light_caution", "light_go", "light_stop", "light_caution")
+# Traffic-light state (`data.womd`) -> its channel of the road map; an arrow or a flashing light counts as its
+# colour.
+_CHANNEL_OF_LIGHT = {
+    womd.LIGHT_UNKNOWN: "light_unknown", womd.ARROW_STOP: "light_stop", womd.ARROW_CAUTION: "light_caution",
+    womd.ARROW_GO: "light_go", womd.STOP: "light_stop", womd.CAUTION: "light_caution", womd.GO: "light_go",
+    womd.FLASHING_STOP: "light_stop", womd.FLASHING_CAUTION: "light_caution",
+}
+_LIGHT_CHANNEL_OF_STATE = tuple(_CHANNEL_OF_LIGHT[state] for state in sorted(_CHANNEL_OF_LIGHT))
 # Point features (stop signs, lights) are drawn as squares of this half-width, in meters.
 POINT_RADIUS_M = 1.0
 # Scales that bring AGENT_FEATURES to about unit range: meters, meters, m/s, m/s, radians.

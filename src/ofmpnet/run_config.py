@@ -30,6 +30,7 @@ import yaml
 from ofmpnet import configs, models
 from ofmpnet.data.errors import OfmpnetDataError
 from ofmpnet.data.io import expand_paths
+from ofmpnet.data.womd import split_glob
 from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
 from ofmpnet.metrics import METRIC_BY_KEY
@@ -123,7 +124,7 @@ class DataSection(_Section):
             return list(given)
         if self.root is None:
             return []
-        return [os.path.join(self.root, "tf_example", split, "*")]
+        return [split_glob(self.root, split)]
 
 
 OPTIMIZERS = {"nadam": torch.optim.NAdam, "adam": torch.optim.Adam, "adamw": torch.optim.AdamW}

@@ -14,6 +14,7 @@ import torch
 import torch.distributed as dist
 
 from ofmpnet import models
+from ofmpnet.data.womd import split_folder
 from ofmpnet.distributed import local_rank, torchrun_world_size
 from ofmpnet.errors import OfmpnetError, UsageError
 from ofmpnet.inference import PRECISIONS, is_model_name, read_scenario_ids
@@ -64,7 +65,7 @@ def records(text: str) -> str:
     folder = Path(text)
     if not folder.is_dir():
         return text
-    split = folder / "tf_example" / "validation"
+    split = split_folder(folder, "validation")
     suggestion = split / "*" if split.is_dir() else folder / "*.tfrecord*"
     raise argparse.ArgumentTypeError(f"{text} is a folder; did you mean '{suggestion}'?")
 

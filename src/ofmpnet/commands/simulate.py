@@ -6,16 +6,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from pathlib import Path
 
 from tqdm import tqdm
 
 from ofmpnet.commands.options import add_quiet, add_task, count, positive_int
 from ofmpnet.data import read_scenes
+from ofmpnet.data.womd import RECORD_FORMATS, SPLITS, split_folder
 from ofmpnet.errors import UsageError
 from ofmpnet.sim.stats import scene_statistics
-from ofmpnet.sim.world import RECIPES, SPLITS
-from ofmpnet.sim.writer import FORMATS, write_dataset
+from ofmpnet.sim.world import RECIPES
+from ofmpnet.sim.writer import write_dataset
 from ofmpnet.task import TaskConfig
 
 HELP = "write a synthetic WOMD-like data set; --stats PATH describes one"
@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", type=positive_int, default=1, help="shards per split (default: 1)")
     parser.add_argument("--recipe", choices=sorted(RECIPES), default="default",
                         help="world recipe: which road layouts, how much traffic (default: default)")
-    parser.add_argument("--format", choices=FORMATS, default="tf_example", help="record type (default: tf_example)")
+    parser.add_argument("--format", choices=RECORD_FORMATS, default="tf_example",
+                        help="record type (default: tf_example)")
     parser.add_argument("--splits", default=",".join(SPLITS), help="comma-separated splits to write (default: all)")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="processes, one shard at a time each (default: 1)")
@@ -43,10 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _records(path: str) -> list[str]:
     """TFRecords of a data set folder's validation split, or the path (a file or glob) itself."""
-    folder = Path(path)
-    for fmt in FORMATS:
-        if (folder / fmt / "validation").is_dir():
-            return sorted(str(p) for p in (folder / fmt / "validation").glob("*.tfrecord-*"))
+    for fmt in RECORD_FORMATS:
+        if (split := split_folder(path, "validation", fmt)).is_dir():
+            return sorted(str(p) for p in split.glob("*.tfrecord-*"))
     return [path]
 
 

@@ -63,14 +63,17 @@ from google.protobuf.message import DecodeError
 from ofmpnet.data.example import INVALID
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, TYPE_UNSET, Scene, SceneError
 from ofmpnet.data.stdsort import std_sort
+from ofmpnet.data.womd import (
+    CROSSWALK_TYPE,
+    DRIVEWAY_TYPE,
+    POLYLINE_SUBTYPE_COUNTS,
+    POLYLINE_TYPE_OFFSETS,
+    SPEED_BUMP_TYPE,
+    STOP_SIGN_TYPE,
+)
 from ofmpnet.errors import ConfigError
 from ofmpnet.protos import map_pb2, scenario_pb2
 
-# Roadgraph sample types of the point features (the polyline types come from their sub-type).
-STOP_SIGN_TYPE, CROSSWALK_TYPE, SPEED_BUMP_TYPE, DRIVEWAY_TYPE = 17, 18, 19, 20
-# Polyline features: sample type = offset + sub-type, for sub-types below the count.
-_TYPE_OFFSETS = {"lane": 0, "road_line": 5, "road_edge": 14}
-_SUBTYPE_COUNTS = {"lane": 4, "road_line": 9, "road_edge": 3}
 _POLYGON_TYPES = {"crosswalk": CROSSWALK_TYPE, "speed_bump": SPEED_BUMP_TYPE, "driveway": DRIVEWAY_TYPE}
 _TYPE_PRIORITY = ("lane", "road_line", "stop_sign", "crosswalk", "speed_bump", "road_edge")
 _LAST_POINT_MIN_DISTANCE = 0.01
@@ -346,7 +349,7 @@ def _sample_feature(
     if not data.polyline:
         return None
     subtype = data.type
-    sample_type = _TYPE_OFFSETS[kind] + subtype if 0 <= subtype < _SUBTYPE_COUNTS[kind] else INVALID
+    sample_type = POLYLINE_TYPE_OFFSETS[kind] + subtype if 0 <= subtype < POLYLINE_SUBTYPE_COUNTS[kind] else INVALID
     spacing = config.polyline_sample_spacing if config.polyline_sample_spacing > 0 else config.source_polyline_spacing
     return sample_polyline(_points(data.polyline), spacing, config.source_polyline_spacing, budget), sample_type
 

@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 from ofmpnet.data.scene import STEP_SECONDS, TYPE_CYCLIST, TYPE_VEHICLE
+from ofmpnet.data.womd import ARROW_CAUTION, ARROW_GO, ARROW_STOP, CAUTION, GO, STOP
 
 SPACING = 0.5  # metres between polyline samples, as in WOMD
 
@@ -30,8 +31,6 @@ LANE_FREEWAY, LANE_SURFACE, LANE_BIKE = 1, 2, 3
 LINE_BROKEN_WHITE, LINE_SOLID_WHITE = 1, 2
 LINE_BROKEN_YELLOW, LINE_SOLID_YELLOW, LINE_DOUBLE_YELLOW, LINE_PASSING_YELLOW = 4, 6, 7, 8
 EDGE_BOUNDARY, EDGE_MEDIAN = 1, 2
-# TrafficSignalLaneState.State codes.
-ARROW_STOP, ARROW_CAUTION, ARROW_GO, STOP, CAUTION, GO = 1, 2, 3, 4, 5, 6
 GO_STATES = (ARROW_GO, GO)
 CAUTION_STATES = (ARROW_CAUTION, CAUTION)
 # How a movement is controlled.

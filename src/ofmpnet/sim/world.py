@@ -17,16 +17,15 @@ import numpy as np
 from ofmpnet.data.example import NUM_AGENTS, NUM_ROADGRAPH_SAMPLES, NUM_TRAFFIC_LIGHTS
 from ofmpnet.data.scenario import sample_polygon
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, TYPE_VEHICLE, Scene
+from ofmpnet.data.womd import CROSSWALK_TYPE, POLYLINE_TYPE_OFFSETS, SPLITS, STOP_SIGN_TYPE
 from ofmpnet.sim import roads
 from ofmpnet.sim.agents import Population, Traffic, parked_cars, populate
 from ofmpnet.sim.roads import RoadMap
 from ofmpnet.sim.traffic import Trajectories, route_polyline, simulate
 from ofmpnet.sim.visibility import observed
 
-SPLITS = ("training", "validation", "testing")
 WARMUP_STEPS = 45
 MAX_MODELED_AGENTS = 8
-_ROADGRAPH_TYPES = {"lane": 0, "road_line": 5, "road_edge": 14}
 _MAX_ATTEMPTS = 20
 
 
@@ -196,11 +195,11 @@ def roadgraph(features: list[roads.Feature], z: float) -> dict[str, np.ndarray]:
         points = feature.points
         if feature.kind == "crosswalk":
             flat = np.concatenate([points, np.full((len(points), 1), z)], axis=1)
-            samples, code = sample_polygon(flat, 1.0, budget - count)[:, :2], 18
+            samples, code = sample_polygon(flat, 1.0, budget - count)[:, :2], CROSSWALK_TYPE
         elif feature.kind == "stop_sign":
-            samples, code = points[:1], 17
+            samples, code = points[:1], STOP_SIGN_TYPE
         else:
-            samples, code = points[: budget - count], _ROADGRAPH_TYPES[feature.kind] + feature.subtype
+            samples, code = points[: budget - count], POLYLINE_TYPE_OFFSETS[feature.kind] + feature.subtype
         parts.append(samples)
         ids.append(np.full(len(samples), feature.id))
         types.append(np.full(len(samples), code))

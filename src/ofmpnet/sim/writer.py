@@ -17,21 +17,26 @@ from pathlib import Path
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data import TFRecordWriter, scene_to_example
 from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, Scene
+from ofmpnet.data.womd import (
+    CHALLENGE_SPLITS,
+    RECORD_FORMATS,
+    SPLITS,
+    scenario_id_list,
+    shard_name,
+    split_folder,
+)
 from ofmpnet.errors import ConfigError, OutputExistsError
 from ofmpnet.protos import map_pb2, scenario_pb2
 from ofmpnet.signals import quiet_pool
 from ofmpnet.sim.roads import Feature
-from ofmpnet.sim.world import RECIPES, SPLITS, World, generate_worlds, scenario_id
+from ofmpnet.sim.world import RECIPES, World, generate_worlds, scenario_id
 
-FORMATS = ("tf_example", "scenario")
-CHALLENGE_SPLITS = ("validation", "testing")
 _MPH = 2.2369362920544
 
 
 def shard_path(out: str | os.PathLike, fmt: str, split: str, shard: int, shards: int) -> Path:
     """Where shard `shard` of `shards` of a split goes, named as in WOMD."""
-    name = f"{split}_tfexample" if fmt == "tf_example" else split
-    return Path(out) / fmt / split / f"{name}.tfrecord-{shard:05d}-of-{shards:05d}"
+    return split_folder(out, split, fmt) / shard_name(split, fmt, shard, shards)
 
 
 def shard_indices(num_scenes: int, shard: int, shards: int) -> range:
@@ -138,14 +143,11 @@ def _earlier_files(out: str | os.PathLike, split: str, fmt: str, ids: str) -> li
     the same data set (same scenes, same list) is no conflict."""
     first = shard_path(out, fmt, split, 0, 1)
     files = sorted(first.parent.glob(first.name.replace("00000-of-00001", "?????-of-?????")))
-    id_list = _id_list_path(out, split)
+    id_list = scenario_id_list(out, split)
     if split in CHALLENGE_SPLITS and id_list.is_file() and id_list.read_text() != ids:
         files.append(id_list)
     return files
 
-
-def _id_list_path(out: str | os.PathLike, split: str) -> Path:
-    return Path(out) / "occupancy_flow_challenge" / f"{split}_scenario_ids.txt"
 
 
 def _id_list(seed: int, split: str, num_scenes: int) -> str:
@@ -180,8 +182,8 @@ def write_dataset(
         raise ConfigError(f"unknown or no splits {unknown}; choose from {', '.join(SPLITS)}")
     if recipe not in RECIPES:
         raise ConfigError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
-    if fmt not in FORMATS:
-        raise ConfigError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
+    if fmt not in RECORD_FORMATS:
+        raise ConfigError(f"unknown format {fmt!r}; choose from {', '.join(RECORD_FORMATS)}")
     earlier = [path for split in splits for path in _earlier_files(out, split, fmt, _id_list(seed, split, num_scenes))]
     if earlier and not overwrite:
         shown = ", ".join(str(path) for path in earlier[:2]) + (f" and {len(earlier) - 2} more" * (len(earlier) > 2))
@@ -198,6 +200,6 @@ def write_dataset(
             on_shard(path, count)
     for split in splits:
         if split in CHALLENGE_SPLITS:
-            with atomic_path(_id_list_path(out, split)) as temp:
+            with atomic_path(scenario_id_list(out, split)) as temp:
                 temp.write_text(_id_list(seed, split, num_scenes))
     return counts
