@@ -23,6 +23,7 @@ from ofmpnet.cli import main
 from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.inference import load_model, model_from_checkpoint
+from ofmpnet.metrics import METRIC_NAMES
 from ofmpnet.run_config import load_run_config, max_time_delta
 from ofmpnet.train import OccupancyFlowModule, logged, train
 
@@ -390,6 +391,28 @@ def test_ddp_on_two_gloo_processes_matches_one_process(tmp_path: Path, two_proce
     apart = torch.cat([(a["state_dict"][key] - b["state_dict"][key]).flatten() for key in weights]).norm()
     print(f"DDP drift after 6 steps: {float(apart / moved):.3g} of how far the weights moved ({float(moved):.3g})")
     assert apart <= 1e-3 * moved, (float(apart), float(moved))
+
+
+def test_ddp_validation_logs_the_metrics_of_one_process_and_says_so(tmp_path: Path,
+                                                                     two_process_run: tuple[Path, Path]):
+    """A validation of 2 processes (each scores half the scenes; the accumulator all-reduces) logs the metrics
+    one process logs of all of them, after one step from the same weights (float rounding apart), and
+    Lightning is told that they are global: no "sync_dist=True" advice."""
+    data = two_process_run[0]
+    shared = ("trainer.accelerator=cpu", "data.shuffle_buffer=0", "trainer.max_steps=1", "data.val_scenes=12",
+              "trainer.val_every_n_epochs=1", "trainer.val_check_interval=1", "loss.trace_weight=0")
+    runs = {"one": ("data.batch_size=4",), "two": (*GLOBAL_BATCH_4, "trainer.devices=2")}
+    logs = {}
+    for name, overrides in runs.items():
+        process = _cli(*_cli_args(tmp_path, data, name, *overrides, *shared, config=SWIN_T), env=ONE_THREAD)
+        logs[name] = process.communicate(timeout=300)[0]
+        assert process.returncode == 0, logs[name]
+    assert "sync_dist" not in logs["two"], logs["two"]
+    for metric in METRIC_NAMES:
+        one, two = logged(tmp_path / "one", f"val/{metric}"), logged(tmp_path / "two", f"val/{metric}")
+        assert list(one) == list(two) and len(one) == 1, (one, two)
+        step = next(iter(one))
+        assert two[step] == pytest.approx(one[step], rel=1e-4, abs=1e-6), (metric, one, two)
 
 
 def test_ddp_sigkill_of_both_processes_then_resume_is_bit_identical(tmp_path: Path,
