@@ -14,7 +14,6 @@ import json
 import statistics
 import subprocess
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -24,6 +23,7 @@ from ofmpnet.data import read_scenes, write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.grids import ALL_KEYS, TRAINING_KEYS, build_grids
 from ofmpnet.task import TaskConfig
+from ofmpnet.timing import best_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / ".." / "shared" / "data" / "womd" / "motion_data_one_example.tfrecord"
@@ -31,18 +31,8 @@ SAMPLE = ROOT / ".." / "shared" / "data" / "womd" / "motion_data_one_example.tfr
 
 def time_ours(scenes: list, config: TaskConfig, keys: tuple[str, ...], repeat: int, device: str) -> list[float]:
     """Best-of-`repeat` seconds per scene, grids materialised on the device (synchronised on GPU)."""
-    seconds = []
-    for scene in scenes:
-        build_grids(scene, config, keys, device=device)
-        best = float("inf")
-        for _ in range(max(repeat, 1)):
-            start = time.perf_counter()
-            build_grids(scene, config, keys, device=device)
-            if device.startswith("cuda"):
-                torch.cuda.synchronize()
-            best = min(best, time.perf_counter() - start)
-        seconds.append(best)
-    return seconds
+    return [best_seconds(lambda scene=scene: build_grids(scene, config, keys, device=device), repeat=max(repeat, 1),
+                         device=device) for scene in scenes]
 
 
 def time_reference(python: str, scenes: list, config: TaskConfig, repeat: int) -> list[float]:

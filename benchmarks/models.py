@@ -17,7 +17,6 @@ import argparse
 import importlib.util
 import json
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from ofmpnet.inference import Predictor
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.model_inputs import ModelInputs
 from ofmpnet.samples import Targets
+from ofmpnet.timing import best_seconds
 
 
 def random_targets(model: torch.nn.Module, batch_size: int, device: torch.device) -> Targets:
@@ -42,20 +42,6 @@ def random_targets(model: torch.nn.Module, batch_size: int, device: torch.device
     observed = occupancy()
     flow = torch.randn((batch_size, k, 2, h, w), generator=generator).to(device) * observed[:, :, None]
     return Targets(observed=observed, occluded=occupancy(), flow_origin=occupancy(), flow=flow)
-
-
-def best_seconds(run: Callable[[], object], device: torch.device, repeat: int, warmup: int) -> float:
-    """Best wall time of `repeat` calls after `warmup` calls, synchronising the GPU."""
-    def timed() -> float:
-        start = time.perf_counter()
-        run()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        return time.perf_counter() - start
-
-    for _ in range(warmup):
-        timed()
-    return min(timed() for _ in range(repeat))
 
 
 def training_step(model: Callable[[ModelInputs], torch.Tensor], inputs: ModelInputs, targets: Targets,
@@ -92,9 +78,10 @@ def measure(
     def forward() -> None:
         predictor(inputs)
 
-    forward_s = best_seconds(forward, device, repeat, warmup)
+    forward_s = best_seconds(forward, repeat=repeat, warmup=warmup, device=device)
     model.train()
-    train_s = best_seconds(training_step(step_model, inputs, targets, loss_fn, optimiser, bf16), device, repeat, warmup)
+    train_s = best_seconds(training_step(step_model, inputs, targets, loss_fn, optimiser, bf16), repeat=repeat,
+                           warmup=warmup, device=device)
     return {"forward_s_per_sample": forward_s / batch_size, "train_step_s_per_sample": train_s / batch_size}
 
 
@@ -106,7 +93,7 @@ def measure_onnxruntime(name: str, preset: str, batch_size: int, threads: int, r
     inputs = model.example_inputs(batch_size, generator=torch.Generator().manual_seed(1))
     with tempfile.TemporaryDirectory() as folder:
         session = onnx_session(export_onnx(model, Path(folder) / f"{name}.onnx", batch_size=batch_size), threads)
-    forward_s = best_seconds(lambda: run_onnx(session, inputs), torch.device("cpu"), repeat, warmup=1)
+    forward_s = best_seconds(lambda: run_onnx(session, inputs), repeat=repeat)
     return {"forward_s_per_sample": forward_s / batch_size}
 
 

@@ -15,7 +15,8 @@ import ofmpnet
 # The layers in the order of `src/ofmpnet/__init__.py`'s map: a module imports only from its own layer and
 # the ones before it.
 LAYERS = (
-    ("errors", "configs", "distributed", "task", "atomic", "signals", "reference_math", "protos", "checkpoint"),
+    ("errors", "configs", "distributed", "timing", "task", "atomic", "signals", "reference_math", "protos",
+     "checkpoint"),
     ("data",), ("grids",), ("extrapolation", "sim"), ("model_inputs", "features"), ("samples",), ("models",),
     ("losses", "metrics"), ("inference", "export"), ("evaluate", "submission", "viz"), ("run_config", "train"),
     ("commands", "cli"),

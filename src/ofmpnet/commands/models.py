@@ -5,21 +5,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import torch
 from tqdm import tqdm
 
 from ofmpnet import models
 from ofmpnet.commands.options import add_quiet, count, positive_int
+from ofmpnet.inference import Predictor
 from ofmpnet.models.registry import PRESETS, count_macs, count_parameters
+from ofmpnet.timing import best_seconds
 
 HELP = "table of every model: parameters, multiply-adds, CPU latency"
 
 
 def model_card(name: str, preset: str, threads: int, repeat: int) -> dict[str, object]:
-    """Parameters, multiply-adds and CPU forward latency (batch 1, no gradients, best of `repeat`
-    after a warm-up; `repeat` 0 skips it) of model `name` at `preset`."""
+    """Parameters, multiply-adds and CPU forward latency (batch 1, `inference.Predictor` at fp32, the best of
+    `repeat` after a warm-up, `timing.best_seconds`; `repeat` 0 skips it) of model `name` at `preset`."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -30,14 +31,9 @@ def model_card(name: str, preset: str, threads: int, repeat: int) -> dict[str, o
             "model": name, "params": count_parameters(model), "macs": count_macs(model, inputs),
             "grid": f"{task.grid_height_cells}x{task.grid_width_cells}", "latency_ms": None,
         }
-        if repeat:
-            best = float("inf")
-            with torch.no_grad():
-                for _ in range(repeat + 1):
-                    start = time.perf_counter()
-                    model(inputs)
-                    best = min(best, time.perf_counter() - start)
-            card["latency_ms"] = round(1000 * best, 1)
+        if repeat:  # as benchmarks/models.py times a forward: Predictor's (eval, inference mode), 1 warm-up
+            predictor = Predictor(model, "fp32")
+            card["latency_ms"] = round(1000 * best_seconds(lambda: predictor(inputs), repeat=repeat), 1)
         return card
     finally:
         torch.set_num_threads(previous)
