@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 from train import machine, measure_training, pipeline_pass  # benchmarks/train.py, this script's neighbour
 
+from ofmpnet.data.womd import split_glob
 from ofmpnet.models.base import feature_config_for
 from ofmpnet.samples import Batch, collate
 from ofmpnet.sim.writer import write_dataset
@@ -77,7 +78,7 @@ def main() -> None:
                                  "preset": args.preset, "cuda_tests": cuda_tests()}
     with tempfile.TemporaryDirectory() as out:
         write_dataset(out, seed=0, num_scenes=args.scenes, splits=["training"])
-        samples, pipeline = pipeline_pass(str(Path(out) / "tf_example" / "training" / "*"),
+        samples, pipeline = pipeline_pass(split_glob(out, "training"),
                                           feature_config_for(args.preset))
     report["data_pipeline"] = pipeline
 

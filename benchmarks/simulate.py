@@ -14,6 +14,7 @@ import json
 import tempfile
 import time
 
+from ofmpnet.data import womd
 from ofmpnet.sim import writer
 from ofmpnet.sim.world import RECIPES, generate_worlds
 
@@ -23,7 +24,7 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--recipe", choices=sorted(RECIPES), default="default")
-    parser.add_argument("--format", choices=writer.FORMATS, default="tf_example")
+    parser.add_argument("--format", choices=womd.RECORD_FORMATS, default="tf_example")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as out:
         start, cpu = time.perf_counter(), time.process_time()

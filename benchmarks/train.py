@@ -32,12 +32,12 @@ import platform
 import tempfile
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
 
 from ofmpnet import models
 from ofmpnet.data import SceneShards
+from ofmpnet.data.womd import split_glob
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import feature_config_for
@@ -161,7 +161,7 @@ def main() -> None:
     results: list[dict[str, object]] = []
     with tempfile.TemporaryDirectory() as out:
         write_dataset(out, seed=args.seed, num_scenes=args.scenes, splits=["training"])
-        path = str(Path(out) / "tf_example" / "training" / "*")
+        path = split_glob(out, "training")
         for preset in presets:
             samples, pipeline = pipeline_pass(path, feature_config_for(preset))
             results.append({"benchmark": "data_pipeline", "preset": preset, **pipeline})

@@ -38,6 +38,8 @@ def test_a_lone_process_is_rank_0_of_1(bare_environment):
     ({"SLURM_PROCID": "0", "SLURM_NTASKS": "3"}, 3, True),
     ({"LOCAL_RANK": "1", "NODE_RANK": "0", "WORLD_SIZE": "2"}, 2, False),  # Lightning's child: no RANK
     ({"LOCAL_RANK": "0", "NODE_RANK": "1", "WORLD_SIZE": "4"}, 4, False),
+    # Lightning's own children inside an interactive SLURM job: they inherit SLURM_PROCID 0
+    ({"LOCAL_RANK": "1", "NODE_RANK": "0", "WORLD_SIZE": "2", "SLURM_PROCID": "0", "SLURM_NTASKS": "1"}, 2, False),
 ])
 def test_before_a_group_the_launcher_says(bare_environment, environment, world_size, first):
     for key, value in environment.items():
@@ -57,12 +59,21 @@ def test_a_group_answers_once_initialised(bare_environment):
         dist.destroy_process_group()
 
 
-def test_a_command_in_a_slurm_job_of_several_tasks_without_torchrun_is_one_process(bare_environment, tmp_path,
-                                                                                   capsys, sim_dataset):
+@pytest.mark.parametrize("task", ["0", "2"])
+def test_a_command_in_a_slurm_job_of_several_tasks_without_torchrun_is_one_whole_process(
+    bare_environment, tmp_path, capsys, sim_dataset, task
+):
+    """Every task of `srun -n3 ofmpnet evaluate ...` (no torchrun) is a process of its own: it scores every
+    scene, prints the table and writes --out, whatever its SLURM_PROCID."""
+    import json
+
     from ofmpnet.cli import main
 
     bare_environment.setenv("SLURM_NTASKS", "3")
-    bare_environment.setenv("SLURM_PROCID", "0")
+    bare_environment.setenv("SLURM_PROCID", task)
     data = str(sim_dataset / "tf_example" / "validation" / "*")
-    assert main(["evaluate", "--model", "cv", "--preset", "small", "--data", data, "--quiet"]) == 0
-    assert "| cv |" in capsys.readouterr().out and not dist.is_initialized()
+    assert main(["evaluate", "--model", "cv", "--preset", "small", "--data", data, "--quiet",
+                 "--out", str(tmp_path)]) == 0
+    assert "| cv |" in capsys.readouterr().out
+    row, = json.loads((tmp_path / "metrics.json").read_text())
+    assert row["processes"] == 1 and row["num_scenes"] == 6

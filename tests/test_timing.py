@@ -23,12 +23,12 @@ def test_the_best_of_the_timed_calls_after_the_warm_up(monkeypatch: pytest.Monke
 
 
 def test_a_plain_loop_and_the_timer_agree_on_a_real_call():
-    """Within a factor of 3 (and 5 ms) of a plain loop's best over the same work: the timer adds no cost of its
-    own."""
+    """Within a factor of 3 of a plain loop's best over the same work (a few milliseconds of it), either way: the
+    timer adds no cost of its own and loses none of the call's."""
     import time
 
     def work() -> None:
-        sum(range(20000))
+        sum(range(300_000))
 
     plain = float("inf")
     for _ in range(20):
@@ -36,7 +36,7 @@ def test_a_plain_loop_and_the_timer_agree_on_a_real_call():
         work()
         plain = min(plain, time.perf_counter() - start)
     timed = timing.best_seconds(work, repeat=20)
-    assert timed <= 3 * plain + 5e-3 and plain <= 3 * timed + 5e-3
+    assert plain / 3 <= timed <= 3 * plain, (timed, plain)
 
 
 def test_nonsense_counts_are_refused():

@@ -19,6 +19,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ofmpnet.data.io import expand_paths, read_scenes
+from ofmpnet.data.womd import split_glob
 from ofmpnet.evaluate import format_table
 from ofmpnet.metrics import MetricsAccumulator
 from ofmpnet.models.base import small_feature_config
@@ -61,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         root = Path(args.data) if args.data else Path(temp)
         if not args.data:
             write_dataset(root, seed=args.seed, num_scenes=args.scenes, shards=2, splits=["validation"])
-        rows = score(expand_paths(str(root / "tf_example" / "validation" / "*")), cells)
+        rows = score(expand_paths(split_glob(root, "validation")), cells)
     print(json.dumps(rows, indent=2) if args.json else format_table(rows))
     return 0
 

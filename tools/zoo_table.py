@@ -34,6 +34,7 @@ import torch
 from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
+from ofmpnet.data.womd import split_glob
 from ofmpnet.evaluate import BASELINE, evaluate_models, format_table
 from ofmpnet.inference import load_model
 from ofmpnet.models.registry import count_parameters
@@ -124,7 +125,7 @@ def main() -> None:
 
     print(f"scoring {len(runs)} models and {BASELINE} on the {args.val_scenes} validation scenes", flush=True)
     checkpoints = [last_checkpoint(run_dir) for run_dir in runs.values()]
-    rows = evaluate_models([*checkpoints, BASELINE], str(data / "tf_example" / "validation" / "*"),
+    rows = evaluate_models([*checkpoints, BASELINE], split_glob(data, "validation"),
                            names=[*runs, BASELINE], preset="small", num_workers=args.workers, progress=True)
     curves = {name: curve(run_dir) for name, run_dir in runs.items()}
     training = {name: {"steps": int(read_checkpoint(path)["global_step"]), "validations": len(curves[name]),

@@ -23,7 +23,7 @@ The data flows one way: each layer imports only from the layers before it in thi
     commands/, cli        one module per `ofmpnet` subcommand, and the entry point that answers errors
 
 `atomic` (files written atomically), `distributed` (this process's rank and the world size, in one
-place), `timing` (the one timer of every speed figure), `signals` (SIGINT and SIGTERM as exceptions, or
+place), `timing` (the timer of the best-of-N speed figures), `signals` (SIGINT and SIGTERM as exceptions, or
 deferred to a step's end) and `reference_math` (TensorFlow's float32 sine and cosine) serve every layer;
 `protos/` holds the generated Waymo protobuf modules.
 """

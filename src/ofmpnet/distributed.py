@@ -34,8 +34,9 @@ def torchrun_world_size() -> int:
 
 
 def launched_world_size() -> int:
-    """The number of processes the launcher started, as Lightning counts them: torchrun's (and Lightning's)
-    WORLD_SIZE where above 1, else SLURM's SLURM_NTASKS, else 1."""
+    """The number of processes a launcher started: torchrun's (and Lightning's) WORLD_SIZE where above 1,
+    else SLURM's SLURM_NTASKS, else 1. (Where Lightning ignores SLURM, in an interactive job, it launches
+    its own children and sets WORLD_SIZE in them.)"""
     torchrun = torchrun_world_size()
     return torchrun if torchrun > 1 else int(os.environ.get("SLURM_NTASKS", 1))
 
@@ -47,14 +48,16 @@ def local_rank() -> int:
 
 def is_first_process() -> bool:
     """Whether this is the first process of the run: rank 0 of the process group where one is initialised,
-    else as the launcher says (torchrun's RANK, SLURM's SLURM_PROCID, or Lightning's children's NODE_RANK
-    and LOCAL_RANK, which it sets without RANK)."""
+    else as the launcher says: torchrun's RANK; Lightning's children's LOCAL_RANK and NODE_RANK, which it
+    sets without RANK (and which win over a SLURM_PROCID they inherit, where Lightning launches its own
+    children inside a SLURM job); SLURM's SLURM_PROCID."""
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank() == 0
-    for key in ("RANK", "SLURM_PROCID"):
-        if key in os.environ:
-            return int(os.environ[key]) == 0
-    return int(os.environ.get("NODE_RANK", 0)) == 0 and local_rank() == 0
+    if "RANK" in os.environ:
+        return int(os.environ["RANK"]) == 0
+    if "LOCAL_RANK" in os.environ:
+        return int(os.environ.get("NODE_RANK", 0)) == 0 and local_rank() == 0
+    return int(os.environ.get("SLURM_PROCID", 0)) == 0
 
 
 def collective_device() -> torch.device:

@@ -37,14 +37,14 @@ from ofmpnet.model_inputs import (
 )
 from ofmpnet.task import TaskConfig
 
-# Channels of `ModelInputs.road_map`, in order.
 # --- The builder: Scenes -> ModelInputs ------------------------------------------------------------
 
 # Roadgraph sample types (WOMD `roadgraph_samples/type`) drawn in each polyline channel of the road map.
+_LANE, _LINE, _EDGE = (womd.POLYLINE_TYPE_OFFSETS[kind] for kind in ("lane", "road_line", "road_edge"))
 ROAD_TYPES = {
-    "lane_center": (1, 2, 3),  # freeway, surface street, bike lane
-    "road_line": (6, 7, 8, 9, 10, 11, 12, 13),
-    "road_edge": (15, 16),  # boundary, median
+    "lane_center": tuple(_LANE + sub for sub in (1, 2, 3)),  # freeway, surface street, bike lane
+    "road_line": tuple(_LINE + sub for sub in range(1, womd.POLYLINE_SUBTYPE_COUNTS["road_line"])),  # all known
+    "road_edge": tuple(_EDGE + sub for sub in (1, 2)),  # boundary, median
     "crosswalk": (CROSSWALK_TYPE,),
     "stop_sign": (STOP_SIGN_TYPE,),
 }

@@ -1,5 +1,6 @@
-"""One timer for every speed figure (`ofmpnet models`, `benchmarks/`): the best wall time of a call, after
-warm-up calls, with the GPU synchronised, so that each figure is taken the same way.
+"""The timer of the best-of-N speed figures (`ofmpnet models`, benchmarks/models.py, benchmarks/grids.py): the
+best wall time of a call, after warm-up calls, with the GPU synchronised, so that each is taken the same way.
+(benchmarks/metrics.py and data_pipeline.py report medians and means, other statistics.)
 
 The best of several runs, not their mean: on a shared machine a run is only ever slowed by others, so the
 minimum is the closest to the call's own cost. Warm-up runs absorb one-time work (allocator growth,

@@ -247,7 +247,7 @@ class TrainingClock(Callback):
         if self._start is not None:  # within a fit
             seconds = self.seconds - (time.perf_counter() - self._validation_start)
             # the run's wall seconds are its slowest rank's
-            module.log("val/train_seconds", torch.tensor(seconds, dtype=torch.float64), sync_dist=True, reduce_fx="max")
+            module.log("val/train_seconds", seconds, sync_dist=True, reduce_fx="max")  # a float: on the module's device
 
     def on_validation_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         if self._validation_start is not None:
@@ -429,9 +429,9 @@ class OccupancyFlowModule(L.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         metrics = self.val_metrics.compute()  # all-reduced over ranks: every rank holds the global values
-        # sync_dist tells Lightning so; the mean of equal values is each of them, exactly.
-        self.log_dict({f"val/{name}": torch.tensor(float(metrics[name]), dtype=torch.float64)
-                       for name in METRIC_NAMES}, sync_dist=True)
+        # sync_dist tells Lightning so; the mean of equal values is each of them, exactly. Floats, which Lightning
+        # puts on the module's device (a CPU tensor would not pass nccl's all-reduce).
+        self.log_dict({f"val/{name}": float(metrics[name]) for name in METRIC_NAMES}, sync_dist=True)
         for logger_ in self.loggers:
             if isinstance(logger_, TensorBoardLogger):
                 for scenario_id, image in self._images:

@@ -31,4 +31,4 @@ def test_the_folder_layout_is_a_downloads():
     assert womd.split_folder("/d", "training", "scenario") == Path("/d/scenario/training")
     assert womd.shard_name("validation", "tf_example", 3, 150) == "validation_tfexample.tfrecord-00003-of-00150"
     assert womd.shard_name("testing", "scenario", 0, 1) == "testing.tfrecord-00000-of-00001"
-    assert womd.scenario_id_list("/d", "testing") == Path("/d/occupancy_flow_challenge/testing_scenario_ids.txt")
+    assert womd.scenario_ids_path("/d", "testing") == Path("/d/occupancy_flow_challenge/testing_scenario_ids.txt")

@@ -13,7 +13,7 @@ from ofmpnet.commands.options import (
     device_of,
     process_group,
 )
-from ofmpnet.distributed import is_first_process
+from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import UsageError
 from ofmpnet.evaluate import evaluate_models, format_report, write_results
 
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.sources:
         raise UsageError("evaluate needs --checkpoint CKPT or --model NAME (each repeatable)")
     with process_group(device_of(args)) as device:
-        first = is_first_process()
+        first = rank_and_world_size()[0] == 0  # of the group process_group joined
         rows = evaluate_models(
             args.sources, args.data, names=args.names, config=args.task, preset=args.preset,
             scenario_ids=args.scenario_ids,

@@ -15,7 +15,7 @@ from ofmpnet.commands.options import (
     device_of,
     process_group,
 )
-from ofmpnet.distributed import is_first_process
+from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.inference import load_model
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.submission import (
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
             values["num_model_parameters"] = format_parameter_count(count_parameters(model))
         metadata = build_metadata(values)
-        first = is_first_process()
+        first = rank_and_world_size()[0] == 0  # of the group process_group joined
         summary = write_submission(model, args.data, args.out, metadata, scenario_ids=args.scenario_ids,
                                    batch_size=args.batch_size, num_workers=args.workers,
                                    allow_any_task=args.allow_any_task, precision=args.precision,

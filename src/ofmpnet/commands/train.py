@@ -6,7 +6,6 @@ import argparse
 import json
 import shlex
 
-from ofmpnet.commands.options import positive_int
 from ofmpnet.run_config import load_run_config
 
 HELP = "train a model on record shards (PyTorch Lightning)"
@@ -35,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     earlier.add_argument("--overwrite", action="store_true",
                          help="a fresh run where one is already: remove its checkpoints, logs and config.yaml first")
     parser.add_argument("--max-time", default=None, help="stop after this long: 90s, 30m, 2h, DD:HH:MM:SS")
-    parser.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimizer steps")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="stop after this many optimizer steps (-1: no bound, lifting the config's)")
     parser.add_argument("--devices", type=_devices, default=None,
                         help="devices per node: a count, 'auto', or device ids like '0,1'")
 

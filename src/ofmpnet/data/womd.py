@@ -41,6 +41,6 @@ def shard_name(split: str, fmt: str, shard: int, shards: int) -> str:
     return f"{stem}.tfrecord-{shard:05d}-of-{shards:05d}"
 
 
-def scenario_id_list(root: str | os.PathLike, split: str) -> Path:
+def scenario_ids_path(root: str | os.PathLike, split: str) -> Path:
     """The challenge's list of a split's scenario ids: ROOT/occupancy_flow_challenge/<split>_scenario_ids.txt."""
     return Path(root) / "occupancy_flow_challenge" / f"{split}_scenario_ids.txt"

@@ -32,7 +32,7 @@ FRAME_CHANNELS = len(HISTORY_OCCUPANCY_CHANNELS) + 2 + len(ROAD_MAP_CHANNELS)
 
 class OccupancyFlowModel(nn.Module):
     """Base of every model: holds the `FeatureConfig` it was built for and the `output_classes` it predicts
-    (agent types of `grids.AGENT_TYPES`, vehicles first: its output is [B, K, 4 x classes, H, W], class-major,
+    (agent types of `data.scene.AGENT_TYPES`, vehicles first: its output is [B, K, 4 x classes, H, W], class-major,
     `model_inputs.OUTPUT_CHANNELS`), and makes matching inputs."""
 
     def __init__(self, feature_config: FeatureConfig, output_classes: Sequence[str] = VEHICLES_ONLY) -> None:

@@ -21,7 +21,7 @@ from ofmpnet.data.womd import (
     CHALLENGE_SPLITS,
     RECORD_FORMATS,
     SPLITS,
-    scenario_id_list,
+    scenario_ids_path,
     shard_name,
     split_folder,
 )
@@ -143,11 +143,10 @@ def _earlier_files(out: str | os.PathLike, split: str, fmt: str, ids: str) -> li
     the same data set (same scenes, same list) is no conflict."""
     first = shard_path(out, fmt, split, 0, 1)
     files = sorted(first.parent.glob(first.name.replace("00000-of-00001", "?????-of-?????")))
-    id_list = scenario_id_list(out, split)
+    id_list = scenario_ids_path(out, split)
     if split in CHALLENGE_SPLITS and id_list.is_file() and id_list.read_text() != ids:
         files.append(id_list)
     return files
-
 
 
 def _id_list(seed: int, split: str, num_scenes: int) -> str:
@@ -200,6 +199,6 @@ def write_dataset(
             on_shard(path, count)
     for split in splits:
         if split in CHALLENGE_SPLITS:
-            with atomic_path(scenario_id_list(out, split)) as temp:
+            with atomic_path(scenario_ids_path(out, split)) as temp:
                 temp.write_text(_id_list(seed, split, num_scenes))
     return counts
