@@ -117,31 +117,24 @@ def _task_differences(first: TaskConfig, second: TaskConfig) -> str:
                      for field in first.differing_fields(second))
 
 
-def _as_task(config: TaskConfig | str | os.PathLike) -> TaskConfig:
-    return config if isinstance(config, TaskConfig) else TaskConfig.load(config)
+def _fitting_preset(task: TaskConfig | None) -> str | None:
+    """The preset whose models predict on `task`; None where none does or no task is known."""
+    return next((preset for preset in PRESETS if task is not None and feature_config_for(preset).task == task), None)
 
 
-def _fitting_preset(task: TaskConfig | None) -> str:
-    """The preset whose models predict on `task`; paper where none does or no task is known."""
-    return next((preset for preset in PRESETS if task is not None and feature_config_for(preset).task == task),
-                "paper")
-
-
-def _common_task(candidates: Sequence[_Candidate], config: TaskConfig | str | os.PathLike | None) -> TaskConfig:
-    """The task all candidates predict on; they and `config` (a TaskConfig or its file), when given, must
-    agree on it."""
-    if config is None:
+def _common_task(candidates: Sequence[_Candidate], given: tuple[TaskConfig, str] | None) -> TaskConfig:
+    """The task all candidates predict on; they and the `given` task (with its label), when there is one,
+    must agree on it."""
+    if given is None:
         reference, label = candidates[0].model.feature_config.task, f"model {candidates[0].name!r}"
     else:
-        reference = _as_task(config)
-        label = "the given config" if isinstance(config, TaskConfig) else f"config {os.fspath(config)}"
+        reference, label = given
     for candidate in candidates:
         task = candidate.model.feature_config.task
         if task != reference:
             hint = ""
-            if is_model_name(candidate.source):
-                fitting = [preset for preset in PRESETS if feature_config_for(preset).task == reference]
-                hint = f"; --preset {fitting[0]} builds --model {candidate.source} on that task" if fitting else ""
+            if is_model_name(candidate.source) and (fitting := _fitting_preset(reference)) is not None:
+                hint = f"; --preset {fitting} builds --model {candidate.source} on that task"
             raise EvaluationError(f"model {candidate.name!r} predicts on another task than {label} (its value "
                                   f"vs that one): {_task_differences(task, reference)}{hint}")
     return reference
@@ -230,16 +223,21 @@ def evaluate_models(
     if names is not None and len(names) != len(sources):
         raise EvaluationError(f"{len(names)} row name(s) for {len(sources)} model(s): give one per model or none")
     files = expand_paths(data)
+    given = None
+    if isinstance(config, TaskConfig):
+        given = (config, "the given config")
+    elif config is not None:  # read once
+        given = (TaskConfig.load(config), f"config {os.fspath(config)}")
     loaded = {index: _load(source, "paper", device, None if names is None else names[index], precision)
               for index, source in enumerate(sources) if not is_model_name(source)}
     if preset is None:
-        preset = _fitting_preset(next((c.model.feature_config.task for c in loaded.values()), None)
-                                 or (None if config is None else _as_task(config)))
+        checkpoint_task = next((c.model.feature_config.task for c in loaded.values()), None)
+        preset = _fitting_preset(checkpoint_task or (None if given is None else given[0])) or "paper"
     candidates = [loaded[index] if index in loaded
                   else _load(source, preset, device, None if names is None else names[index], precision)
                   for index, source in enumerate(sources)]
     _distinct_names(candidates, given=names is not None)
-    task = _common_task(candidates, config)
+    task = _common_task(candidates, given)
     accumulators = [MetricsAccumulator(task, device=device) for _ in candidates]
     for number, (features, members) in enumerate(_by_features(candidates)):
         seen = _score([candidates[i] for i in members], [accumulators[i] for i in members], files, features,

@@ -37,26 +37,25 @@ def checkpoint_path(path: str) -> str:
     return os.path.join(".", path) if is_model_name(path) else path
 
 
-def positive_int(text: str) -> int:
-    """argparse type of a count that must be at least 1."""
+def _whole_number(text: str, least: int) -> int:
+    """`text` as an integer of at least `least`, else an argparse type error saying which."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    if value < least:
+        raise argparse.ArgumentTypeError(f"must be at least {least}, got {value}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be at least 1."""
+    return _whole_number(text, 1)
 
 
 def count(text: str) -> int:
     """argparse type of a count that may be 0 (workers, a seed)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be at least 0, got {value}")
-    return value
+    return _whole_number(text, 0)
 
 
 def records(text: str) -> str:

@@ -31,10 +31,15 @@ def names() -> list[str]:
     return sorted(path.relative_to(ROOT).with_suffix("").as_posix() for path in ROOT.rglob(f"*{SUFFIX}"))
 
 
+def _key(reference: str) -> str:
+    """`reference` as a built-in name would be spelt: `/` separators, no leading `./` or `configs/`, no `.yaml`."""
+    return reference.replace(os.sep, "/").removeprefix("./").removeprefix(_PREFIX).removesuffix(SUFFIX)
+
+
 def builtin(name: str) -> Path | None:
     """The file of built-in config `name` (`womd/ofmpnet_swin_t`, with or without `configs/` and `.yaml`),
     or None."""
-    key = name.replace(os.sep, "/").removeprefix("./").removeprefix(_PREFIX).removesuffix(SUFFIX)
+    key = _key(name)
     return ROOT / f"{key}{SUFFIX}" if key in names() else None
 
 
@@ -53,7 +58,7 @@ def find(reference: str | os.PathLike, what: str = "config") -> Path:
 def _suggestions(reference: str) -> str:
     """'; did you mean a, b?' for the built-in names nearest `reference` (all of it, then its last part), and
     where to see them all."""
-    key = reference.replace(os.sep, "/").removeprefix("./").removeprefix(_PREFIX).removesuffix(SUFFIX)
+    key = _key(reference)
     known = names()
     by_stem: dict[str, list[str]] = {}
     for name in known:
