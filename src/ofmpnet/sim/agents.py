@@ -1,7 +1,7 @@
 """Who takes part in a scene: vehicles, cyclists and pedestrians with WOMD-like sizes and driving styles,
 where they start, where they go, and when the later ones arrive.
 
-Each agent has a route (`roads.Route`) and Intelligent Driver Model parameters (desired speed, time
+Each agent has a route (`roadmap.Route`) and Intelligent Driver Model parameters (desired speed, time
 headway, acceleration, comfortable deceleration, standstill gap). Agents present at the start of the
 warm-up are spread along the lanes (queued at red lights and stop signs); the others arrive at the map
 entries as Poisson processes and enter once there is room. Pedestrians walk sidewalk routes, most of
@@ -16,7 +16,7 @@ import numpy as np
 
 from ofmpnet.data.scene import STEP_SECONDS, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE
 from ofmpnet.sim import roads
-from ofmpnet.sim.roads import SPACING, RoadMap, Route
+from ofmpnet.sim.roadmap import LANE_BIKE, SPACING, RoadMap, Route, resample
 
 # Vehicle classes: share, (length, width, height) ranges in metres, desired-speed factor, acceleration.
 _VEHICLE_CLASSES = (
@@ -125,7 +125,7 @@ def _draw(
 
 def _lateral(rng: np.random.Generator, kind: int, route: Route, road_map: RoadMap) -> float:
     """Offset from the path: cyclists keep to the kerb in a car lane, others wander a little."""
-    if kind == TYPE_CYCLIST and road_map.paths[route.paths[0]].lane_type != roads.LANE_BIKE:
+    if kind == TYPE_CYCLIST and road_map.paths[route.paths[0]].lane_type != LANE_BIKE:
         return -float(rng.uniform(0.95, 1.25))
     if kind == TYPE_PEDESTRIAN:
         return float(rng.uniform(-0.9, 0.9))
@@ -163,9 +163,9 @@ def pedestrian_route(rng: np.random.Generator, road_map: RoadMap) -> int:
             leave = sidewalk_out[index_out : index_out + n_out + 1]
         else:
             leave = sidewalk_out[max(0, index_out - n_out) : index_out + 1][::-1]
-        first = road_map.add_path(roads.resample(np.concatenate([approach, across[:1]])))
+        first = road_map.add_path(resample(np.concatenate([approach, across[:1]])))
         middle = road_map.add_path(across) if not forward else crossing.path
-        last = road_map.add_path(roads.resample(np.concatenate([across[-1:], leave])))
+        last = road_map.add_path(resample(np.concatenate([across[-1:], leave])))
         return road_map.add_route(Route((first, middle, last), TYPE_PEDESTRIAN, crossing.movement, slot=1))
     walkway = road_map.walkways[int(rng.integers(len(road_map.walkways)))]
     length = steps(rng.uniform(25, 90))
@@ -176,18 +176,76 @@ def pedestrian_route(rng: np.random.Generator, road_map: RoadMap) -> int:
     return road_map.add_route(Route((road_map.add_path(piece),), TYPE_PEDESTRIAN))
 
 
-def populate(rng: np.random.Generator, road_map: RoadMap, traffic: Traffic, num_steps: int) -> Population:
-    """Draws the agents of a scene simulated for `num_steps` steps (warm-up included)."""
-    agents = _Agents()
-    horizon = num_steps * STEP_SECONDS
-    limit = road_map.speed_limit
-    lights = road_map.light_states(1)[0]
+def _routes_on_path(road_map: RoadMap) -> dict[tuple[int, int], list[int]]:
+    """The routes through each (path, agent type)."""
     routes_on_path: dict[tuple[int, int], list[int]] = {}
     for index, route in enumerate(road_map.routes):
         for path in route.paths:
             routes_on_path.setdefault((path, route.kind), []).append(index)
+    return routes_on_path
+
+
+def _is_cyclist(
+    rng: np.random.Generator, traffic: Traffic, vehicle_routes: list[int], cyclist_routes: list[int]
+) -> bool:
+    """Whether the next agent on a lane is a cyclist: always on a bike lane, sometimes where both may ride."""
+    return bool(cyclist_routes) and (not vehicle_routes or rng.random() < traffic.cyclist_share)
+
+
+def _lane_rate(rng: np.random.Generator, road_map: RoadMap, traffic: Traffic, path_index: int,
+               vehicle_routes: list[int], cyclist_routes: list[int], lights: np.ndarray) -> tuple[float, int]:
+    """A lane's arrivals per second, and how many vehicles stand queued at its end at the start: behind
+    a red light or a stop sign, where the lane's first route enters its movement."""
+    rate = float(rng.uniform(*traffic.vehicle_rate))
+    if not vehicle_routes:
+        rate *= traffic.cyclist_share * 3
+    queued = 0
+    route = road_map.routes[(vehicle_routes or cyclist_routes)[0]]
+    movement = route.movement
+    if movement >= 0 and route.paths.index(path_index) == 0:
+        control = road_map.movements[movement].control
+        if control == roads.STOP_SIGN:
+            rate *= 0.35  # an all-way stop lets a car through every few seconds, all arms together
+        red = control == roads.SIGNAL and lights[movement] not in roads.GO_STATES
+        if red or control == roads.STOP_SIGN:
+            queued = int(rng.poisson(rate * float(rng.uniform(0, 30) if red else 8.0)))
+    elif movement < 0:
+        rate *= 2.0  # free-flowing roads carry more than a light's share of green
+    return rate, queued
+
+
+def _fill_lane(rng: np.random.Generator, agents: _Agents, road_map: RoadMap, traffic: Traffic, path_index: int,
+               vehicle_routes: list[int], cyclist_routes: list[int], rate: float, queued: int) -> None:
+    """Initial vehicles and cyclists on one lane, from its end back: `queued` standing, then the others
+    moving at gaps drawn from the lane's `rate`, until the lane is full."""
+    limit = road_map.speed_limit
+    position = road_map.paths[path_index].length - 0.6  # front of the next vehicle, counting back from the end
+    while True:
+        is_cyclist = _is_cyclist(rng, traffic, vehicle_routes, cyclist_routes)
+        kind = TYPE_CYCLIST if is_cyclist else TYPE_VEHICLE
+        shape, idm = _draw(rng, kind, limit)
+        if queued > 0:
+            speed = 0.0
+            queued -= 1
+        else:
+            speed = min(idm[0], limit)
+            position -= float(rng.exponential(speed / rate))
+        centre = position - shape[0] / 2
+        if centre - shape[0] / 2 < 0.5:
+            break
+        route = _choose(rng, cyclist_routes if is_cyclist else vehicle_routes, road_map)
+        along = _route_starts(road_map, road_map.routes[route])[road_map.routes[route].paths.index(path_index)]
+        agents.add(route, kind, shape, idm, _lateral(rng, kind, road_map.routes[route], road_map),
+                   along + centre, speed, 0, -1)
+        position = centre - shape[0] / 2 - idm[4] - speed * idm[1] * float(rng.uniform(0.9, 1.3))
+
+
+def _initial_vehicles(rng: np.random.Generator, agents: _Agents, road_map: RoadMap, traffic: Traffic,
+                      routes_on_path: dict[tuple[int, int], list[int]]) -> dict[int, float]:
+    """Initial vehicles and cyclists, lane by lane, queued behind a red light or stop sign at its end;
+    returns the arrival rate of each lane that has routes."""
+    lights = road_map.light_states(1)[0]
     rates = {}
-    # Initial vehicles and cyclists, lane by lane, queued behind a red light or stop sign at its end.
     for path_index, path in enumerate(road_map.paths):
         if path.lane_id < 0 or path.connector:
             continue
@@ -195,53 +253,31 @@ def populate(rng: np.random.Generator, road_map: RoadMap, traffic: Traffic, num_
         cyclist_routes = routes_on_path.get((path_index, TYPE_CYCLIST), [])
         if not vehicle_routes and not cyclist_routes:
             continue
-        rate = float(rng.uniform(*traffic.vehicle_rate))
-        if not vehicle_routes:
-            rate *= traffic.cyclist_share * 3
-        queued = 0
-        blocked_route = (vehicle_routes or cyclist_routes)[0]
-        movement = road_map.routes[blocked_route].movement
-        if movement >= 0 and road_map.routes[blocked_route].paths.index(path_index) == 0:
-            control = road_map.movements[movement].control
-            if control == roads.STOP_SIGN:
-                rate *= 0.35  # an all-way stop lets a car through every few seconds, all arms together
-            red = control == roads.SIGNAL and lights[movement] not in roads.GO_STATES
-            if red or control == roads.STOP_SIGN:
-                queued = int(rng.poisson(rate * float(rng.uniform(0, 30) if red else 8.0)))
-        elif movement < 0:
-            rate *= 2.0  # free-flowing roads carry more than a light's share of green
+        rate, queued = _lane_rate(rng, road_map, traffic, path_index, vehicle_routes, cyclist_routes, lights)
         rates[path_index] = rate
-        position = path.length - 0.6  # front of the next vehicle, counting back from the lane's end
-        while True:
-            is_cyclist = bool(cyclist_routes) and (not vehicle_routes or rng.random() < traffic.cyclist_share)
-            kind = TYPE_CYCLIST if is_cyclist else TYPE_VEHICLE
-            shape, idm = _draw(rng, kind, limit)
-            if queued > 0:
-                speed = 0.0
-                queued -= 1
-            else:
-                speed = min(idm[0], limit)
-                position -= float(rng.exponential(speed / rate))
-            centre = position - shape[0] / 2
-            if centre - shape[0] / 2 < 0.5:
-                break
-            route = _choose(rng, cyclist_routes if is_cyclist else vehicle_routes, road_map)
-            along = _route_starts(road_map, road_map.routes[route])[road_map.routes[route].paths.index(path_index)]
-            agents.add(route, kind, shape, idm, _lateral(rng, kind, road_map.routes[route], road_map),
-                       along + centre, speed, 0, -1)
-            position = centre - shape[0] / 2 - idm[4] - speed * idm[1] * float(rng.uniform(0.9, 1.3))
-    # Initial pedestrians, anywhere on their routes but on a crosswalk (they would not have started).
-    pedestrian_rate = float(rng.uniform(*traffic.pedestrian_rate)) if road_map.walkways else 0.0
-    for _ in range(int(rng.poisson(pedestrian_rate * 25))):
+        _fill_lane(rng, agents, road_map, traffic, path_index, vehicle_routes, cyclist_routes, rate, queued)
+    return rates
+
+
+def _initial_pedestrians(rng: np.random.Generator, agents: _Agents, road_map: RoadMap, rate: float) -> None:
+    """Initial pedestrians, anywhere on their routes but on a crosswalk (they would not have started)."""
+    for _ in range(int(rng.poisson(rate * 25))):
         route = pedestrian_route(rng, road_map)
-        shape, idm = _draw(rng, TYPE_PEDESTRIAN, limit)
+        shape, idm = _draw(rng, TYPE_PEDESTRIAN, road_map.speed_limit)
         starts = _route_starts(road_map, road_map.routes[route])
         position = float(rng.uniform(0.5, 0.75 * starts[-1]))
         if len(starts) > 3 and starts[1] - shape[0] < position < starts[2] + shape[0]:
             position = max(starts[1] - shape[0] / 2 - float(rng.uniform(0.3, 4.0)), 0.3)
         agents.add(route, TYPE_PEDESTRIAN, shape, idm, _lateral(rng, TYPE_PEDESTRIAN, road_map.routes[route], road_map),
                    position, idm[0], 0, -1)
-    # Arrivals: vehicles and cyclists queue per entry lane, pedestrians come out of doorways.
+
+
+def _vehicle_arrivals(rng: np.random.Generator, agents: _Agents, road_map: RoadMap, traffic: Traffic,
+                      routes_on_path: dict[tuple[int, int], list[int]], rates: dict[int, float],
+                      horizon: float) -> int:
+    """Vehicles and cyclists arriving within `horizon` seconds, one entry queue per entry lane;
+    returns the number of queues."""
+    limit = road_map.speed_limit
     queue = 0
     for path_index, path in enumerate(road_map.paths):
         if not path.entry or path_index not in rates:
@@ -250,20 +286,39 @@ def populate(rng: np.random.Generator, road_map: RoadMap, traffic: Traffic, num_
         cyclist_routes = routes_on_path.get((path_index, TYPE_CYCLIST), [])
         times = np.cumsum(rng.exponential(1.0 / rates[path_index], size=int(rates[path_index] * horizon * 2) + 4))
         for time in times[times < horizon]:
-            is_cyclist = bool(cyclist_routes) and (not vehicle_routes or rng.random() < traffic.cyclist_share)
+            is_cyclist = _is_cyclist(rng, traffic, vehicle_routes, cyclist_routes)
             kind = TYPE_CYCLIST if is_cyclist else TYPE_VEHICLE
             shape, idm = _draw(rng, kind, limit)
             route = _choose(rng, cyclist_routes if is_cyclist else vehicle_routes, road_map)
             agents.add(route, kind, shape, idm, _lateral(rng, kind, road_map.routes[route], road_map),
                        shape[0] / 2, min(idm[0], limit), int(time / STEP_SECONDS), queue)
         queue += 1
-    arrivals = np.cumsum(rng.exponential(1.0, size=int(pedestrian_rate * horizon * 2) + 2)) / max(pedestrian_rate, 1e-9)
+    return queue
+
+
+def _pedestrian_arrivals(rng: np.random.Generator, agents: _Agents, road_map: RoadMap, rate: float, horizon: float,
+                         queue: int) -> None:
+    """Pedestrians coming out of doorways within `horizon` seconds, each its own queue from `queue` on."""
+    arrivals = np.cumsum(rng.exponential(1.0, size=int(rate * horizon * 2) + 2)) / max(rate, 1e-9)
     for time in arrivals[arrivals < horizon]:
         route = pedestrian_route(rng, road_map)
-        shape, idm = _draw(rng, TYPE_PEDESTRIAN, limit)
+        shape, idm = _draw(rng, TYPE_PEDESTRIAN, road_map.speed_limit)
         agents.add(route, TYPE_PEDESTRIAN, shape, idm, _lateral(rng, TYPE_PEDESTRIAN, road_map.routes[route], road_map),
                    0.3, idm[0], int(time / STEP_SECONDS), queue)
         queue += 1
+
+
+def populate(rng: np.random.Generator, road_map: RoadMap, traffic: Traffic, num_steps: int) -> Population:
+    """Draws the agents of a scene simulated for `num_steps` steps (warm-up included)."""
+    agents = _Agents()
+    horizon = num_steps * STEP_SECONDS
+    routes_on_path = _routes_on_path(road_map)
+    rates = _initial_vehicles(rng, agents, road_map, traffic, routes_on_path)
+    pedestrian_rate = float(rng.uniform(*traffic.pedestrian_rate)) if road_map.walkways else 0.0
+    _initial_pedestrians(rng, agents, road_map, pedestrian_rate)
+    # Arrivals: vehicles and cyclists queue per entry lane, pedestrians come out of doorways.
+    queue = _vehicle_arrivals(rng, agents, road_map, traffic, routes_on_path, rates, horizon)
+    _pedestrian_arrivals(rng, agents, road_map, pedestrian_rate, horizon, queue)
     return agents.population()
 
 

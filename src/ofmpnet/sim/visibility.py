@@ -13,6 +13,8 @@ half a second) in a track are bridged.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 _POINTS = (-0.4, 0.0, 0.4)  # along the length, as fractions of it
@@ -71,34 +73,29 @@ def observed(
     return bridge_gaps(seen[before] & seen[after]) & present
 
 
-def line_of_sight(
-    viewer: np.ndarray,
-    x: np.ndarray,
-    y: np.ndarray,
-    heading: np.ndarray,
-    length: np.ndarray,
-    width: np.ndarray,
-    height: np.ndarray,
-    present: np.ndarray,
-    occludes: np.ndarray,
-    buildings: np.ndarray,
-    sensor_range: float,
-) -> np.ndarray:
-    """bool [T, A]: which agents the viewer has in sight at each given step (arguments as `observed`)."""
-    num_steps = len(x)
-    rx = (x - viewer[:, :1]).astype(np.float32)
-    ry = (y - viewer[:, 1:]).astype(np.float32)
-    r = np.hypot(rx, ry)
-    in_range = present & (r <= sensor_range)
-    cos_h, sin_h = np.cos(heading).astype(np.float32), np.sin(heading).astype(np.float32)
-    length32, width32 = length.astype(np.float32), width.astype(np.float32)
-    rows = np.arange(num_steps)[:, None]
+@dataclasses.dataclass(frozen=True)
+class _Boxes:
+    """The agents' boxes seen from the viewer at each traced step, float32: centre relative to the viewer
+    ([T, A]), heading cosine and sine ([T, A]), length and width ([A])."""
 
-    # Occluders: vehicle boxes in range (not the viewer), then buildings; sorted nearest first. `drop`
-    # is the shadow's fall per metre of height, 0 for occluders that hide everything behind them.
-    blockers, real = _compact(in_range & occludes[None, :] & (r > 0.5))
-    bx, by, bc, bs = rx[rows, blockers], ry[rows, blockers], cos_h[rows, blockers], sin_h[rows, blockers]
-    half_l, half_w = length32[blockers] / 2, width32[blockers] / 2
+    x: np.ndarray
+    y: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+
+
+def _occluders(boxes: _Boxes, height: np.ndarray, blocking: np.ndarray, viewer: np.ndarray,
+               buildings: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The cones of the `blocking` vehicle boxes (not the viewer), then of the buildings, nearest first
+    per step: unit direction (ux, uy), cosine of the half angle, depth, and `drop`, the shadow's fall per
+    metre of height (0 for occluders that hide everything behind them); each [T, O]."""
+    rows = np.arange(len(boxes.x))[:, None]
+    blockers, real = _compact(blocking)
+    bx, by = boxes.x[rows, blockers], boxes.y[rows, blockers]
+    bc, bs = boxes.cos[rows, blockers], boxes.sin[rows, blockers]
+    half_l, half_w = boxes.length[blockers] / 2, boxes.width[blockers] / 2
     signs = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=np.float32)
     corners_x = bx[..., None] + signs[:, 0] * (bc * half_l)[..., None] - signs[:, 1] * (bs * half_w)[..., None]
     corners_y = by[..., None] + signs[:, 0] * (bs * half_l)[..., None] + signs[:, 1] * (bc * half_w)[..., None]
@@ -114,13 +111,20 @@ def line_of_sight(
         cos_half, depth = np.concatenate([cos_half, b_cos], 1), np.concatenate([depth, b_depth], 1)
         drop = np.concatenate([drop, np.zeros_like(b_depth)], 1)
     nearest = np.argsort(depth, axis=1)
-    ux, uy, cos_half, depth, drop = (a[rows, nearest] for a in (ux, uy, cos_half, depth, drop))
+    return tuple(a[rows, nearest] for a in (ux, uy, cos_half, depth, drop))
 
-    # Target points: rear, centre and front of every agent in range.
+
+def _seen_points(boxes: _Boxes, height: np.ndarray, in_range: np.ndarray,
+                 occluders: tuple[np.ndarray, ...]) -> np.ndarray:
+    """bool [T, A]: the agents `in_range` with a point (rear, centre or front) that the farthest occluder
+    in front of it whose cone covers it does not hide."""
+    num_steps = len(boxes.x)
+    rows = np.arange(num_steps)[:, None]
+    ux, uy, cos_half, depth, drop = occluders
     targets, target_real = _compact(in_range)
-    tx, ty = rx[rows, targets], ry[rows, targets]
-    tc, ts = cos_h[rows, targets], sin_h[rows, targets]
-    along = length32[targets][..., None] * np.array(_POINTS, dtype=np.float32)
+    tx, ty = boxes.x[rows, targets], boxes.y[rows, targets]
+    tc, ts = boxes.cos[rows, targets], boxes.sin[rows, targets]
+    along = boxes.length[targets][..., None] * np.array(_POINTS, dtype=np.float32)
     px, py = tx[..., None] + tc[..., None] * along, ty[..., None] + ts[..., None] * along
     pr = np.maximum(np.hypot(px, py), 1e-3).reshape(num_steps, -1)
     directions = np.stack([px.reshape(num_steps, -1) / pr, py.reshape(num_steps, -1) / pr], axis=-1)
@@ -134,9 +138,33 @@ def line_of_sight(
     hidden = covered & (pr * o_drop < o_depth * rise)
     seen_target = ~hidden.reshape(targets.shape + (len(_POINTS),)).all(-1) & target_real
 
-    seen = np.zeros(present.shape, bool)
+    seen = np.zeros(in_range.shape, bool)
     seen[np.broadcast_to(rows, targets.shape)[target_real], targets[target_real]] = seen_target[target_real]
     return seen
+
+
+def line_of_sight(
+    viewer: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    height: np.ndarray,
+    present: np.ndarray,
+    occludes: np.ndarray,
+    buildings: np.ndarray,
+    sensor_range: float,
+) -> np.ndarray:
+    """bool [T, A]: which agents the viewer has in sight at each given step (arguments as `observed`)."""
+    rx = (x - viewer[:, :1]).astype(np.float32)
+    ry = (y - viewer[:, 1:]).astype(np.float32)
+    r = np.hypot(rx, ry)
+    in_range = present & (r <= sensor_range)
+    cos_h, sin_h = np.cos(heading).astype(np.float32), np.sin(heading).astype(np.float32)
+    boxes = _Boxes(rx, ry, cos_h, sin_h, length.astype(np.float32), width.astype(np.float32))
+    occluders = _occluders(boxes, height, in_range & occludes[None, :] & (r > 0.5), viewer, buildings)
+    return _seen_points(boxes, height, in_range, occluders)
 
 
 def bridge_gaps(seen: np.ndarray, max_gap: int = _GAP_STEPS) -> np.ndarray:

@@ -20,7 +20,7 @@ from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, TYPE_VEHIC
 from ofmpnet.data.womd import CROSSWALK_TYPE, POLYLINE_TYPE_OFFSETS, SPLITS, STOP_SIGN_TYPE
 from ofmpnet.sim import roads
 from ofmpnet.sim.agents import Population, Traffic, parked_cars, populate
-from ofmpnet.sim.roads import RoadMap
+from ofmpnet.sim.roadmap import Feature, RoadMap
 from ofmpnet.sim.traffic import Trajectories, route_polyline, simulate
 from ofmpnet.sim.visibility import observed
 
@@ -181,9 +181,9 @@ def _choose_sdc(world: World, motion: Motion) -> int | None:
     return None
 
 
-def roadgraph(features: list[roads.Feature], z: float) -> dict[str, np.ndarray]:
+def roadgraph(features: list[Feature], z: float) -> dict[str, np.ndarray]:
     """The motion tf.Example roadgraph of map features, as Waymo's converter samples them: features in
-    id order, cut at the budget; a polyline 0.5 m apart gives its own points (`roads.resample` keeps
+    id order, cut at the budget; a polyline 0.5 m apart gives its own points (`roadmap.resample` keeps
     the last step over 0.01 m, as the converter's resampling needs to return them), polygon edges are
     sampled every metre, stop signs are their one point; `dir` points to the next sample of the feature."""
     budget = NUM_ROADGRAPH_SAMPLES
@@ -274,25 +274,21 @@ def _slot_order(valid: np.ndarray, distance: np.ndarray, modeled: np.ndarray, id
     return order[:NUM_AGENTS]
 
 
-def assemble(world: World) -> Scene | None:
-    """The Scene a sensor on a chosen SDC records of a simulated world; None if no vehicle can be the SDC."""
-    motion = world_motion(world)
-    sdc = _choose_sdc(world, motion)
-    if sdc is None:
-        return None
-    rng = world.rng
-    viewer = np.stack([motion.x[:, sdc], motion.y[:, sdc]], axis=1)
-    occludes = motion.kind == TYPE_VEHICLE
+def _tracked(world: World, motion: Motion, viewer: np.ndarray, sdc: int) -> np.ndarray:
+    """bool [T, A]: the steps at which the SDC's tracker has each agent (itself always), within a sensor
+    range drawn per scene, vehicles and buildings occluding."""
     valid = observed(
         viewer, motion.x, motion.y, motion.heading, motion.length, motion.width, motion.height, motion.present,
-        occludes, np.array(world.road_map.buildings).reshape(-1, 4, 2), float(rng.uniform(68, 80)),
+        motion.kind == TYPE_VEHICLE, np.array(world.road_map.buildings).reshape(-1, 4, 2),
+        float(world.rng.uniform(68, 80)),
     )
     valid[:, sdc] = True
-    ids = int(rng.integers(0, 4000)) + rng.permutation(len(motion.kind))
-    distance = np.hypot(
-        motion.x[CURRENT_STEP] - viewer[CURRENT_STEP, 0], motion.y[CURRENT_STEP] - viewer[CURRENT_STEP, 1]
-    )
-    # Modeled agents: valid now and for most of the future, near the SDC, moving ones preferred.
+    return valid
+
+
+def _modeled(rng: np.random.Generator, motion: Motion, valid: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """bool [A]: the agents to predict: valid now and for most of the future, near the SDC, moving ones
+    preferred; at most MAX_MODELED_AGENTS."""
     future = valid[CURRENT_STEP + 1 :].mean(0)
     speed = np.hypot(motion.velocity_x[CURRENT_STEP], motion.velocity_y[CURRENT_STEP])
     eligible = np.flatnonzero(valid[CURRENT_STEP] & (future > 0.8) & (distance < 50))
@@ -300,7 +296,13 @@ def assemble(world: World) -> Scene | None:
     picked = rng.choice(eligible, size=min(MAX_MODELED_AGENTS, len(eligible)), replace=False, p=weights / weights.sum())
     modeled = np.zeros(len(motion.kind), bool)
     modeled[picked] = True
-    order = _slot_order(valid, distance, modeled, ids)
+    return modeled
+
+
+def _record(world: World, motion: Motion, valid: np.ndarray, order: np.ndarray, ids: np.ndarray, sdc: int,
+            modeled: np.ndarray) -> Scene:
+    """The Scene holding the agents `order` in its slots, their states where `valid` (-1 elsewhere), and
+    the world's roadgraph and traffic lights."""
     count = len(order)
 
     def per_step(values: np.ndarray, dtype: type = np.float32) -> np.ndarray:
@@ -319,7 +321,7 @@ def assemble(world: World) -> Scene | None:
     box = lambda values: np.broadcast_to(values, valid.shape)  # noqa: E731
     slot_valid = np.zeros((NUM_AGENTS, NUM_STEPS), bool)
     slot_valid[:count] = valid[:, order].T
-    scene = Scene(
+    return Scene(
         scenario_id=world.scenario_id,
         x=per_step(motion.x), y=per_step(motion.y),
         z=per_step(box(world.road_map.z + motion.height / 2)),
@@ -338,7 +340,24 @@ def assemble(world: World) -> Scene | None:
         objects_of_interest=per_agent(np.zeros(len(motion.kind), np.int64)),
         difficulty_level=per_agent(np.zeros(len(motion.kind), np.int64)),
     )
-    scene = scene.validate()
+
+
+def assemble(world: World) -> Scene | None:
+    """The Scene a sensor on a chosen SDC records of a simulated world; None if no vehicle can be the SDC."""
+    motion = world_motion(world)
+    sdc = _choose_sdc(world, motion)
+    if sdc is None:
+        return None
+    rng = world.rng
+    viewer = np.stack([motion.x[:, sdc], motion.y[:, sdc]], axis=1)
+    valid = _tracked(world, motion, viewer, sdc)
+    ids = int(rng.integers(0, 4000)) + rng.permutation(len(motion.kind))
+    distance = np.hypot(
+        motion.x[CURRENT_STEP] - viewer[CURRENT_STEP, 0], motion.y[CURRENT_STEP] - viewer[CURRENT_STEP, 1]
+    )
+    modeled = _modeled(rng, motion, valid, distance)
+    order = _slot_order(valid, distance, modeled, ids)
+    scene = _record(world, motion, valid, order, ids, sdc, modeled).validate()
     return hide_future(scene) if world.split == "testing" else scene
 
 

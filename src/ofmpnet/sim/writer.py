@@ -28,7 +28,7 @@ from ofmpnet.data.womd import (
 from ofmpnet.errors import ConfigError, OutputExistsError
 from ofmpnet.protos import map_pb2, scenario_pb2
 from ofmpnet.signals import quiet_pool
-from ofmpnet.sim.roads import Feature
+from ofmpnet.sim.roadmap import Feature
 from ofmpnet.sim.world import RECIPES, World, generate_worlds, scenario_id
 
 _MPH = 2.2369362920544
