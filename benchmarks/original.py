@@ -142,7 +142,7 @@ def measure_original(checkout: Path, repeat: int) -> dict[str, float]:
 def _our_paper_row() -> tuple[RunConfig, OccupancyFlowModel, OccupancyFlowLoss, ModelInputs, Targets]:
     """The paper row's run config, its model and loss (seeded), and one example batch's inputs and targets."""
     from ofmpnet.run_config import load_run_config
-    from ofmpnet.train import OccupancyFlowModule
+    from ofmpnet.training import OccupancyFlowModule
 
     run = load_run_config(PAPER_ROW)
     torch.manual_seed(0)

@@ -117,7 +117,7 @@ def load_and_build(path: Path, touched: list[str], named_file: Path) -> str:
     """Loads a run config and builds its module: 'valid', or 'load error' for an OfmpnetError that names
     `named_file` and a touched field, or 'model error' for one from the model that names the model and the
     touched option (the module is built from a dict: no file)."""
-    from ofmpnet.train import OccupancyFlowModule  # Lightning loads only here
+    from ofmpnet.training import OccupancyFlowModule  # Lightning loads only here
 
     try:
         run = load_run_config(path)

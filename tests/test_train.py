@@ -4,6 +4,7 @@ checkpoints."""
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import socket
@@ -25,7 +26,7 @@ from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.inference import load_model, model_from_checkpoint
 from ofmpnet.metrics import METRIC_NAMES
 from ofmpnet.run_config import load_run_config, max_time_delta
-from ofmpnet.train import OccupancyFlowModule, logged, train
+from ofmpnet.training import OccupancyFlowModule, build_trainer, logged, train
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = BUILTIN_CONFIGS / "small.yaml"
@@ -119,6 +120,19 @@ def test_missing_data_is_an_error_before_any_work(tmp_path: Path):
     with pytest.raises(ConfigError, match="data.train.*nowhere"):
         train(run)
     assert not (tmp_path / "missing").exists()
+
+
+def test_build_trainer_leaves_the_callers_config_as_it_was(tmp_path: Path, sim_dataset: Path):
+    """The flags' bounds and devices go into build_trainer's own copy of the config, which the Trainer, the
+    module and the data are built from; the caller's config stays as it was."""
+    run = _config(tmp_path, sim_dataset, "copy", "trainer.accelerator=cpu", "trainer.precision=32-true",
+                  "trainer.max_steps=7", "trainer.max_time=null")
+    before = copy.deepcopy(run)
+    trainer, module, data = build_trainer(run, max_time="1m", max_steps=3, devices=1)
+    assert run == before
+    assert trainer.max_steps == 3 and trainer.num_devices == 1
+    assert (module.run.trainer.max_steps, module.run.trainer.max_time, module.run.trainer.devices) == (3, "1m", 1)
+    assert data.run.trainer == module.run.trainer and data.run is not run and data.run.data is not run.data
 
 
 def test_resume_mid_epoch_is_exact(tmp_path: Path, sim_dataset: Path):
@@ -480,14 +494,14 @@ def test_cpu_ddp_of_a_batchnorm_model_with_sync_batchnorm_is_one_line(tmp_path: 
 
 
 def test_precision_auto_on_the_cpu_is_bf16_only_where_measured_faster(monkeypatch):
-    from ofmpnet import train as training
+    from ofmpnet.training import trainer
 
     for faster, expected in ((True, "bf16-mixed"), (False, "32-true")):
-        monkeypatch.setattr(training, "cpu_bf16_is_faster", lambda faster=faster: faster)
-        assert training._hardware("cpu", "auto") == ("cpu", expected)
-        assert training._hardware("cpu", "32-true") == ("cpu", "32-true")  # an explicit choice stands
+        monkeypatch.setattr(trainer, "cpu_bf16_is_faster", lambda faster=faster: faster)
+        assert trainer._hardware("cpu", "auto") == ("cpu", expected)
+        assert trainer._hardware("cpu", "32-true") == ("cpu", "32-true")  # an explicit choice stands
     monkeypatch.undo()
-    measure = training.cpu_bf16_is_faster.__wrapped__  # uncached
+    measure = trainer.cpu_bf16_is_faster.__wrapped__  # uncached
     assert measure(margin=100.0) and not measure(margin=1e-3)  # bf16 within 100x of fp32, never 1000x faster
 
 

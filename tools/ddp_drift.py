@@ -47,7 +47,7 @@ def initial_weights(config: str | Path, overrides: list[str]) -> dict[str, torch
     import lightning as L
 
     from ofmpnet.run_config import load_run_config
-    from ofmpnet.train import OccupancyFlowModule
+    from ofmpnet.training import OccupancyFlowModule
 
     run = load_run_config(config, overrides)
     L.seed_everything(run.seed, verbose=False)
@@ -65,7 +65,7 @@ def drift(start: dict[str, torch.Tensor], single: dict[str, torch.Tensor],
 
 def losses(run_dir: Path) -> list[float]:
     """The logged training loss of each step, in order."""
-    from ofmpnet.train import logged
+    from ofmpnet.training import logged
 
     by_step = logged(run_dir, "train/loss")
     return [by_step[step] for step in sorted(by_step)]

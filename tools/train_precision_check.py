@@ -36,7 +36,7 @@ def largest_relative(reference: list[float], other: list[float]) -> float:
 
 def samples_per_second(run_dir: Path) -> float:
     """The last `train/samples_per_s` the run logged (its epoch's mean rate)."""
-    from ofmpnet.train import logged
+    from ofmpnet.training import logged
 
     rates = logged(run_dir, "train/samples_per_s")
     return rates[max(rates)]

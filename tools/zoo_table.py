@@ -40,7 +40,7 @@ from ofmpnet.inference import load_model
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
-from ofmpnet.train import last_checkpoint, logged, train
+from ofmpnet.training import last_checkpoint, logged, train
 
 REPO = Path(__file__).resolve().parents[1]
 CURVE_METRIC = "vehicles_flow_warped_occupancy_auc"

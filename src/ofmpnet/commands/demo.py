@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the demo's five steps, saying what each does, and prints the comparison table."""
-    from ofmpnet.train import last_checkpoint, train  # Lightning loads only here
+    from ofmpnet.training import last_checkpoint, train  # Lightning loads only here
 
     out = Path(args.out)
     data = out / "data"

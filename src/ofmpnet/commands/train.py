@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from ofmpnet.errors import ConfigError, WriteError
     from ofmpnet.inference import worker_error
     from ofmpnet.signals import Interrupted
-    from ofmpnet.train import saved_step, train  # Lightning loads only for training
+    from ofmpnet.training import saved_step, train  # Lightning loads only for training
 
     run_config = load_run_config(args.config, args.overrides)
     first = is_first_process()
