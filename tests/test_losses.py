@@ -25,6 +25,7 @@ from ofmpnet.losses import (
     LossConfig,
     OccupancyFlowLoss,
     flow_grounded,
+    flow_mask,
     focal_bce,
     masked_flow_l1,
     recursive_trace,
@@ -266,7 +267,8 @@ def test_flow_mask_true_occupancy_penalises_flow_on_a_standing_vehicle():
     assert OccupancyFlowLoss(LossConfig(**flow_only))(output, targets)["flow"].item() == 0
     occupied = OccupancyFlowLoss(LossConfig(**flow_only, flow_mask="true_occupancy"))
     assert occupied(output, targets)["flow"].item() == pytest.approx(3.0)
-    assert occupied.flow_cells(targets).tolist() == [float(B)] * K  # one occupied cell a scene and waypoint
+    # one occupied cell a scene and waypoint
+    assert flow_mask(targets, "true_occupancy").sum(dim=(0, 2, 3)).tolist() == [float(B)] * K
     targets.occluded[:, :, 5, 5] = 1  # observed and occluded at once: clipped to 1
     assert occupied(output, targets)["flow"].item() == pytest.approx(3.0)
     with pytest.raises(ConfigError, match="flow_mask"):
@@ -285,7 +287,6 @@ def test_flow_average_grid_divides_by_the_cells_of_the_grid():
         grid = OccupancyFlowLoss(LossConfig(**flow_only, flow_mask=mask, flow_average="grid"))
         assert masked(output, targets)["flow"].item() == pytest.approx(3.0 / K)
         assert grid(output, targets)["flow"].item() == pytest.approx(3.0 / (B * K * H * W))
-        assert grid.flow_cells(targets) is None  # nothing for DDP to sum
         # the time weights apply per waypoint, as in the masked mean: w_1 = 1 / 4.5 of linear
         linear = OccupancyFlowLoss(LossConfig(**{**flow_only, "time_weighting": "linear"}, flow_mask=mask,
                                               flow_average="grid"))
@@ -635,11 +636,7 @@ _DDP_LOSS_WORKER = textwrap.dedent("""
             ddp = torch.nn.parallel.DistributedDataParallel(model)
             mine = targets.map(lambda tensor: tensor[rank::2])
             loss = OccupancyFlowLoss(config)
-            cells = loss.flow_cells(mine)  # as train.py's training_step
-            if cells is not None:
-                dist.all_reduce(cells)
-                cells = cells / 2
-            terms = loss(_forward(ddp, inputs[rank::2]), mine, cells, over_ranks=over_ranks)
+            terms = loss(_forward(ddp, inputs[rank::2]), mine, over_ranks=over_ranks)  # as training passes it
             terms["total"].backward()  # DDP averages the gradients over the ranks
             results[f"{{name}} {{over_ranks}}"] = {{
                 "terms": {{term: value.item() for term, value in terms.items()}},
@@ -654,8 +651,8 @@ def test_ddp_over_two_gloo_processes_has_the_gradient_of_one_process_with_the_gl
     over the ranks is one process's on the whole batch, with no further scaling: the all-reduce's backward
     sums the ranks' gradients, DDP's average divides the sum back. The flow term's mean over masked cells
     gets the global counts (of cells with true flow, or of occupied cells); the grid average needs none; the
-    other means over cells are the global means for equal halves. Without `over_ranks` the IoU terms are
-    the ranks' own and the gradient is not the global batch's."""
+    other means over cells are the global means for equal halves. Without `over_ranks` the IoU terms and the
+    flow's counts are the ranks' own and the gradient is not the global batch's."""
     outputs = two_gloo_workers(_DDP_LOSS_WORKER)
     for name, config in DDP_CONFIGS.items():
         model, inputs, targets = _global_batch()
@@ -696,8 +693,7 @@ def _three_classes(seed: int) -> tuple[torch.Tensor, Targets]:
 def test_the_loss_of_three_classes_is_the_sum_of_each_classs_loss(name):
     """Each term over three classes is the sum of three single-class losses (each class's output channels
     against its targets alone), for the code recipe's terms, the masked flow over occupied cells and the
-    paper's switches; the flow-cell counts are the classes' in turn, and passing them changes nothing on
-    one process."""
+    paper's switches."""
     loss = OccupancyFlowLoss(DDP_CONFIGS[name])
     output, targets = _three_classes(3)
     together = loss(output, targets)
@@ -707,11 +703,6 @@ def test_the_loss_of_three_classes_is_the_sum_of_each_classs_loss(name):
         expected = alone[0][term] + alone[1][term] + alone[2][term]
         torch.testing.assert_close(together[term], expected, rtol=1e-6, atol=0, msg=term)
     assert all(single["flow"] > 0 and single["trace"] > 0 for single in alone)
-    cells = loss.flow_cells(targets)
-    if cells is not None:
-        assert torch.equal(cells, torch.cat([loss.flow_cells(targets.for_class(c)) for c in range(3)]))
-        assert cells.shape == (3 * K,) and not torch.equal(cells[:K], cells[K: 2 * K])
-        assert torch.equal(loss(output, targets, cells)["flow"], together["flow"])
 
 
 def test_output_and_targets_of_other_numbers_of_classes_are_refused():

@@ -266,7 +266,7 @@ def test_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> No
     true, pred = random_scene(np.random.default_rng(7), SMALL, batch=2)
     whole = compute_metrics(true, pred, SMALL)
     # 16 slices in chunks of 3: five full chunks and a remainder of one.
-    monkeypatch.setitem(metrics._CHUNK_CELLS, "cpu", 3 * SMALL.grid_height_cells * SMALL.grid_width_cells)
+    monkeypatch.setitem(metrics.kernel._CHUNK_CELLS, "cpu", 3 * SMALL.grid_height_cells * SMALL.grid_width_cells)
     assert compute_metrics(true, pred, SMALL) == whole
 
 
@@ -469,7 +469,7 @@ def test_accumulator_state_is_torchmetrics_summed_state(pooled: bool) -> None:
     accumulator = _accumulated(_scenes(3, seed=5), pooled)
     assert isinstance(accumulator, torchmetrics.Metric)
     names = ["histograms", "iou_sums", "epe_sums", "has_occupancy"] if pooled else [
-        "metric_sums", "waypoint_sums", "waypoint_counts"]
+        "metric_sums", "waypoint_sums", "waypoint_counts", "count_scenes"]
     assert list(accumulator.metric_state) == ["scene_count", *names]
     # The library reduces every state across ranks, and by summing.
     assert all(reduce is dim_zero_sum for reduce in accumulator._reductions.values())
@@ -478,7 +478,7 @@ def test_accumulator_state_is_torchmetrics_summed_state(pooled: bool) -> None:
     # Not distributed: sync and no sync agree, and computing (twice) leaves the state as it is.
     state = {name: value.clone() for name, value in accumulator.metric_state.items()}
     result = accumulator.compute()
-    assert accumulator.compute() == accumulator.compute(sync=False) == result
+    assert accumulator.compute() == result
     assert accumulator.num_scenes() == accumulator.num_scenes(sync=False) == 3
     assert all(torch.equal(value, state[name]) for name, value in accumulator.metric_state.items())
 
@@ -505,14 +505,17 @@ _DDP_WORKER = textwrap.dedent("""
     results = {{}}
     for pooled in (False, True):
         accumulator = MetricsAccumulator(SMALL, pooled=pooled)
+        local = MetricsAccumulator(SMALL, pooled=pooled, sync_on_compute=False)
         mine = _scenes(5, seed=3)[rank::2]  # 3 scenes on rank 0, 2 on rank 1
         accumulator.update(*mine[0])
         results[f"{{pooled}} first"] = accumulator.compute()  # scenes 0 and 1; then back to this rank's own
         for true, pred in mine[1:]:
             accumulator.update(true, pred)
+        for true, pred in mine:
+            local.update(true, pred)
         results[str(pooled)] = accumulator.compute()
         results[f"{{pooled}} again"] = accumulator.compute()
-        results[f"{{pooled}} own"] = accumulator.compute(sync=False)
+        results[f"{{pooled}} own"] = local.compute()
         results[f"{{pooled}} num_scenes"] = [accumulator.num_scenes(), accumulator.num_scenes(sync=False)]
         if not pooled:
             results["per_waypoint"] = accumulator.compute_per_waypoint()
@@ -534,7 +537,7 @@ def test_accumulator_across_two_gloo_processes(two_gloo_workers) -> None:
             assert output[str(pooled)] == pytest.approx(expected, abs=1e-6)
             if not pooled:
                 assert_waypoints_close(output["per_waypoint"], single.compute_per_waypoint(), 1e-6)
-        # Summed over the ranks (every call: no double counting), or this rank's own with sync=False.
+        # Summed over the ranks (every call: no double counting), or this rank's own with sync_on_compute=False.
         first = _accumulated(scenes[:2], pooled).compute()
         for rank, result in enumerate(outputs):
             own = _accumulated(scenes[rank::2], pooled)

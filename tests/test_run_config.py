@@ -62,7 +62,7 @@ def test_an_unknown_loss_key_lists_the_valid_ones(tmp_path: Path):
     assert _error(path) == (
         f"{path}: unknown key(s) 'loss.flow_wieght'; the keys of loss are: flow_average, flow_mask, "
         "flow_weight, focal_alpha, focal_gamma, observed_iou_weight, observed_weight, occluded_weight, occupancy_loss, "
-        "time_weighting, trace, trace_iou_weight, trace_weight"
+        "term_weights, time_weighting, trace, trace_iou_weight, trace_weight"
     )
     assert "unknown key(s) 'unknown'; the keys are: data, loss, model, name" in _error(SMALL, ["unknown=1"])
 

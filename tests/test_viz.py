@@ -144,7 +144,7 @@ def test_the_metrics_strip_holds_the_scene_per_waypoint_and_boxes_the_frames_way
         counted = [entry[name] for entry in view.waypoint_metrics if entry[name] is not None]
         assert view.metrics[name] == pytest.approx(float(np.mean(counted)) if counted else 0.0, abs=1e-6), name
     layout = viz.Layout(task.grid_height_cells, task.grid_width_cells, 1)
-    strip_top = layout.size[1] - viz.FOOTER - viz.STRIP
+    strip_top = layout.size[1] - viz.FOOTER - viz._strip_height()
     boxes = []
     for waypoint in range(task.num_waypoints):
         strip = np.asarray(viz.render_frame(view, waypoint, task, 1, "cv"))[strip_top:layout.size[1] - viz.FOOTER]

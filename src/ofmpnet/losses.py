@@ -51,7 +51,9 @@ no occupancy.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -59,8 +61,9 @@ import torch.nn.functional as F
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import ConfigError
 from ofmpnet.model_inputs import OUTPUT_CHANNELS, class_output
+from ofmpnet.registry import Registry
 from ofmpnet.samples import Targets
-from ofmpnet.task import check_fields, one_of, within
+from ofmpnet.task import FieldError, check_fields, one_of, within
 
 _EPS = 1e-6  # probability clamp of the trace cross-entropy
 TRACE_MODES = ("per_waypoint", "recursive")
@@ -95,9 +98,24 @@ class LossConfig:
     flow_mask: str = one_of(FLOW_MASKS, default="true_flow")
     # "masked_cells" (mean over the masked cells per waypoint, the code's) or "grid" (the paper's 1/(H W T_f))
     flow_average: str = one_of(FLOW_AVERAGES, default="masked_cells")
+    # the weights of registered terms of one's own (`LOSS_TERMS.register`), by name; 0 where not given
+    term_weights: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         check_fields(self)
+        for name, weight in self.term_weights.items():
+            if name not in LOSS_TERMS or LOSS_TERMS[name].weight_field is not None:
+                own = [term.key for term in LOSS_TERMS if term.weight_field is None]
+                raise FieldError(f"term_weights.{name}", f"a registered loss term of one's own "
+                                 f"({', '.join(own) or 'none is registered'})", name)
+            if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not 0 <= weight <= 1e6:
+                raise FieldError(f"term_weights.{name}", "a number in [0, 1e6]", weight)
+
+    def weight(self, term: LossTerm) -> float:
+        """The weight of `term`: its field (the built-in terms'), else its entry in `term_weights`."""
+        if term.weight_field is not None:
+            return getattr(self, term.weight_field)
+        return float(self.term_weights.get(term.key, 0.0))
 
     def time_weights(self, num_waypoints: int, device: torch.device | None = None) -> torch.Tensor:
         """[K] weights of the flow loss per waypoint, mean 1."""
@@ -203,6 +221,10 @@ def flow_grounded(
     return predicted, torch.clamp(targets.observed + targets.occluded, 0, 1)
 
 
+def _itself(value: torch.Tensor) -> torch.Tensor:
+    return value
+
+
 def trace_bce(predicted: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     """Flow-trace loss: BCE of the flow-grounded occupancy against the true occupancy of all vehicles
     (`flow_grounded`'s pair), mean over cells and waypoints."""
@@ -210,92 +232,119 @@ def trace_bce(predicted: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return -(truth * torch.log(p) + (1 - truth) * torch.log1p(-p)).mean()
 
 
-def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor, over_ranks: bool = False) -> torch.Tensor:
+def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor, global_sum: Callable[[torch.Tensor], torch.Tensor] = _itself
+                  ) -> torch.Tensor:
     """1 - soft IoU (sum p t / sum (p + t - p t)) of probabilities p against truth [B, K, H, W], over the
     batch per waypoint, averaged over the waypoints with a non-empty union (0 if there is none).
 
-    `over_ranks`, where torch.distributed is initialised with more than one rank: over the global batch of
-    all ranks, the intersections and unions summed over the ranks by an autograd-aware all-reduce, so every
-    rank returns the same global value. Its backward sums the ranks' gradients of that value, and DDP's
-    average over ranks divides the sum back: the ranks' mean gradient is that of one process holding the
-    global batch, with no further scaling."""
+    `global_sum` (`ClassBatch.global_sum` under DDP) sums the intersections and unions over the ranks, so
+    that every rank's IoU is the global batch's."""
     intersection = (p * truth).sum(dim=(0, 2, 3))
     union = p.sum(dim=(0, 2, 3)) + truth.sum(dim=(0, 2, 3)) - intersection
-    if over_ranks and rank_and_world_size()[1] > 1:
-        from torch.distributed.nn.functional import all_reduce
-
-        with warnings.catch_warnings():  # torch 2.13 deprecates it for a private module
-            warnings.filterwarnings("ignore", message=".*all_reduce is deprecated", category=FutureWarning)
-            intersection, union = all_reduce(torch.stack([intersection, union])).unbind()
+    intersection, union = global_sum(torch.stack([intersection, union])).unbind()
     counted = union > 0
     iou = intersection / union.clamp(min=_EPS)
     return ((1 - iou) * counted).sum() / counted.sum().clamp(min=1)
 
 
+class ClassBatch:
+    """What a loss term sees of one class: its output [B, K, 4, H, W] (float32, logits of observed and occluded
+    occupancy, then flow), its `Targets`, the `LossConfig`, the flow-grounded pair `grounded` (computed once
+    for every term that asks), and `global_sum`, the one DDP reduction of every term."""
+
+    def __init__(self, output: torch.Tensor, targets: Targets, config: LossConfig, over_ranks: bool) -> None:
+        self.output, self.targets, self.config = output, targets, config
+        self.world_size = rank_and_world_size()[1] if over_ranks else 1
+
+    @functools.cached_property
+    def grounded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`flow_grounded`'s (predicted flow-grounded occupancy, true occupancy of all vehicles)."""
+        return flow_grounded(self.output, self.targets, self.config.trace)
+
+    def global_sum(self, value: torch.Tensor) -> torch.Tensor:
+        """`value` summed over the ranks under DDP (`over_ranks` with more than one rank), else itself.
+
+        A sum in a term's numerator or denominator, so that every rank's term is the global batch's. The sum
+        is autograd-aware: its backward sums the ranks' gradients of that value, and DDP's average over
+        ranks divides the sum back, so the ranks' mean gradient is that of one process holding the global
+        batch. A collective: every rank calls it together (as every rank computes the same terms)."""
+        if self.world_size == 1:
+            return value
+        from torch.distributed.nn.functional import all_reduce
+
+        with warnings.catch_warnings():  # torch 2.13 deprecates it for a private module
+            warnings.filterwarnings("ignore", message=".*all_reduce is deprecated", category=FutureWarning)
+            return all_reduce(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class LossTerm:
+    """A term of the loss: its `key` in the loss's dict (and in the logs), the `LossConfig` field of its weight
+    (None for a term of one's own: its weight is `LossConfig.term_weights[key]`), and its unweighted value,
+    summed over classes by the loss. A term that sums over cells or scenes takes the sums through
+    `ClassBatch.global_sum`. `always`: computed (and logged) at weight 0 too; else only where its weight is
+    not zero."""
+
+    key: str
+    value: Callable[[ClassBatch], torch.Tensor]
+    weight_field: str | None = None
+    always: bool = False
+
+
+def _flow_term(batch: ClassBatch) -> torch.Tensor:
+    c, output, targets = batch.config, batch.output, batch.targets
+    weights, mask = c.time_weights(output.shape[1], output.device), flow_mask(targets, c.flow_mask)
+    if c.flow_average == "grid":  # divided by a number of cells that is the same on every rank
+        return grid_flow_l1(output[:, :, 2:], targets.flow, weights, mask)
+    # The global batch's masked cells per waypoint, divided by the world size (see `masked_flow_l1`).
+    cells = batch.global_sum(mask.sum(dim=(0, 2, 3))) / batch.world_size if batch.world_size > 1 else None
+    return masked_flow_l1(output[:, :, 2:], targets.flow, weights, cells, mask)
+
+
+# The paper's four terms (ofmpnet.tex:284-288), then the soft-IoU terms beyond it.
+LOSS_TERMS: Registry[LossTerm] = Registry((
+    LossTerm("observed", lambda b: occupancy_xe(b.output[:, :, 0], b.targets.observed, b.config), "observed_weight",
+             always=True),
+    LossTerm("occluded", lambda b: occupancy_xe(b.output[:, :, 1], b.targets.occluded, b.config), "occluded_weight",
+             always=True),
+    LossTerm("flow", _flow_term, "flow_weight", always=True),
+    LossTerm("trace", lambda b: trace_bce(*b.grounded), "trace_weight", always=True),
+    LossTerm("observed_iou", lambda b: soft_iou_loss(torch.sigmoid(b.output[:, :, 0]), b.targets.observed,
+                                                     b.global_sum), "observed_iou_weight"),
+    LossTerm("trace_iou", lambda b: soft_iou_loss(*b.grounded, b.global_sum), "trace_iou_weight"),
+), "loss term", ConfigError)
+
+
 class OccupancyFlowLoss(torch.nn.Module):
-    """`loss(output [B, K, 4 C, H, W], targets of C classes) -> dict` of the weighted terms "observed",
-    "occluded", "flow", "trace", those IoU terms whose weight is not zero ("observed_iou", "trace_iou"), each
-    summed over the C classes, and their sum "total" (each a scalar tensor). Under DDP, training passes the
-    global batch's `flow_cells` and `over_ranks=True`, so that the ranks' mean gradient is that of one process
-    holding the global batch (the means over cells need every rank to hold the same number of scenes, as the
-    planned DDP epochs do)."""
+    """`loss(output [B, K, 4 C, H, W], targets of C classes) -> dict` of the weighted terms of `LOSS_TERMS`
+    ("observed", "occluded", "flow", "trace", and those whose weight is not zero: "observed_iou",
+    "trace_iou", one's own), each summed over the C classes, and their sum "total" (each a scalar tensor).
+    Under DDP, training passes `over_ranks=True`, and every term's sums over cells are the global batch's
+    (`ClassBatch.global_sum`), so that the ranks' mean gradient is that of one process holding the global
+    batch (the means over cells need every rank to hold the same number of scenes, as the planned DDP epochs
+    do)."""
 
     def __init__(self, config: LossConfig | None = None) -> None:
         super().__init__()
         self.config = config or LossConfig()
 
-    def flow_cells(self, targets: Targets) -> torch.Tensor | None:
-        """[C K] float32: the sum of the flow mask per class (class-major) and waypoint over this batch, which
-        DDP sums over the ranks for `forward`'s `flow_cells` ([K] for the vehicles alone); None for
-        `flow_average="grid"`, whose divisor (the cells) is the same on every rank, so that no global count is
-        needed."""
-        if self.config.flow_average == "grid":
-            return None
-        return torch.cat([flow_mask(targets.for_class(index), self.config.flow_mask).sum(dim=(0, 2, 3))
-                          for index in range(targets.num_classes)])
-
-    def forward(self, output: torch.Tensor, targets: Targets, flow_cells: torch.Tensor | None = None,
-                over_ranks: bool = False) -> dict[str, torch.Tensor]:
-        """`flow_cells`: `flow_cells`' layout, the `cell_counts` of `masked_flow_l1` of each class (ignored by
-        the "grid" average); `over_ranks`: that of `soft_iou_loss` (a collective: every rank must call with it
-        together)."""
+    def forward(self, output: torch.Tensor, targets: Targets, over_ranks: bool = False) -> dict[str, torch.Tensor]:
+        """`over_ranks`: sum over the ranks of torch.distributed's group (a collective: every rank must call
+        with it together)."""
         classes = targets.num_classes
         if output.shape[2] != classes * len(OUTPUT_CHANNELS):
             raise ConfigError(f"the model output has {output.shape[2]} channels a waypoint, {len(OUTPUT_CHANNELS)} "
                               f"for each class, but the targets hold {classes} class(es): build the targets for "
                               f"the model's output_classes (SampleBuilder(classes=model.output_classes))")
-        counts = None if flow_cells is None else flow_cells.view(classes, -1)
+        weighted = [(term, self.config.weight(term)) for term in LOSS_TERMS]
+        weighted = [(term, weight) for term, weight in weighted if term.always or weight]
         with torch.autocast(output.device.type, enabled=False):
             output = output.float()
             terms: dict[str, torch.Tensor] = {}
             for index in range(classes):
-                class_terms = self._class_terms(class_output(output, index), targets.for_class(index),
-                                                None if counts is None else counts[index], over_ranks)
-                for name, value in class_terms.items():
-                    terms[name] = terms[name] + value if name in terms else value
+                batch = ClassBatch(class_output(output, index), targets.for_class(index), self.config, over_ranks)
+                for term, weight in weighted:
+                    value = weight * term.value(batch)
+                    terms[term.key] = terms[term.key] + value if term.key in terms else value
         terms["total"] = sum(terms.values())
-        return terms
-
-    def _class_terms(self, output: torch.Tensor, targets: Targets, flow_cells: torch.Tensor | None,
-                     over_ranks: bool) -> dict[str, torch.Tensor]:
-        """The weighted terms of one class: its output [B, K, 4, H, W] (float32) against its targets."""
-        c = self.config
-        weights, mask = c.time_weights(output.shape[1], output.device), flow_mask(targets, c.flow_mask)
-        if c.flow_average == "grid":
-            flow = grid_flow_l1(output[:, :, 2:], targets.flow, weights, mask)
-        else:
-            flow = masked_flow_l1(output[:, :, 2:], targets.flow, weights, flow_cells, mask)
-        grounded = flow_grounded(output, targets, c.trace)
-        terms = {
-            "observed": c.observed_weight * occupancy_xe(output[:, :, 0], targets.observed, c),
-            "occluded": c.occluded_weight * occupancy_xe(output[:, :, 1], targets.occluded, c),
-            "flow": c.flow_weight * flow,
-            "trace": c.trace_weight * trace_bce(*grounded),
-        }
-        if c.observed_iou_weight:
-            terms["observed_iou"] = c.observed_iou_weight * soft_iou_loss(
-                torch.sigmoid(output[:, :, 0]), targets.observed, over_ranks
-            )
-        if c.trace_iou_weight:
-            terms["trace_iou"] = c.trace_iou_weight * soft_iou_loss(*grounded, over_ranks)
         return terms

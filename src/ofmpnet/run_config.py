@@ -33,7 +33,7 @@ from ofmpnet.data.io import expand_paths
 from ofmpnet.data.womd import split_glob
 from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
-from ofmpnet.metrics import METRIC_BY_KEY
+from ofmpnet.metrics import METRIC_NAMES
 from ofmpnet.models.base import PRESETS
 from ofmpnet.task import FieldError, check_fields, config_from_mapping, one_of, within
 
@@ -148,7 +148,7 @@ class OptimizerSection(_Section):
 @dataclasses.dataclass
 class TrainerSection(_Section):
     """Run length, hardware and bookkeeping. `precision: auto` is bf16-mixed on GPUs that support it and on
-    CPUs where bf16 is measured faster at start (`train.cpu_bf16_is_faster`), else 32-true. `max_time` takes
+    CPUs where bf16 is measured faster at start (`training.cpu_bf16_is_faster`), else 32-true. `max_time` takes
     seconds, "90s", "30m", "2h" or Lightning's "DD:HH:MM:SS".
 
     Bounds: 1 to 10^6 epochs and 1 to 10^9 steps (-1: no bound), at most 365 days, 1 to 1024 devices a node
@@ -169,7 +169,7 @@ class TrainerSection(_Section):
     val_check_interval: int | float | None = None  # steps (int, across epochs) or fraction of an epoch
     checkpoint_every_n_steps: int = within(1, 10**9, default=500)
     on_nonfinite_loss: str = one_of(("raise", "skip"), default="raise")  # raise, or skip the step (and count it)
-    monitor: str = one_of(METRIC_BY_KEY, default=_MONITOR)
+    monitor: str = one_of(METRIC_NAMES, default=_MONITOR)  # a challenge metric
     num_images: int = within(0, 100, default=2)  # validation scenes rendered to TensorBoard at each validation
     sync_batchnorm: bool = True  # under DDP, so BatchNorm sees the global batch
     deterministic: bool = False

@@ -4,7 +4,7 @@ Per scene it writes one PNG frame per waypoint (`OUT/<scenario_id>/waypoint_<k>.
 animated GIF of them (`OUT/<scenario_id>.gif`); `OUT/index.html` lists the scenes with their metrics.
 
 A frame is a grid of panels: one row per `ROWS` entry, truth on the left, prediction on the right; under
-them, the scene's seven metrics at every waypoint (the frame's own column marked), then the legend. Each
+them, the scene's metrics (`METRICS`) at every waypoint (the frame's own column marked), then the legend. Each
 panel is the output grid as the grids store it (row 0 at the top, the SDC heading up), every cell an
 s x s block of pixels, drawn bottom-up so that the map sits under the agents:
 
@@ -41,19 +41,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image, ImageDraw, ImageFont
-from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.data.scene import STEP_SECONDS
 from ofmpnet.errors import ConfigError
-from ofmpnet.inference import (
-    Predictor,
-    is_model_name,
-    load_model,
-    predict,
-    sample_batches,
-)
+from ofmpnet.inference import Predictor, is_model_name, load_model, no_scenes, predict_scenes, scene_bar
 from ofmpnet.losses import grounded_occupancy
 from ofmpnet.metrics import METRICS, MetricsAccumulator
 from ofmpnet.model_inputs import ROAD_MAP_CHANNELS, FeatureConfig
@@ -97,7 +90,6 @@ HEAT_COLOURS = np.array([(120, 20, 40), (220, 60, 30), (250, 150, 30), (255, 230
 
 MARGIN, GAP, ROW_LABEL, HEADER, FOOTER = 16, 12, 26, 84, 172
 STRIP_LINE = 16
-STRIP = 16 + STRIP_LINE * (len(METRICS) + 1)  # a title, the waypoints, one line a metric
 
 
 # --- Colours ------------------------------------------------------------------------------------------
@@ -207,7 +199,7 @@ class SceneView:
                    truth: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarray], task: TaskConfig) -> SceneView:
         """From the metrics' layouts of one scene: truth observed, occluded, flow-origin occupancy
         [K, H, W, 1] and flow [K, H, W, 2]; prediction observed, occluded and flow; scored at `task`."""
-        scores = MetricsAccumulator(task)
+        scores = MetricsAccumulator(task, sync_on_compute=False)  # this scene's alone, on any rank
         scores.update(truth, pred)
         def grids(source: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
             observed = np.asarray(source["observed_occupancy"], dtype=np.float32)[..., 0]
@@ -221,7 +213,7 @@ class SceneView:
             np.asarray(truth["flow_origin_occupancy"], dtype=np.float32)[..., 0], predicted["flow"],
             predicted["observed"], predicted["occluded"])
         return cls(scenario_id, np.asarray(road_map, dtype=np.float32), np.asarray(history, dtype=np.float32),
-                   true, predicted, scores.compute(sync=False), scores.compute_per_waypoint(sync=False))
+                   true, predicted, scores.compute(), scores.compute_per_waypoint())
 
     @property
     def num_waypoints(self) -> int:
@@ -272,7 +264,7 @@ class Layout:
     def size(self) -> tuple[int, int]:
         """(width, height) of the frame in pixels."""
         panel_w, panel_h = self.panel_size
-        return 2 * MARGIN + 2 * panel_w + GAP, HEADER + len(ROWS) * (ROW_LABEL + panel_h) + STRIP + FOOTER
+        return 2 * MARGIN + 2 * panel_w + GAP, HEADER + len(ROWS) * (ROW_LABEL + panel_h) + _strip_height() + FOOTER
 
     def panel_origin(self, row: int, column: int) -> tuple[int, int]:
         """(x, y) of the top-left pixel of panel (`row`, `column`); column 0 is the truth."""
@@ -344,6 +336,11 @@ def _legend(draw: ImageDraw.ImageDraw, frame: Image.Image, top: int, flow_scale:
         draw.text((wheel_x + 2 * radius + 30, top + 14 + 18 * i), line, font=small, fill=text)
 
 
+def _strip_height() -> int:
+    """The metric strip's height in pixels: a title, the waypoints, one line a metric of `METRICS`."""
+    return 16 + STRIP_LINE * (len(METRICS) + 1)
+
+
 def _format_metric(value: float | int | None, higher_is_better: bool) -> str:
     if value is None:
         return "-"
@@ -351,7 +348,7 @@ def _format_metric(value: float | int | None, higher_is_better: bool) -> str:
 
 
 def _metric_strip(draw: ImageDraw.ImageDraw, top: int, width: int, view: SceneView, waypoint: int) -> None:
-    """The scene's seven metrics at every waypoint, a column a waypoint, the frame's own column boxed."""
+    """The scene's metrics at every waypoint, a column a waypoint, the frame's own column boxed."""
     small, text, dim = _font(12), (200, 200, 205), (150, 152, 160)
     label_width = 150
     columns = view.num_waypoints + 1  # the waypoints, then the scene's overall value
@@ -401,7 +398,7 @@ def render_frame(view: SceneView, waypoint: int, task: TaskConfig, scale: int, l
                       font=_font(12), fill=dim, anchor="ld")
         for column, panel in enumerate(panels):
             frame.paste(_upscale(panel, scale), layout.panel_origin(row, column))
-    _metric_strip(draw, layout.size[1] - FOOTER - STRIP, layout.size[0], view, waypoint)
+    _metric_strip(draw, layout.size[1] - FOOTER - _strip_height(), layout.size[0], view, waypoint)
     _legend(draw, frame, layout.size[1] - FOOTER, view.flow_scale, task)
     return frame
 
@@ -433,7 +430,7 @@ th:first-child,td:first-child{text-align:left}a{color:#8ab4f8}img{display:block;
 
 def index_page(rows: Sequence[tuple[str, Mapping[str, float]]], num_waypoints: int, label: str, data: str) -> str:
     """The static index: one table row per (scenario id, metrics) with its GIF, frame links and the
-    seven challenge metrics in `metrics.METRICS`' columns (the scene's own values, as `compute_metrics` gives them)."""
+    metrics in `metrics.METRICS`' columns (the scene's own values, as `compute_metrics` gives them)."""
     head = "".join(f'<th title="{column.key}">{column.label}</th>' for column in METRICS)
     body = []
     for scenario_id, metrics in rows:
@@ -481,9 +478,9 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     scale = scale or default_scale(config.task.grid_height_cells, config.task.grid_width_cells)
     out = Path(out)
     rows: list[tuple[str, dict[str, float]]] = []
-    with tqdm(total=scenes, desc="visualize", unit="scene", disable=not progress) as bar:
-        for items in sample_batches(files, config, batch_size=min(scenes, 4), scenario_ids=scenario_ids):
-            pred = predict(predictor, items.inputs)
+    with scene_bar("visualize", total=scenes, progress=progress) as bar:
+        for items, (pred,) in predict_scenes([predictor], files, config, batch_size=min(scenes, 4),
+                                             scenario_ids=scenario_ids):
             truth = items.targets.truth_grids()
             for view in itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows)):
                 write_scene(out, view, config.task, scale, label)
@@ -491,9 +488,9 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
                 bar.update(1)
             if len(rows) == scenes:
                 break
-    described = " ".join(map(str, patterns))
     if not rows:
-        raise ConfigError(f"no scene to visualize in {described}")
+        raise no_scenes(files, scenario_ids, "visualize")
+    described = " ".join(map(str, patterns))
     with atomic_path(out / "index.html") as temp:
         temp.write_text(index_page(rows, config.task.num_waypoints, label, described), encoding="utf-8")
     return out / "index.html", [scenario_id for scenario_id, _ in rows]
