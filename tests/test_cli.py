@@ -199,7 +199,7 @@ def test_selection_and_option_mistakes_are_one_line(mistake, tmp_path, capsys, s
                           "scenario-id list"),
         "no listed scene": (["visualize", "--model", "cv", "--preset", "small", "--data", data, "--out",
                              str(tmp_path / "viz"), "--scenario-ids", str(tmp_path / "other.txt")],
-                            "no scene to visualize in"),
+                            "none of the 1 listed scenario ids is in"),
         "model option": (["train", "--config", str(BUILTIN_CONFIGS / "small.yaml"), f"data.root={sim_dataset}",
                           f"out_dir={tmp_path}", "model.name=ofmpnet_unext", "model.overrides.no_such_option=1"],
                          f"{BUILTIN_CONFIGS / 'small.yaml'}: model 'ofmpnet_unext' cannot be built with "

@@ -144,7 +144,7 @@ def test_table_marks_the_best_per_column_and_what_beats_cv() -> None:
 @pytest.mark.parametrize("case, message", [
     ("missing data", "no such file"),
     ("no match", "no file matches this pattern"),
-    ("empty data", "no scenes to evaluate in"),
+    ("empty data", "no scene to evaluate in"),
     ("missing checkpoint", "checkpoint not found"),
     ("corrupt checkpoint", "is unreadable (truncated, corrupt, or not a checkpoint)"),
     ("config mismatch", "small_config.textproto (its value vs that one): cumulative_waypoints False vs True, "

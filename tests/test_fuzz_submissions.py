@@ -134,7 +134,7 @@ def member_names(path: Path) -> list[str]:
     """The names `check_submission` sees, up to where the archive breaks."""
     names = []
     try:
-        for name, _ in submission._members(path):
+        for name, _ in submission.archive._members(path):
             names.append(name)
     except SubmissionError:
         pass
@@ -231,7 +231,7 @@ def test_archives_damaged_in_their_bytes(base, fuzz_outcomes, data):
         path.write_bytes(payload)
         passed = check_and_read(path, base, fuzz_outcomes, "archive bytes", same_as_base=True)
         if passed and container != "plain":  # behind a checksum nothing may change: the shards are the base's
-            assert dict(submission._members(path)) == base.shards
+            assert dict(submission.archive._members(path)) == base.shards
 
 
 @settings(max_examples=80)

@@ -17,14 +17,14 @@ from pathlib import Path
 
 import pytest
 
-from ofmpnet import evaluate
+from ofmpnet import inference
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.cli import main
 from ofmpnet.commands import grids
 from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.inference import worker_error
 from ofmpnet.sim import writer
-from ofmpnet.train import OccupancyFlowModule
+from ofmpnet.training import OccupancyFlowModule
 
 REPO = Path(__file__).resolve().parents[1]
 CHALLENGE_YAML = BUILTIN_CONFIGS / "challenge.yaml"
@@ -248,7 +248,7 @@ def test_a_dead_loader_worker_stops_training_with_one_line_and_resume_is_exact(t
 
 
 def test_a_dead_loader_worker_stops_evaluate_with_one_line(capsys, monkeypatch, sim_dataset):
-    original = evaluate.predict
+    original = inference.predict
     calls = []
 
     def predict(predictor, inputs):
@@ -257,7 +257,7 @@ def test_a_dead_loader_worker_stops_evaluate_with_one_line(capsys, monkeypatch, 
             _kill_a_loader_worker()
         return original(predictor, inputs)
 
-    monkeypatch.setattr(evaluate, "predict", predict)
+    monkeypatch.setattr(inference, "predict", predict)  # under predict_scenes
     line = _one_line(["evaluate", "--model", "cv", "--preset", "small", "--data",
                       str(sim_dataset / "tf_example" / "validation" / "*"), "--batch-size", "1", "--workers", "1",
                       "--quiet"], capsys, 2)

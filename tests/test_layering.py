@@ -15,21 +15,21 @@ import ofmpnet
 # The layers in the order of `src/ofmpnet/__init__.py`'s map: a module imports only from its own layer and
 # the ones before it.
 LAYERS = (
-    ("errors", "configs", "distributed", "timing", "task", "atomic", "signals", "reference_math", "protos",
+    ("errors", "configs", "distributed", "timing", "task", "atomic", "signals", "reference_math", "registry", "protos",
      "checkpoint"),
     ("data",), ("grids",), ("extrapolation", "sim"), ("model_inputs", "features"), ("samples",), ("models",),
-    ("losses", "metrics"), ("inference", "export"), ("evaluate", "submission", "viz"), ("run_config", "train"),
+    ("losses", "metrics"), ("inference", "export"), ("evaluate", "submission", "viz"), ("run_config", "training"),
     ("commands", "cli"),
 )
 
 # Each layer and the package modules it must not load (directly or through anything it imports).
 ABOVE = {
     "ofmpnet.data": ["ofmpnet.grids", "ofmpnet.features", "ofmpnet.samples", "ofmpnet.losses", "ofmpnet.metrics",
-                     "ofmpnet.models", "ofmpnet.inference", "ofmpnet.train"],
-    "ofmpnet.samples": ["ofmpnet.models", "ofmpnet.losses", "ofmpnet.metrics", "ofmpnet.inference", "ofmpnet.train"],
+                     "ofmpnet.models", "ofmpnet.inference", "ofmpnet.training"],
+    "ofmpnet.samples": ["ofmpnet.models", "ofmpnet.losses", "ofmpnet.metrics", "ofmpnet.inference", "ofmpnet.training"],
     "ofmpnet.models": ["ofmpnet.grids", "ofmpnet.extrapolation", "ofmpnet.features", "ofmpnet.samples",
-                       "ofmpnet.losses", "ofmpnet.metrics", "ofmpnet.inference", "ofmpnet.train"],
-    "ofmpnet.metrics": ["ofmpnet.models", "ofmpnet.losses", "ofmpnet.inference", "ofmpnet.train"],
+                       "ofmpnet.losses", "ofmpnet.metrics", "ofmpnet.inference", "ofmpnet.training"],
+    "ofmpnet.metrics": ["ofmpnet.models", "ofmpnet.losses", "ofmpnet.inference", "ofmpnet.training"],
 }
 
 

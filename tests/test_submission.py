@@ -17,16 +17,16 @@ import numpy as np
 import pytest
 import yaml
 
-from ofmpnet import submission
+from ofmpnet import inference
 from ofmpnet.cli import main
 from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.data import read_scenes
+from ofmpnet.errors import SubmissionError
 from ofmpnet.inference import load_model, predict, read_scenario_ids, sample_batches
 from ofmpnet.metrics import METRIC_NAMES, MetricsAccumulator
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
 from ofmpnet.submission import (
-    SubmissionError,
     build_metadata,
     check_submission,
     decode_scenario,
@@ -256,8 +256,8 @@ def test_round_trip_loses_only_the_quantisation(sim_dataset, small_checkpoint, t
         predictions.append({key: value.numpy().copy() for key, value in grids.items()})
         return grids
 
-    monkeypatch.setattr(submission, "sample_batches", recorded_batches)
-    monkeypatch.setattr(submission, "predict", recorded_predict)
+    monkeypatch.setattr(inference, "sample_batches", recorded_batches)  # under predict_scenes, the one loop
+    monkeypatch.setattr(inference, "predict", recorded_predict)
     data = sorted(str(path) for path in (sim_dataset / "tf_example" / "validation").glob("*"))
     ids = sorted(read_scenario_ids(sim_dataset / "occupancy_flow_challenge" / "validation_scenario_ids.txt"))[:4]
     (tmp_path / "ids.txt").write_text("\n".join(ids) + "\n")
@@ -502,7 +502,7 @@ def test_an_error_mid_way_leaves_only_complete_shards(sim_dataset, tmp_path, mon
             grids["flow"][0, 0, 0, 0, 0] = float("nan")
         return grids
 
-    monkeypatch.setattr(submission, "predict", failing_predict)
+    monkeypatch.setattr(inference, "predict", failing_predict)
     out, archive = tmp_path / "shards", tmp_path / "submission.tar.gz"
     code = main(["predict", "--model", "cv", "--preset", "small", "--allow-any-task", "--batch-size", "8",
                  "--data", str(sim_dataset / "tf_example" / "testing" / "*"), "--out", str(out),

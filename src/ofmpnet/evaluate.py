@@ -1,6 +1,7 @@
-"""The seven Waymo occupancy-flow metrics of trained models and baselines over a data set (`ofmpnet
-evaluate`), overall and per waypoint, as one table with a row per model (shaped like the paper's: observed AUC
-and soft IoU, occluded AUC and soft IoU, EPE, flow-grounded AUC and soft IoU).
+"""The seven Waymo occupancy-flow metrics (and any registered in `metrics.METRICS`) of trained models and
+baselines over a data set (`ofmpnet evaluate`), overall and per waypoint, as one table with a row per model
+(shaped like the paper's: observed AUC and soft IoU, occluded AUC and soft IoU, EPE, flow-grounded AUC and
+soft IoU, then one's own).
 
 Protocol: the challenge's. Every scene is scored alone and each metric is averaged over the scenes
 (`MetricsAccumulator`'s default). A per-waypoint value is the mean over the scenes in which that
@@ -16,9 +17,9 @@ checked against it (a clear error otherwise), and it defaults to the models' tas
 A result row (`evaluate_models`, `metrics.json` is a list of them), JSON-ready:
 
     {"name": "ofmpnet_swin_t (best)", "model": "ofmpnet_swin_t", "source": "runs/x/best.ckpt",
-     <the 7 METRIC_NAMES>: float, <the 3 COUNT_NAMES>: int (summed over scenes), "num_scenes": int,
+     <each key of METRICS>: float, <the 3 COUNT_NAMES>: int (summed over scenes), "num_scenes": int,
      "processes": int (1, or the torchrun world size),
-     "per_waypoint": [{<the 7 METRIC_NAMES>: float | None (no scene counts it), <the 3 WAYPOINT_COUNT_NAMES>: int},
+     "per_waypoint": [{<each key of METRICS>: float | None (no scene counts it), <the 3 WAYPOINT_COUNT_NAMES>: int},
                       ...one per waypoint]}
 
 `format_table` / `format_report` render rows as markdown; a row whose "model" is `BASELINE` ("cv") is
@@ -38,22 +39,12 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from ofmpnet.atomic import atomic_path
-from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import EvaluationError
-from ofmpnet.inference import (
-    Predictor,
-    is_model_name,
-    load_model,
-    model_from_checkpoint,
-    model_spec,
-    predict,
-    sample_batches,
-)
+from ofmpnet.inference import Predictor, is_model_name, load_model, no_scenes, predict_scenes, scene_bar
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
 from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import OccupancyFlowModel, feature_config_for
@@ -82,14 +73,9 @@ def _load(source: str | os.PathLike, preset: str, device: torch.device | str, na
     """The model of `source` (a registered name, built at `preset`, or a checkpoint path, as `load_model`
     reads it), predicting at `precision`; its row is called `name`, by default the model name (plus the
     file stem for a checkpoint)."""
-    if is_model_name(source):
-        model_name, model = str(source), load_model(source, preset=preset, device=device)
-        default = model_name
-    else:
-        checkpoint = read_checkpoint(source)
-        model_name = model_spec(checkpoint, source)["name"]
-        model = model_from_checkpoint(checkpoint, source).to(device).eval()
-        default = f"{model_name} ({Path(source).stem})"
+    model = load_model(source, preset=preset, device=device)
+    model_name = model.spec.name
+    default = model_name if is_model_name(source) else f"{model_name} ({Path(source).stem})"
     return _Candidate(name or default, model_name, os.fspath(source), model, Predictor(model, precision))
 
 
@@ -159,19 +145,18 @@ def _score(
     features: FeatureConfig, scenario_ids: frozenset[str] | None, batch_size: int, num_workers: int, progress: bool,
 ) -> set[str]:
     """Scores each selected scene of `files` with every model of `group` into its accumulator; returns
-    the scenario ids scored."""
+    the scenario ids scored (by every rank)."""
     seen: set[str] = set()
     description = ", ".join(candidate.name for candidate in group)
-    with tqdm(total=len(scenario_ids) if scenario_ids else None, desc=description, unit="scene",
-              disable=not progress) as bar:
-        rank, world_size = rank_and_world_size()
-        for batch in sample_batches(files, features, batch_size=batch_size, num_workers=num_workers,
-                                   scenario_ids=scenario_ids, rank=rank, world_size=world_size):
+    with scene_bar(description, scenario_ids, progress=progress) as bar:
+        for batch, predictions in predict_scenes([candidate.predictor for candidate in group], files, features,
+                                                 scenario_ids=scenario_ids, batch_size=batch_size,
+                                                 num_workers=num_workers, bar=bar):
             truth = batch.targets.truth_grids()
-            for candidate, accumulator in zip(group, accumulators):
-                accumulator.update(truth, predict(candidate.predictor, batch.inputs))
+            for accumulator, prediction in zip(accumulators, predictions):
+                accumulator.update(truth, prediction)
             seen.update(batch.scenario_ids)
-            bar.update(len(batch.scenario_ids))
+    world_size = rank_and_world_size()[1]
     if world_size > 1:  # every rank reports the whole selection
         shares: list[set[str] | None] = [None] * world_size
         dist.all_gather_object(shares, seen)
@@ -181,14 +166,9 @@ def _score(
 
 def _report_selection(seen: set[str], files: list[str], scenario_ids: frozenset[str] | None) -> None:
     """Raises when no scene was scored; warns how many listed scenario ids the data lacks."""
-    data = files[0] if len(files) == 1 else f"the {len(files)} files from {files[0]} on"
-    if scenario_ids is None:
-        if not seen:
-            raise EvaluationError(f"no scenes to evaluate in {data}")
-        return
-    missing = sorted(scenario_ids - seen)
-    if len(missing) == len(scenario_ids):
-        raise EvaluationError(f"none of the {len(scenario_ids)} listed scenario ids is in {data}")
+    if not seen:
+        raise no_scenes(files, scenario_ids, "evaluate")
+    missing = sorted(scenario_ids - seen) if scenario_ids else []
     if missing:
         logger.warning("%d of the %d listed scenario ids are not in the data (e.g. %s); evaluating the other %d",
                        len(missing), len(scenario_ids), ", ".join(missing[:3]), len(scenario_ids) - len(missing))
@@ -280,9 +260,9 @@ def _beats(row: dict[str, Any], baseline: dict[str, Any]) -> list[Metric]:
 
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
-    """Markdown: a line per row with its seven metrics in the paper's order (with several rows, the best
-    value of each column in bold, by `Metric.higher_is_better`) and its number of scenes; then, when a
-    `BASELINE` row is present, on which metrics each other row beats it."""
+    """Markdown: a line per row with its metrics (`METRICS`: the paper's seven in its order, then one's own;
+    with several rows, the best value of each column in bold, by `Metric.higher_is_better`) and its number of
+    scenes; then, when a `BASELINE` row is present, on which metrics each other row beats it."""
     best = {}
     for column in METRICS:
         values = [row[column.key] for row in rows]

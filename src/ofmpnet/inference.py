@@ -5,6 +5,7 @@ predictions as Waymo's grids.
     model = load_model("runs/small/checkpoints/best.ckpt")
     pred = predict(model, inputs)   # {"observed_occupancy", "occluded_occupancy": [B,K,H,W,1], "flow": [B,K,H,W,2]}
     pred = predict(Predictor(model, precision="bf16"), inputs)   # the same through bf16 autocast
+    for batch, (pred,) in predict_scenes([Predictor(model)], "data/*.tfrecord", model.feature_config): ...
 
 A checkpoint (written by `ofmpnet train`) names its model in `hyper_parameters["model"]`
 (`{"name", "preset", "overrides"}`) and holds its weights under `state_dict` with the prefix `model.`;
@@ -17,18 +18,20 @@ import itertools
 import os
 import reprlib
 import traceback
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch.utils.data import DataLoader
+from tqdm import tqdm
 
 from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.io import PathSpec
 from ofmpnet.data.shards import SceneShards
-from ofmpnet.errors import CheckpointError, ConfigError, WorkerError
+from ofmpnet.distributed import rank_and_world_size
+from ofmpnet.errors import CheckpointError, ConfigError, NoScenesError, WorkerError
 from ofmpnet.model_inputs import FeatureConfig, ModelInputs, vehicle_output
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.samples import Batch, SampleBuilder, collate
@@ -216,3 +219,42 @@ def sample_batches(
     dataset = SceneShards(data, builder, rank=rank, world_size=world_size, scenario_ids=scenario_ids, tagged=tagged)
     dataset.prepare_for_workers(num_workers)
     yield from DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)
+
+
+def predict_scenes(
+    predictors: Sequence[Predictor],
+    data: PathSpec,
+    config: FeatureConfig,
+    *,
+    scenario_ids: frozenset[str] | None = None,
+    batch_size: int = 4,
+    num_workers: int = 0,
+    with_targets: bool = True,
+    tagged: bool = False,
+    bar: tqdm | None = None,
+) -> Iterator[tuple[Batch, list[dict[str, torch.Tensor]]]]:
+    """The one prediction loop (of evaluate, predict and visualize): `sample_batches` of `data` built at
+    `config`, this process's share where torch.distributed is initialised, each batch with every predictor's
+    predictions (`predict`); each batch's scenes are counted on `bar` once the caller has taken it."""
+    rank, world_size = rank_and_world_size()
+    for batch in sample_batches(data, config, batch_size=batch_size, num_workers=num_workers,
+                                scenario_ids=scenario_ids, with_targets=with_targets, rank=rank,
+                                world_size=world_size, tagged=tagged):
+        yield batch, [predict(predictor, batch.inputs) for predictor in predictors]
+        if bar is not None:
+            bar.update(len(batch.scenario_ids))
+
+
+def scene_bar(description: str, scenario_ids: frozenset[str] | None = None, *, total: int | None = None,
+              progress: bool = True) -> tqdm:
+    """The progress bar of a prediction loop, in scenes: of `total`, else of the listed `scenario_ids`."""
+    total = total if total is not None else (len(scenario_ids) if scenario_ids else None)
+    return tqdm(total=total, desc=description, unit="scene", disable=not progress)
+
+
+def no_scenes(files: Sequence[str], scenario_ids: frozenset[str] | None, purpose: str) -> NoScenesError:
+    """The error of a selection that holds no scene to `purpose` ("evaluate"): the data, or the listed ids."""
+    data = files[0] if len(files) == 1 else f"the {len(files)} files from {files[0]} on"
+    if scenario_ids:
+        return NoScenesError(f"none of the {len(scenario_ids)} listed scenario ids is in {data}: nothing to {purpose}")
+    return NoScenesError(f"no scene to {purpose} in {data}")

@@ -1,12 +1,14 @@
 """Model registry in the manner of timm: `@register_model` on a builder registers it under the builder's
-own name, `create(name, ...)` builds it; and the numbers of a model card (`count_parameters`,
-`count_macs`)."""
+own name, `create(name, ...)` builds it, and the model knows what it was built as (`model.spec`, as timm's
+`pretrained_cfg`); and the numbers of a model card (`count_parameters`, `count_macs`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import nn
@@ -16,6 +18,16 @@ from ofmpnet.errors import ConfigError
 from ofmpnet.models.base import PRESETS
 
 _BUILDERS: dict[str, Callable[..., nn.Module]] = {}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """What `create` built a model as: its registered name, preset and keyword overrides (what a checkpoint's
+    `hyper_parameters["model"]` holds)."""
+
+    name: str
+    preset: str
+    overrides: dict[str, Any]
 # Modules whose import registers models; each file is one model family.
 _FAMILIES: tuple[str, ...] = (
     "ofmpnet.models.baseline",
@@ -49,20 +61,23 @@ def list_models() -> list[str]:
 
 def create(name: str, preset: str = "paper", **overrides) -> nn.Module:
     """Builds model `name` at `preset` size ("paper": the challenge's 256x256 grid; "small": 128x128 and
-    narrow, for a 2-core CPU), with keyword `overrides` of its config."""
+    narrow, for a 2-core CPU), with keyword `overrides` of its config; the model's `spec` says so."""
     _load_families()
     if name not in _BUILDERS:
         raise ConfigError(f"unknown model {name!r}; known: {', '.join(sorted(_BUILDERS)) or 'none'}")
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     if not overrides:
-        return _BUILDERS[name](preset=preset)
-    try:
-        return _BUILDERS[name](preset=preset, **overrides)
-    # An option the model does not take, or a value it refuses or that breaks it (a negative width is
-    # torch's RuntimeError, zero heads a ZeroDivisionError).
-    except (TypeError, ValueError, RuntimeError, ZeroDivisionError, AssertionError) as error:
-        raise ConfigError(f"model {name!r} cannot be built with {overrides}: {error}") from error
+        model = _BUILDERS[name](preset=preset)
+    else:
+        try:
+            model = _BUILDERS[name](preset=preset, **overrides)
+        # An option the model does not take, or a value it refuses or that breaks it (a negative width is
+        # torch's RuntimeError, zero heads a ZeroDivisionError).
+        except (TypeError, ValueError, RuntimeError, ZeroDivisionError, AssertionError) as error:
+            raise ConfigError(f"model {name!r} cannot be built with {overrides}: {error}") from error
+    model.spec = ModelSpec(name, preset, dict(overrides))
+    return model
 
 
 def count_parameters(model: nn.Module) -> int:
