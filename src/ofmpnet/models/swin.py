@@ -144,7 +144,7 @@ def _flow_features(flow: torch.Tensor) -> torch.Tensor:
     The patch embedding's LayerNorm is blind to a patch's overall scale, so (dx, dy) alone would keep
     only the direction of motion; the log magnitude is not proportional to it and keeps the speed.
     """
-    # Elementwise: ~15x faster here than a norm over dim 1 (and ONNX has no hypot).
+    # Elementwise, not a norm over dim 1: far faster on CPU (benchmarks/kernels.py), and ONNX has no hypot.
     speed = (flow[:, :1].square() + flow[:, 1:].square()).sqrt()
     return torch.cat((flow / _FLOW_SCALE_CELLS, torch.log1p(speed)), dim=1)
 
@@ -170,8 +170,7 @@ class TemporalMix(nn.Module):
 
     Computed as the equal 2D conv of kernel (k, 1) over [B, C, K, H*W] with the Conv3d's own weights (so
     checkpoints load unchanged): CPU torch runs that in oneDNN, where the 3D conv of kernel (k, 1, 1) takes a
-    slow fallback (paper size, stride 4, one thread: 58 ms against 169 forward, 224 against 463 with the
-    backward)."""
+    slow fallback (benchmarks/kernels.py times both)."""
 
     def __init__(self, channels: int, kernel: int = 3) -> None:
         super().__init__()

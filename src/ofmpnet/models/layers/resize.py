@@ -9,8 +9,8 @@ import torch.nn.functional as F
 def bilinear(x: torch.Tensor, size: tuple[int, int] | torch.Size | None = None,
              scale_factor: float | None = None) -> torch.Tensor:
     """`F.interpolate(x, size or scale_factor, mode="bilinear", align_corners=False)` of [N, C, H, W], computed
-    in channels_last and returned so. The values are the same to float rounding (<= 5e-7 here); on one CPU
-    thread the 2x upsampling of [8, 96, 64, 64] takes 23 ms against 80 ms in the default layout, and the
-    convolutions that follow run in channels_last too (benchmarks/original.py times the whole model)."""
+    in channels_last and returned so. The values are the same to float rounding; on CPU it is faster than the
+    default layout, and the convolutions that follow run in channels_last too (benchmarks/kernels.py times it,
+    benchmarks/original.py the whole model)."""
     return F.interpolate(x.contiguous(memory_format=torch.channels_last), size=size, scale_factor=scale_factor,
                          mode="bilinear", align_corners=False)

@@ -38,8 +38,8 @@ class PatchEmbed(nn.Module):
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # In channels_last, oneDNN's strided conv is 3x faster here (22 channels at 512x512, 2 threads: 21 ms
-        # against 71 forward), and its output permuted to [B, H, W, C] is contiguous for the LayerNorm.
+        # In channels_last, oneDNN's strided conv is faster (benchmarks/kernels.py), and its output permuted to
+        # [B, H, W, C] is contiguous for the LayerNorm.
         return self.norm(self.proj(x.contiguous(memory_format=torch.channels_last)).permute(0, 2, 3, 1))
 
 
