@@ -43,12 +43,13 @@ def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[P
     checkpoints, not for many small outputs."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(handle)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(temp, 0o666 & ~umask)  # mkstemp's 0600 would hide the result from other users
-    try:
+    temp = None
+    try:  # from the temporary file's creation on, so that an interrupt at any point removes it
+        handle, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        os.close(handle)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(temp, 0o666 & ~umask)  # mkstemp's 0600 would hide the result from other users
         yield Path(temp)
         if durable:
             _fsync(temp)
@@ -61,8 +62,9 @@ def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[P
             raise
         raise full from error
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temp)
+        if temp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(temp)
 
 
 def _fsync(path: str | os.PathLike) -> None:

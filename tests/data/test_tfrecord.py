@@ -209,6 +209,42 @@ def test_writer_is_atomic(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["shard.tfrecord"]  # no temporary file left behind
 
 
+@pytest.mark.parametrize("where", ["fsync", "gzip header"])
+def test_an_interrupt_while_the_writer_finishes_or_starts_leaves_no_temporary_file(tmp_path, monkeypatch, where):
+    """A stop signal lands where the process is slow: in close()'s fsync (SIGTERM to a pool worker, Ctrl-C), or
+    as the writer is made, before the `with` block holds it. Either way the destination is left as it was."""
+    path = tmp_path / "shard.tfrecord.gz"
+    write_records(path, [b"old"])
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    if where == "fsync":
+        monkeypatch.setattr(os, "fsync", interrupted)
+    else:
+        monkeypatch.setattr("ofmpnet.data.tfrecord.gzip.GzipFile", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with TFRecordWriter(path) as writer:
+            writer.write(b"new")
+    monkeypatch.undo()
+    assert read_all(path) == [b"old"]
+    assert sorted(os.listdir(tmp_path)) == ["shard.tfrecord.gz"]
+
+
+def test_an_interrupt_anywhere_in_atomic_path_leaves_no_temporary_file(tmp_path, monkeypatch):
+    from ofmpnet.atomic import atomic_path
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "chmod", interrupted)  # between the temporary file's creation and the block
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_path(tmp_path / "out.txt") as temp:
+            temp.write_text("never")
+    monkeypatch.undo()
+    assert os.listdir(tmp_path) == []
+
+
 def test_writer_rejects_writes_after_close(tmp_path):
     writer = TFRecordWriter(tmp_path / "a.tfrecord")
     writer.close()

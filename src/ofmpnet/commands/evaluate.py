@@ -17,7 +17,7 @@ from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import UsageError
 from ofmpnet.evaluate import evaluate_models, format_report, write_results
 
-HELP = "the seven Waymo metrics of models over a data set, as one table"
+HELP = "Waymo's occupancy-flow metrics of models over a data set, as one table"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

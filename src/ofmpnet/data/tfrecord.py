@@ -263,10 +263,14 @@ class TFRecordWriter:
             self._file: BinaryIO | None = open(self._temp_path, "xb")
         except OSError as error:
             raise RecordError(f"cannot create: {error.strerror or error}", path=self.path) from error
-        # No file name and a zero mtime in the gzip header: the same records give the same bytes.
-        self._stream: BinaryIO | gzip.GzipFile = (
-            gzip.GzipFile(filename="", mode="wb", fileobj=self._file, mtime=0) if self.compressed else self._file
-        )
+        try:
+            # No file name and a zero mtime in the gzip header: the same records give the same bytes.
+            self._stream: BinaryIO | gzip.GzipFile = (
+                gzip.GzipFile(filename="", mode="wb", fileobj=self._file, mtime=0) if self.compressed else self._file
+            )
+        except BaseException:  # an interrupt before the `with` block holds the writer: nothing may stay
+            self.abort()
+            raise
 
     def write(self, payload: bytes) -> None:
         """Appends one record."""
@@ -291,8 +295,10 @@ class TFRecordWriter:
             os.fsync(self._file.fileno())
             self._file.close()
             os.replace(self._temp_path, self.path)
-        except OSError as error:
+        except BaseException as error:  # an interrupt too (fsync is slow): no temporary file stays behind
             self.abort()
+            if not isinstance(error, OSError):
+                raise
             raise no_room_error(self.path, error) or RecordError(
                 f"cannot write: {error.strerror or error}", path=self.path) from error
         self._file = None
