@@ -101,3 +101,34 @@ def test_a_model_of_three_classes_reloads_predicts_and_evaluates_its_vehicles(si
     for name in METRIC_NAMES:
         mean = float(np.mean([single[name] for single in singles]))
         assert row[name] == pytest.approx(mean, rel=1e-5, abs=1e-7), name
+
+
+def test_predict_scenes_takes_this_ranks_share_or_every_scene(monkeypatch, sim_dataset):
+    """Under a process group of 2 (faked), rank 1's share of the 6 scenes is 3, with `shard=False` all 6 (what
+    visualize asks for); each batch comes with every predictor's predictions, and the bar counts the scenes."""
+    import io
+
+    from tqdm import tqdm
+
+    from ofmpnet import inference
+
+    data = sim_dataset / "tf_example" / "validation" / "*"
+    model = load_model("cv", preset="small")
+    predictors = [inference.Predictor(model), inference.Predictor(model)]
+
+    def scenes(**options) -> list[str]:
+        bar = tqdm(file=io.StringIO())
+        ids = []
+        for batch, predictions in inference.predict_scenes(predictors, data, model.feature_config, batch_size=2,
+                                                           bar=bar, **options):
+            assert len(predictions) == 2 and predictions[0].keys() == {"observed_occupancy", "occluded_occupancy",
+                                                                       "flow"}
+            ids += batch.scenario_ids
+        assert bar.n == len(ids)
+        return ids
+
+    every = scenes()
+    monkeypatch.setattr(inference, "rank_and_world_size", lambda: (1, 2))
+    share = scenes()
+    assert len(every) == 6 and len(share) == 3 and set(share) < set(every)
+    assert scenes(shard=False) == every

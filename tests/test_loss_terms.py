@@ -70,6 +70,7 @@ def test_term_weights_in_a_run_config_name_the_registered_terms(observed_l1: Los
     config = tmp_path / "run.yaml"
     config.write_text("extends: small/ofmpnet_swin_t\nloss:\n  term_weights:\n    observed_l1: 0.5\n")
     assert load_run_config(config).loss.weight(observed_l1) == 0.5
+    assert load_run_config(config, ["loss.term_weights.observed_l1=1e-4"]).loss.weight(observed_l1) == 1e-4
     config.write_text("extends: small/ofmpnet_swin_t\nloss:\n  term_weights:\n    observed_l2: 0.5\n")
     with pytest.raises(ConfigError, match=r"run.yaml.*loss\.term_weights\.observed_l2.*observed_l1"):
         load_run_config(config)
@@ -79,6 +80,8 @@ def test_term_weights_in_a_run_config_name_the_registered_terms(observed_l1: Los
         LossConfig(term_weights={"observed": 1.0})  # a built-in term's weight is its own field
     with pytest.raises(ConfigError, match="loss term named 'flow' is registered already"):
         LOSS_TERMS.register(LossTerm("flow", _observed_l1))
+    with pytest.raises(ConfigError, match="'total' is a reserved name"):
+        LOSS_TERMS.register(LossTerm("total", _observed_l1))
 
 
 _DDP_WORKER = textwrap.dedent("""

@@ -72,6 +72,9 @@ def test_the_registry_holds_the_challenge_seven_then_ones_own(brier: Metric) -> 
     assert tuple(METRICS)[:7] == CHALLENGE_METRICS
     with pytest.raises(MetricsError, match="metric named .vehicles_observed_brier. is registered already"):
         METRICS.register(brier)
+    for reserved in ("num_scenes", "num_waypoints_with_flow", "num_scenes_with_flow", "per_waypoint"):
+        with pytest.raises(MetricsError, match=f"'{reserved}' is a reserved name"):
+            METRICS.register(Metric(reserved, "x", True, "num_scenes_with_flow", _brier))
     with pytest.raises(MetricsError, match="counted_by"):
         Metric("x", "x", True, "num_scenes_with_rain", _brier)
     with pytest.raises(MetricsError, match="not a registered metric of one.s own"):

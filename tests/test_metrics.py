@@ -516,6 +516,9 @@ _DDP_WORKER = textwrap.dedent("""
         results[str(pooled)] = accumulator.compute()
         results[f"{{pooled}} again"] = accumulator.compute()
         results[f"{{pooled}} own"] = local.compute()
+        with accumulator.sync_context():  # synced by the caller: read as it is, and left synced for the caller
+            results[f"{{pooled}} in context"] = [accumulator.compute(), accumulator._is_synced]
+        results[f"{{pooled}} after context"] = accumulator.num_scenes(sync=False)
         results[f"{{pooled}} num_scenes"] = [accumulator.num_scenes(), accumulator.num_scenes(sync=False)]
         if not pooled:
             results["per_waypoint"] = accumulator.compute_per_waypoint()
@@ -543,6 +546,8 @@ def test_accumulator_across_two_gloo_processes(two_gloo_workers) -> None:
             own = _accumulated(scenes[rank::2], pooled)
             assert result[str(pooled)] == pytest.approx(expected, abs=1e-12)
             assert result[f"{pooled} again"] == result[str(pooled)]
+            assert result[f"{pooled} in context"] == [result[str(pooled)], True]
+            assert result[f"{pooled} after context"] == len(scenes[rank::2])
             assert result[f"{pooled} first"] == pytest.approx(first, abs=1e-12)
             assert result[f"{pooled} own"] == pytest.approx(own.compute(), abs=1e-12)
             assert result[f"{pooled} own"] != pytest.approx(expected, abs=1e-6)

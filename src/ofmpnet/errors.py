@@ -48,13 +48,14 @@ class SubmissionError(OfmpnetError):
     """Submission shards or an archive that the challenge server would refuse."""
 
 
-class NoScenesError(OfmpnetError):
-    """A selection of scenes that holds none: data without a readable scene, or listed scenario ids that the
-    data lacks, all of them (`ofmpnet evaluate`, `predict` and `visualize` alike)."""
-
-
 class EvaluationError(OfmpnetError):
     """Nothing to evaluate, or models and a config that cannot share one table."""
+
+
+class NoScenesError(EvaluationError, SubmissionError, ConfigError):
+    """A selection of scenes that holds none: data without a readable scene, or listed scenario ids that the
+    data lacks, all of them (`ofmpnet evaluate`, `predict` and `visualize` alike; it is each one's error class
+    of before, so that an `except` of those still catches it)."""
 
 
 class ExportError(OfmpnetError):

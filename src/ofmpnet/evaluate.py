@@ -240,9 +240,15 @@ def _markdown_row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def _header(first: str, last: str) -> list[str]:
+def _columns(rows: Sequence[dict[str, Any]]) -> list[Metric]:
+    """The metrics of `METRICS` that every row holds, in order (a metric registered after the rows were
+    scored is not among them)."""
+    return [metric for metric in METRICS if all(metric.key in row for row in rows)]
+
+
+def _header(first: str, columns: Sequence[Metric], last: str) -> list[str]:
     """A table's header and rule lines: `first`, the metric columns, `last`."""
-    headers = [first, *(column.label for column in METRICS), last]
+    headers = [first, *(column.label for column in columns), last]
     return [_markdown_row(headers), _markdown_row(["---"] + ["---:"] * (len(headers) - 1))]
 
 
@@ -250,27 +256,28 @@ def _escape(name: str) -> str:
     return name.replace("|", "\\|")
 
 
-def _beats(row: dict[str, Any], baseline: dict[str, Any]) -> list[Metric]:
+def _beats(row: dict[str, Any], baseline: dict[str, Any], columns: Sequence[Metric]) -> list[Metric]:
     """The columns on which `row` is strictly better than `baseline`."""
     def better(column: Metric) -> bool:
         value, reference = row[column.key], baseline[column.key]
         return value > reference if column.higher_is_better else value < reference
 
-    return [column for column in METRICS if better(column)]
+    return [column for column in columns if better(column)]
 
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
     """Markdown: a line per row with its metrics (`METRICS`: the paper's seven in its order, then one's own;
     with several rows, the best value of each column in bold, by `Metric.higher_is_better`) and its number of
     scenes; then, when a `BASELINE` row is present, on which metrics each other row beats it."""
+    columns = _columns(rows)
     best = {}
-    for column in METRICS:
+    for column in columns:
         values = [row[column.key] for row in rows]
         best[column.key] = max(values) if column.higher_is_better else min(values)
-    lines = _header("model", "scenes")
+    lines = _header("model", columns, "scenes")
     for row in rows:
         cells = []
-        for column in METRICS:
+        for column in columns:
             text = f"{row[column.key]:.4f}"
             cells.append(f"**{text}**" if len(rows) > 1 and row[column.key] == best[column.key] else text)
         lines.append(_markdown_row([_escape(row["name"]), *cells, str(row["num_scenes"])]))
@@ -279,9 +286,9 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     if baseline is not None and others:
         lines += ["", f"Against the constant-velocity baseline ({_escape(baseline['name'])}):", ""]
         for row in others:
-            beaten = _beats(row, baseline)
+            beaten = _beats(row, baseline, columns)
             verdict = ", ".join(column.label for column in beaten) if beaten else "none"
-            rest = [column.label for column in METRICS if column not in beaten]
+            rest = [column.label for column in columns if column not in beaten]
             lines.append(f"- {_escape(row['name'])} beats it on {verdict}"
                          + (f"; not on {', '.join(rest)}." if rest else "."))
     return "\n".join(lines) + "\n"
@@ -289,9 +296,11 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
 
 def _waypoint_table(row: dict[str, Any]) -> str:
     """Markdown: the row's metrics per waypoint, `-` where no scene counts the waypoint."""
-    lines = [f"### {_escape(row['name'])}, per waypoint", "", *_header("waypoint", "scenes (obs. / occ. / flow)")]
+    columns = _columns([row])
+    lines = [f"### {_escape(row['name'])}, per waypoint", "",
+             *_header("waypoint", columns, "scenes (obs. / occ. / flow)")]
     for number, waypoint in enumerate(row["per_waypoint"], start=1):
-        cells = [f"{waypoint[column.key]:.4f}" if waypoint[column.counted_by] else "-" for column in METRICS]
+        cells = [f"{waypoint[column.key]:.4f}" if waypoint[column.counted_by] else "-" for column in columns]
         counts = " / ".join(str(waypoint[name]) for name in WAYPOINT_COUNT_NAMES)
         lines.append(_markdown_row([str(number), *cells, counts]))
     return "\n".join(lines) + "\n"

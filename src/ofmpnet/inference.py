@@ -232,11 +232,13 @@ def predict_scenes(
     with_targets: bool = True,
     tagged: bool = False,
     bar: tqdm | None = None,
+    shard: bool = True,
 ) -> Iterator[tuple[Batch, list[dict[str, torch.Tensor]]]]:
     """The one prediction loop (of evaluate, predict and visualize): `sample_batches` of `data` built at
-    `config`, this process's share where torch.distributed is initialised, each batch with every predictor's
-    predictions (`predict`); each batch's scenes are counted on `bar` once the caller has taken it."""
-    rank, world_size = rank_and_world_size()
+    `config`, with `shard` this process's share where torch.distributed is initialised (else every scene),
+    each batch with every predictor's predictions (`predict`); each batch's scenes are counted on `bar` once
+    the caller has taken it."""
+    rank, world_size = rank_and_world_size() if shard else (0, 1)
     for batch in sample_batches(data, config, batch_size=batch_size, num_workers=num_workers,
                                 scenario_ids=scenario_ids, with_targets=with_targets, rank=rank,
                                 world_size=world_size, tagged=tagged):

@@ -40,9 +40,9 @@ grids: "all vehicles" below reads "all agents of the class"), as the paper sums 
   ranks first, so that every rank's IoU is the global batch's.
 
 Under DDP the means over cells are the global batch's when every rank holds as many scenes, except the
-flow's mean over masked cells, whose count differs between ranks: training passes the global count
-(`OccupancyFlowLoss.flow_cells`, per class and waypoint, summed over the ranks). The "grid" average divides
-by a number of cells that is the same on every rank, so it needs no global count (`flow_cells` is None).
+flow's mean over masked cells, whose count differs between ranks: the flow term takes the global count per
+waypoint through `ClassBatch.global_sum` (divided by the world size, see `masked_flow_l1`). The "grid" average
+divides by a number of cells that is the same on every rank, so it needs no global count.
 
 Everything is computed in float32 (autocast off) and stays finite for empty scenes: no flow cells,
 no occupancy.
@@ -51,9 +51,8 @@ no occupancy.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import torch
 import torch.nn.functional as F
@@ -249,17 +248,16 @@ def soft_iou_loss(p: torch.Tensor, truth: torch.Tensor, global_sum: Callable[[to
 
 class ClassBatch:
     """What a loss term sees of one class: its output [B, K, 4, H, W] (float32, logits of observed and occluded
-    occupancy, then flow), its `Targets`, the `LossConfig`, the flow-grounded pair `grounded` (computed once
-    for every term that asks), and `global_sum`, the one DDP reduction of every term."""
+    occupancy, then flow), its `Targets`, the `LossConfig`, `grounded`, `flow_grounded`'s pair (predicted
+    flow-grounded occupancy, true occupancy of all vehicles) computed once for every term, and `global_sum`,
+    the one DDP reduction of every term."""
 
     def __init__(self, output: torch.Tensor, targets: Targets, config: LossConfig, over_ranks: bool) -> None:
         self.output, self.targets, self.config = output, targets, config
         self.world_size = rank_and_world_size()[1] if over_ranks else 1
-
-    @functools.cached_property
-    def grounded(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """`flow_grounded`'s (predicted flow-grounded occupancy, true occupancy of all vehicles)."""
-        return flow_grounded(self.output, self.targets, self.config.trace)
+        # Built first, before any term: the order of the graph's branches fixes the order in which backward
+        # sums their gradients, and so the gradients' last bits (the trace term amplifies such differences).
+        self.grounded = flow_grounded(output, targets, config.trace)
 
     def global_sum(self, value: torch.Tensor) -> torch.Tensor:
         """`value` summed over the ranks under DDP (`over_ranks` with more than one rank), else itself.
@@ -301,8 +299,15 @@ def _flow_term(batch: ClassBatch) -> torch.Tensor:
     return masked_flow_l1(output[:, :, 2:], targets.flow, weights, cells, mask)
 
 
-# The paper's four terms (ofmpnet.tex:284-288), then the soft-IoU terms beyond it.
-LOSS_TERMS: Registry[LossTerm] = Registry((
+class LossTermRegistry(Registry[LossTerm]):
+    """The loss terms in order: the paper's four (ofmpnet.tex:284-288), the soft-IoU terms beyond it, then
+    those registered (`register`); "total" is the loss's own key."""
+
+    def register(self, entry: LossTerm, reserved: Iterable[str] = ()) -> LossTerm:
+        return super().register(entry, (*reserved, "total"))
+
+
+LOSS_TERMS = LossTermRegistry((
     LossTerm("observed", lambda b: occupancy_xe(b.output[:, :, 0], b.targets.observed, b.config), "observed_weight",
              always=True),
     LossTerm("occluded", lambda b: occupancy_xe(b.output[:, :, 1], b.targets.occluded, b.config), "occluded_weight",

@@ -28,8 +28,10 @@ class Registry(Sequence[T], Generic[T]):
 
     def register(self, entry: T, reserved: Iterable[str] = ()) -> T:
         """Adds `entry` after the others; its key must be new, and none of `reserved` either."""
-        if entry.key in self._entries or entry.key in set(reserved):
+        if entry.key in self._entries:
             raise self._error(f"a {self._kind} named {entry.key!r} is registered already")
+        if entry.key in set(reserved):
+            raise self._error(f"{entry.key!r} is a reserved name, not one a {self._kind} may take")
         self._entries[entry.key] = entry
         return entry
 

@@ -201,8 +201,12 @@ def _matches(value: Any, hint: Any) -> bool:
 
 def _as_field_type(value: Any, hint: Any) -> Any:
     """A YAML value as the field's type reads it: an int where only a float fits becomes a float, a string
-    like 1e-4 (YAML 1.1 has no such float) a float, a single path where a list of paths fits a list of one;
-    anything else as it is, for `check_fields` to judge."""
+    like 1e-4 (YAML 1.1 has no such float) a float, a single path where a list of paths fits a list of one,
+    and so each value of a mapping where a typed mapping fits; anything else as it is, for `check_fields` to
+    judge."""
+    mapping = next((option for option in _options(hint) if typing.get_origin(option) is dict), None)
+    if mapping is not None and isinstance(value, dict):
+        return {key: _as_field_type(item, typing.get_args(mapping)[1]) for key, item in value.items()}
     options = [typing.get_origin(option) or option for option in _options(hint)]
     if float in options and int not in options:
         if _is_number(value):

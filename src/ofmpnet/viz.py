@@ -479,8 +479,10 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     out = Path(out)
     rows: list[tuple[str, dict[str, float]]] = []
     with scene_bar("visualize", total=scenes, progress=progress) as bar:
+        # Every process shows the same first scenes: one that a process group holds (after DDP training, say)
+        # does not split them.
         for items, (pred,) in predict_scenes([predictor], files, config, batch_size=min(scenes, 4),
-                                             scenario_ids=scenario_ids):
+                                             scenario_ids=scenario_ids, shard=False):
             truth = items.targets.truth_grids()
             for view in itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows)):
                 write_scene(out, view, config.task, scale, label)

@@ -38,8 +38,8 @@ class MetricsAccumulator(torchmetrics.Metric):
     Across DDP ranks, as torchmetrics' `sync_on_compute` says (default True): `compute`,
     `compute_per_waypoint` and `num_scenes` sum every state (declared with `dist_reduce_fx="sum"`) with
     torchmetrics' sync, on the device the state lives on (so a CUDA accumulator works under NCCL), then
-    restore this process's own. `compute_per_waypoint` and `num_scenes` take `sync=False` for this
-    process's own alone.
+    restore this process's own, even on an error; inside the caller's own `sync_context()` they read the
+    synced state. `compute_per_waypoint` and `num_scenes` take `sync=False` for this process's own alone.
     """
 
     is_differentiable = False
@@ -55,8 +55,12 @@ class MetricsAccumulator(torchmetrics.Metric):
         process_group: dist.ProcessGroup | None = None,
         sync_on_compute: bool = True,
     ) -> None:
-        # torchmetrics syncs `compute` itself; its result depends on the state alone, never cached.
         super().__init__(process_group=process_group, sync_on_compute=sync_on_compute, compute_with_cache=False)
+        # Each reader syncs itself (`_synced`, as `sync_on_compute` says), so that a state the caller synced is
+        # used as it is and left synced, and an error restores this process's own; torchmetrics' compute
+        # wrapper, which does neither, is told neither to sync nor to unsync (it reads `_to_sync`, which only
+        # `forward` resets, unused here, and `_should_unsync`).
+        self._to_sync = self._should_unsync = False
         self.config = config
         self.pooled = pooled
         self.metrics = tuple(METRICS)
@@ -118,14 +122,15 @@ class MetricsAccumulator(torchmetrics.Metric):
     def compute(self) -> dict[str, float | int]:
         """The metrics of every scene seen (by all ranks, as `sync_on_compute` says; then every rank must call
         it). The state itself is left as it is."""
-        if self.pooled:
-            extra = {key: getattr(self, _extra_state(key)) for key in self._statistics}
-            return finalize(Stats(self.histograms, self.iou_sums, self.epe_sums, self.has_occupancy, extra),
-                            self.metrics)
-        # Metrics are means over the scenes; counts stay counts (summed over the scenes).
-        divisors = torch.ones_like(self.metric_sums)
-        divisors[: len(self.metrics)] = self.scene_count.clamp(min=1)
-        return to_dict(self.metric_sums / divisors, self.metrics)
+        with self._synced(None):
+            if self.pooled:
+                extra = {key: getattr(self, _extra_state(key)) for key in self._statistics}
+                return finalize(Stats(self.histograms, self.iou_sums, self.epe_sums, self.has_occupancy, extra),
+                                self.metrics)
+            # Metrics are means over the scenes; counts stay counts (summed over the scenes).
+            divisors = torch.ones_like(self.metric_sums)
+            divisors[: len(self.metrics)] = self.scene_count.clamp(min=1)
+            return to_dict(self.metric_sums / divisors, self.metrics)
 
     def compute_per_waypoint(self, sync: bool | None = None) -> list[dict[str, float | int | None]]:
         """One dict per waypoint, in order: each metric's mean over the scenes in which that waypoint

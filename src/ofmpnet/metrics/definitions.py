@@ -110,6 +110,8 @@ CHALLENGE_METRICS = (
            _partial(_soft_iou, 2)),
 )
 METRIC_NAMES = tuple(metric.key for metric in CHALLENGE_METRICS)
+# The other keys of a result row beside the metrics and counts (`ofmpnet.evaluate`), which no metric may take.
+RESERVED_KEYS = ("name", "model", "source", "num_scenes", "processes", "per_waypoint")
 
 
 class MetricRegistry(Registry[Metric]):
@@ -121,7 +123,7 @@ class MetricRegistry(Registry[Metric]):
         super().__init__(CHALLENGE_METRICS, "metric", MetricsError)
 
     def register(self, entry: Metric, reserved: Iterable[str] = ()) -> Metric:
-        return super().register(entry, (*reserved, *COUNT_NAMES))
+        return super().register(entry, (*reserved, *COUNT_NAMES, *WAYPOINT_COUNT_NAMES, *RESERVED_KEYS))
 
 
 METRICS = MetricRegistry()

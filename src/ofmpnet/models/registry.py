@@ -28,6 +28,8 @@ class ModelSpec:
     name: str
     preset: str
     overrides: dict[str, Any]
+
+
 # Modules whose import registers models; each file is one model family.
 _FAMILIES: tuple[str, ...] = (
     "ofmpnet.models.baseline",
