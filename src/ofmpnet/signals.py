@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import multiprocessing.pool
+import multiprocessing.synchronize
 import os
 import signal
 import sys
@@ -83,29 +84,59 @@ def deferred_signals() -> Iterator[DeferredSignals]:
         yield received
 
 
+class Stopped(Exception):
+    """Raised in a `quiet_pool` worker by `raise_if_stopped` once its parent stops the pool: an Exception, so
+    that the pool hands it back like any task's error and the worker lives on to take the next task."""
+
+
+_STOP: multiprocessing.synchronize.Event | None = None  # a quiet_pool worker's stop request
+
+
 @contextlib.contextmanager
 def quiet_pool(processes: int) -> Iterator[multiprocessing.pool.Pool]:
     """A pool of `processes` spawned workers that leave Ctrl-C to this process (a terminal sends SIGINT to
-    the whole process group) and exit quietly when the pool terminates them (`quiet_worker`). SIGINT is
-    blocked while they start, and a blocked signal stays blocked across fork and exec, so that one arriving
-    while a worker still imports cannot print its traceback there; this process receives it once the pool
-    is up, and the pool stops."""
+    the whole process group; `quiet_worker`) and stop at a point of their own choosing. On an error or an
+    interrupt in the block, this process asks them to stop (`raise_if_stopped`, which their tasks call where
+    their writes can clean up) and waits for them, rather than `terminate` them: a SIGTERM landing while a
+    worker writes a result to the pool's pipe leaves half a message there, on which the pool's result thread
+    then waits forever. SIGINT is blocked while they start, and a blocked signal stays blocked across fork
+    and exec, so that one arriving while a worker still imports cannot print its traceback there; this
+    process receives it once the pool is up, and the pool stops."""
+    context = multiprocessing.get_context("spawn")
+    stop = context.Event()
     held = hasattr(signal, "pthread_sigmask")  # not on Windows, where there is no process group to signal
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if held else None
     try:
-        pool = multiprocessing.get_context("spawn").Pool(processes, initializer=quiet_worker)
+        pool = context.Pool(processes, initializer=quiet_worker, initargs=(stop,))
     except BaseException:
         if held:
             signal.pthread_sigmask(signal.SIG_SETMASK, previous)
         raise
-    with pool:
-        if held:  # a SIGINT held back is raised here, inside the block that terminates the pool
+    try:
+        if held:  # a SIGINT held back is raised here, inside the block that stops the pool
             signal.pthread_sigmask(signal.SIG_SETMASK, previous)
         yield pool
+    except BaseException:
+        stop.set()
+        raise
+    finally:
+        pool.close()  # queued tasks stop at once once `stop` is set; else they run to their end
+        pool.join()
 
 
-def quiet_worker() -> None:
+def quiet_worker(stop: multiprocessing.synchronize.Event | None = None) -> None:
     """A pool worker's initializer: SIGINT ignored (Ctrl-C reaches every process of the group; the parent
-    decides), SIGTERM (the parent's `terminate`) a quiet exit that still runs `finally` blocks."""
+    decides), SIGTERM (`kill`) a quiet exit that still runs `finally` blocks; `stop`, the parent's request
+    that `raise_if_stopped` reads."""
+    global _STOP
+    _STOP = stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+
+
+def raise_if_stopped() -> None:
+    """Raises `Stopped` in a `quiet_pool` worker whose parent stops the pool; nothing elsewhere. A task calls
+    it where stopping leaves nothing half-done behind (between two scenes, inside the writer that removes
+    its temporary file on an error)."""
+    if _STOP is not None and _STOP.is_set():
+        raise Stopped("the pool's parent stopped it")

@@ -27,7 +27,7 @@ from ofmpnet.data.womd import (
 )
 from ofmpnet.errors import ConfigError, OutputExistsError
 from ofmpnet.protos import map_pb2, scenario_pb2
-from ofmpnet.signals import quiet_pool
+from ofmpnet.signals import quiet_pool, raise_if_stopped
 from ofmpnet.sim.roadmap import Feature
 from ofmpnet.sim.world import RECIPES, World, generate_worlds, scenario_id
 
@@ -118,18 +118,21 @@ def _payload(scene: Scene, world: World, fmt: str) -> bytes:
 def write_shard(task: tuple[str, int, str, int, int, int, str, str, int]) -> tuple[str, int]:
     """Writes one shard; `task` is (out, seed, split, num_scenes, shard, shards, recipe, format, batch size)."""
     out, seed, split, num_scenes, shard, shards, recipe, fmt, batch_size = task
+    raise_if_stopped()  # a queued task of a pool that its parent stops: nothing to do
     path = shard_path(out, fmt, split, shard, shards)
     path.parent.mkdir(parents=True, exist_ok=True)
     indices = shard_indices(num_scenes, shard, shards)
     with TFRecordWriter(path) as writer:
         for scene, world in generate_worlds(seed, split, indices, RECIPES[recipe], batch_size):
+            raise_if_stopped()  # in a pool that its parent stops: the writer removes the partial shard
             writer.write(_payload(scene, world, fmt))
     return str(path), writer.count
 
 
 def _run(tasks: list[tuple], workers: int) -> Iterator[tuple[str, int]]:
     """Shard results as they finish, from this process or a pool (stopped on the first error or interrupt:
-    its workers leave Ctrl-C to this process, and remove their partial shards as it stops them)."""
+    its workers leave Ctrl-C to this process, and remove their partial shards as it stops them, scene by
+    scene)."""
     if workers == 1:
         yield from map(write_shard, tasks)
         return
