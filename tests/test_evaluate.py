@@ -237,3 +237,17 @@ def test_a_model_is_built_at_the_checkpoints_preset_and_another_preset_is_refuse
     capsys.readouterr()
     assert main(["evaluate", "--checkpoint", str(small_checkpoint), "--model", "cv", "--preset", "paper", *data]) == 2
     assert "--preset small builds --model cv on that task" in capsys.readouterr().err
+
+
+def test_evaluate_with_samples_built_on_the_device_gives_the_same_rows(womd_dir: Path, tmp_path: Path) -> None:
+    """`--build-on device` (the loader workers only parse; each batch is built where the model runs) scores
+    exactly what `--build-on worker` does, on the real WOMD records, with a loader worker."""
+    records = [str(womd_dir / name) for name in WOMD_RECORDS]
+    rows = {}
+    for build_on in ("worker", "device"):
+        code = main(["evaluate", "--model", "cv", "--task", str(womd_dir / "challenge_config.textproto"), "--data",
+                     *records, "--out", str(tmp_path / build_on), "--device", "cpu", "--workers", "1",
+                     "--batch-size", "2", "--build-on", build_on, "--quiet"])
+        assert code == 0
+        rows[build_on] = json.loads((tmp_path / build_on / "metrics.json").read_text())
+    assert rows["device"] == rows["worker"]

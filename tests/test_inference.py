@@ -105,7 +105,8 @@ def test_a_model_of_three_classes_reloads_predicts_and_evaluates_its_vehicles(si
 
 def test_predict_scenes_takes_this_ranks_share_or_every_scene(monkeypatch, sim_dataset):
     """Under a process group of 2 (faked), rank 1's share of the 6 scenes is 3, with `shard=False` all 6 (what
-    visualize asks for); each batch comes with every predictor's predictions, and the bar counts the scenes."""
+    visualize asks for), the samples built in the workers or on the device; each batch comes with every
+    predictor's predictions, and the bar counts the scenes."""
     import io
 
     from tqdm import tqdm
@@ -116,10 +117,11 @@ def test_predict_scenes_takes_this_ranks_share_or_every_scene(monkeypatch, sim_d
     model = load_model("cv", preset="small")
     predictors = [inference.Predictor(model), inference.Predictor(model)]
 
-    def scenes(**options) -> list[str]:
+    def scenes(build_on: str = "worker", **options) -> list[str]:
         bar = tqdm(file=io.StringIO())
         ids = []
-        for batch, predictions in inference.predict_scenes(predictors, data, model.feature_config, batch_size=2,
+        loading = inference.Loading(batch_size=2, build_on=build_on)
+        for batch, predictions in inference.predict_scenes(predictors, data, model.feature_config, loading=loading,
                                                            bar=bar, **options):
             assert len(predictions) == 2 and predictions[0].keys() == {"observed_occupancy", "occluded_occupancy",
                                                                        "flow"}
@@ -132,3 +134,4 @@ def test_predict_scenes_takes_this_ranks_share_or_every_scene(monkeypatch, sim_d
     share = scenes()
     assert len(every) == 6 and len(share) == 3 and set(share) < set(every)
     assert scenes(shard=False) == every
+    assert scenes("device", shard=False) == every  # the workers only parse, the batches are built here

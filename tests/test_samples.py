@@ -192,3 +192,42 @@ def test_classes_are_checked_and_collate_keeps_the_other_classes(one_file: tuple
     moved = batch.to("cpu").targets
     assert torch.equal(moved.other_flow, batch.targets.other_flow)
     assert collate([SampleBuilder(SMALL)(scenes[0])]).targets.other_flow is None
+
+
+def _assert_batches_equal(a: Batch, b: Batch) -> None:
+    assert a.scenario_ids == b.scenario_ids
+    for part in ("inputs", "targets"):
+        for name, value in vars(getattr(a, part)).items():
+            other = getattr(getattr(b, part), name)
+            assert (value is None) == (other is None), (part, name)
+            if value is not None:
+                assert value.dtype == other.dtype and torch.equal(value, other), (part, name)
+    for name in ("consumers", "records"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("data", ["womd", "random"])
+def test_a_batch_built_on_the_device_is_the_workers_samples_bit_for_bit(data: str, womd_dir: Path, tmp_path: Path):
+    """`data.build_on: device`: the workers only parse (`ParsedScenes`), and the scenes of a batch are built
+    together (`SampleBuilder.build`); inputs and targets of every class equal the samples built one by one in
+    the workers, at the paper's config, on the two golden WOMD records and on random scenes, through tagged
+    SceneShards and 2 DataLoader workers."""
+    if data == "womd":
+        paths = [str(womd_dir / name) for name in ("motion_data_one_example.tfrecord",
+                                                   "motion_data_one_scenario.tfrecord")]
+    else:
+        paths = [str(tmp_path / f"{i}.tfrecord") for i in range(2)]
+        for i, path in enumerate(paths):
+            write_scenes(path, [random_scene(seed) for seed in range(3 * i, 3 * i + 3)])
+    builder = SampleBuilder(FeatureConfig(), classes=ALL_CLASSES)
+
+    def batches(transform) -> list:
+        dataset = SceneShards(paths, transform, tagged=True)
+        dataset.prepare_for_workers(2)
+        return list(DataLoader(dataset, batch_size=4, num_workers=2, collate_fn=collate))
+
+    parsed = batches(None)
+    assert all(type(batch).__name__ == "ParsedScenes" for batch in parsed)
+    built = [builder.build(batch, "cpu") for batch in parsed]
+    for on_device, in_workers in zip(built, batches(builder), strict=True):
+        _assert_batches_equal(on_device, in_workers)

@@ -522,3 +522,21 @@ def test_a_fresh_run_refuses_an_earlier_runs_checkpoints_and_overwrite_replaces_
     assert _state(checkpoints / "last.ckpt")["global_step"] == 1
     assert not (checkpoints / "best.ckpt").is_file() or (checkpoints / "best.ckpt").read_bytes() != b"an earlier run's"
     assert [path.name for path in (run.run_dir / "csv").iterdir()] == ["version_0"]  # the old logs went first
+
+
+def test_build_on_device_trains_as_build_on_worker_and_resumes_exactly(tmp_path: Path, sim_dataset: Path):
+    """`data.build_on: device` (the workers only parse; the module builds each batch on its device) gives
+    bit for bit the training state of samples built in the workers, stopped mid-epoch and resumed too: the
+    same samples in the same order, the data position kept."""
+    random = ("data.num_workers=2", "model.overrides.drop_path=0.3")
+    worker = train(_config(tmp_path, sim_dataset, "worker", "trainer.max_steps=7", "data.build_on=worker", *random))
+    device = ("data.build_on=device", *random)
+    train(_config(tmp_path, sim_dataset, "device", "trainer.max_steps=5", *device))
+    train(_config(tmp_path, sim_dataset, "device", "trainer.max_steps=7", *device), resume=True)
+    _assert_same_training_state(_state(worker / "checkpoints" / "last.ckpt"),
+                                _state(tmp_path / "device" / "checkpoints" / "last.ckpt"))
+    assert _losses(worker) == _losses(tmp_path / "device")
+    _, _, data = build_trainer(_config(tmp_path, sim_dataset, "device", *device))
+    assert data.transform is None and data.device_builder is not None  # the workers only parse
+    with pytest.raises(ConfigError, match="build_on"):
+        _config(tmp_path, sim_dataset, "cached", "data.build_on=device", f"data.cache={tmp_path / 'cache'}")

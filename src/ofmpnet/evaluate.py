@@ -44,7 +44,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import EvaluationError
-from ofmpnet.inference import Predictor, is_model_name, load_model, no_scenes, predict_scenes, scene_bar
+from ofmpnet.inference import Loading, Predictor, is_model_name, load_model, no_scenes, predict_scenes, scene_bar
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
 from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import OccupancyFlowModel, feature_config_for
@@ -142,7 +142,7 @@ def _by_features(candidates: Sequence[_Candidate]) -> list[tuple[FeatureConfig, 
 
 def _score(
     group: Sequence[_Candidate], accumulators: Sequence[MetricsAccumulator], files: list[str],
-    features: FeatureConfig, scenario_ids: frozenset[str] | None, batch_size: int, num_workers: int, progress: bool,
+    features: FeatureConfig, scenario_ids: frozenset[str] | None, loading: Loading, progress: bool,
 ) -> set[str]:
     """Scores each selected scene of `files` with every model of `group` into its accumulator; returns
     the scenario ids scored (by every rank)."""
@@ -150,8 +150,7 @@ def _score(
     description = ", ".join(candidate.name for candidate in group)
     with scene_bar(description, scenario_ids, progress=progress) as bar:
         for batch, predictions in predict_scenes([candidate.predictor for candidate in group], files, features,
-                                                 scenario_ids=scenario_ids, batch_size=batch_size,
-                                                 num_workers=num_workers, bar=bar):
+                                                 scenario_ids=scenario_ids, loading=loading, bar=bar):
             truth = batch.targets.truth_grids()
             for accumulator, prediction in zip(accumulators, predictions):
                 accumulator.update(truth, prediction)
@@ -187,10 +186,11 @@ def evaluate_models(
     device: torch.device | str = "cpu",
     precision: str = "fp32",
     progress: bool = False,
+    build_on: str = "auto",
 ) -> list[dict[str, Any]]:
     """One result row (see the module doc) per source, in the order given: the metrics of each model over
     the scenes of `data` (record paths or globs), only those in `scenario_ids` when given, predicted at
-    `precision` (`inference.Predictor`).
+    `precision` (`inference.Predictor`), the samples built as `build_on` says (`samples.BUILD_ON`).
 
     `sources` are registered model names (built at `preset`; by default the preset of the checkpoints' task,
     or of `config`, else paper) or checkpoint paths; `names` override the rows' names, one per source.
@@ -198,6 +198,7 @@ def evaluate_models(
     file, unreadable checkpoints, a task mismatch (`config` against the models, or between them) and an empty
     selection; listed scenario ids missing from the data are a warning.
     """
+    loading = Loading(batch_size, num_workers, build_on)
     if not sources:
         raise EvaluationError("nothing to evaluate: give at least one model or checkpoint")
     if names is not None and len(names) != len(sources):
@@ -221,7 +222,7 @@ def evaluate_models(
     accumulators = [MetricsAccumulator(task, device=device) for _ in candidates]
     for number, (features, members) in enumerate(_by_features(candidates)):
         seen = _score([candidates[i] for i in members], [accumulators[i] for i in members], files, features,
-                      scenario_ids, batch_size, num_workers, progress)
+                      scenario_ids, loading, progress)
         if number == 0:  # every pass reads the same scenes
             _report_selection(seen, files, scenario_ids)
     return [_result_row(candidate, accumulator) for candidate, accumulator in zip(candidates, accumulators)]

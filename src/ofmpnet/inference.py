@@ -14,6 +14,7 @@ it is read with `torch.load(weights_only=True)` only (`checkpoint.read_checkpoin
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 import reprlib
@@ -34,7 +35,7 @@ from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import CheckpointError, ConfigError, NoScenesError, WorkerError
 from ofmpnet.model_inputs import FeatureConfig, ModelInputs, vehicle_output
 from ofmpnet.models.base import OccupancyFlowModel
-from ofmpnet.samples import Batch, SampleBuilder, collate
+from ofmpnet.samples import BUILD_ON, Batch, SampleBuilder, builds_on_device, collate
 
 STATE_PREFIX = "model."  # the LightningModule's attribute that holds the model
 
@@ -210,15 +211,34 @@ def sample_batches(
     rank: int = 0,
     world_size: int = 1,
     tagged: bool = False,
+    device: torch.device | str | None = None,
 ) -> Iterator[Batch]:
-    """Batches of every scene of `data` (record paths or globs) in file order, built at `config` in
-    `num_workers` DataLoader workers; only the scenes in `scenario_ids` when given; with `world_size` > 1,
-    this rank's share (`SceneShards`' split); `tagged`: with their `consumers` and `records` (where each
-    scene's record is). Corrupt records are skipped and counted (logged by `SceneShards`)."""
+    """Batches of every scene of `data` (record paths or globs) in file order, built at `config`: in
+    `num_workers` DataLoader workers, or with a `device` on it, a batch at a time, the workers only parsing
+    (`samples.BUILD_ON`); only the scenes in `scenario_ids` when given; with `world_size` > 1, this rank's
+    share (`SceneShards`' split); `tagged`: with their `consumers` and `records` (where each scene's record
+    is). Corrupt records are skipped and counted (logged by `SceneShards`)."""
     builder = SampleBuilder(config, with_targets=with_targets)
-    dataset = SceneShards(data, builder, rank=rank, world_size=world_size, scenario_ids=scenario_ids, tagged=tagged)
+    dataset = SceneShards(data, builder if device is None else None, rank=rank, world_size=world_size,
+                          scenario_ids=scenario_ids, tagged=tagged)
     dataset.prepare_for_workers(num_workers)
-    yield from DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)
+    for batch in DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate):
+        yield batch if device is None else builder.build(batch, device)
+
+
+@dataclasses.dataclass(frozen=True)
+class Loading:
+    """How a prediction loop loads its scenes: `batch_size` scenes a batch, `num_workers` DataLoader workers,
+    and where the samples are built (`build_on`, `samples.BUILD_ON`: in the workers, or on the model's
+    device a batch at a time)."""
+
+    batch_size: int = 4
+    num_workers: int = 0
+    build_on: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.build_on not in BUILD_ON:
+            raise ConfigError(f"build_on must be one of {', '.join(BUILD_ON)}, not {self.build_on!r}")
 
 
 def predict_scenes(
@@ -227,21 +247,22 @@ def predict_scenes(
     config: FeatureConfig,
     *,
     scenario_ids: frozenset[str] | None = None,
-    batch_size: int = 4,
-    num_workers: int = 0,
+    loading: Loading = Loading(),
     with_targets: bool = True,
     tagged: bool = False,
     bar: tqdm | None = None,
     shard: bool = True,
 ) -> Iterator[tuple[Batch, list[dict[str, torch.Tensor]]]]:
     """The one prediction loop (of evaluate, predict and visualize): `sample_batches` of `data` built at
-    `config`, with `shard` this process's share where torch.distributed is initialised (else every scene),
-    each batch with every predictor's predictions (`predict`); each batch's scenes are counted on `bar` once
-    the caller has taken it."""
+    `config` as `loading` says (in the loader workers, or on the first predictor's device), with `shard` this
+    process's share where torch.distributed is initialised (else every scene), each batch with every
+    predictor's predictions (`predict`); each batch's scenes are counted on `bar` once the caller has taken
+    it."""
     rank, world_size = rank_and_world_size() if shard else (0, 1)
-    for batch in sample_batches(data, config, batch_size=batch_size, num_workers=num_workers,
+    device = predictors[0].device if builds_on_device(loading.build_on, predictors[0].device) else None
+    for batch in sample_batches(data, config, batch_size=loading.batch_size, num_workers=loading.num_workers,
                                 scenario_ids=scenario_ids, with_targets=with_targets, rank=rank,
-                                world_size=world_size, tagged=tagged):
+                                world_size=world_size, tagged=tagged, device=device):
         yield batch, [predict(predictor, batch.inputs) for predictor in predictors]
         if bar is not None:
             bar.update(len(batch.scenario_ids))

@@ -35,6 +35,7 @@ from ofmpnet.errors import ConfigError
 from ofmpnet.losses import LossConfig
 from ofmpnet.metrics import METRIC_NAMES
 from ofmpnet.models.base import PRESETS
+from ofmpnet.samples import BUILD_ON, builds_on_device
 from ofmpnet.task import FieldError, check_fields, config_from_mapping, one_of, within
 
 _MONITOR = "vehicles_flow_warped_occupancy_auc"
@@ -100,6 +101,19 @@ class DataSection(_Section):
     val_scenes: int | None = within(1, 10**8, default=None)
     pin_memory: bool = True
     cache: str | None = None  # folder of built samples (`SampleCache`), for CPUs that cannot keep up; off by default
+    # where samples are built (`samples.BUILD_ON`): "worker"; "device", the workers only parse and the training
+    # step's device builds each batch; "auto", device on a GPU unless `cache` is set
+    build_on: str = one_of(BUILD_ON, default="auto")
+
+    def check(self) -> None:
+        super().check()
+        if self.build_on == "device" and self.cache is not None:
+            raise FieldError("build_on", "worker or auto where data.cache is set (the cache holds samples that the "
+                                         "workers built)", self.build_on)
+
+    def builds_on_device(self, accelerator: str) -> bool:
+        """Whether this run's samples are built on the training device (`accelerator`: Lightning's, resolved)."""
+        return self.cache is None and builds_on_device(self.build_on, "cuda" if accelerator == "gpu" else "cpu")
 
     def device_batch_size(self, world_size: int, validation: bool = False) -> int:
         """The training (or `validation`) batch of one process among `world_size`: the configured batch, or

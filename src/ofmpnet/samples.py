@@ -118,11 +118,11 @@ class Targets(TensorFields):
 
 
 def build_targets(scenes: Scene | Sequence[Scene], task: TaskConfig,
-                  classes: Sequence[str] = VEHICLES_ONLY) -> Targets:
+                  classes: Sequence[str] = VEHICLES_ONLY, device: torch.device | str | None = None) -> Targets:
     """The Targets of a batch of scenes at `task` for `classes` (vehicles first): Waymo's waypoint grids,
-    rendered once; only the classes asked for are rendered."""
+    rendered once on `device` (CPU by default); only the classes asked for are rendered."""
     keys = [key for agents in check_output_classes(classes) for key in waypoint_keys(agents).values()]
-    return Targets.from_grids(build_grids(scenes, task, keys=keys), classes=classes)
+    return Targets.from_grids(build_grids(scenes, task, keys=keys, device=device), classes=classes)
 
 
 @dataclasses.dataclass
@@ -158,25 +158,68 @@ class Batch:
 
 
 def build_sample(scenes: Scene | Sequence[Scene], config: FeatureConfig, with_targets: bool = True,
-                 classes: Sequence[str] = VEHICLES_ONLY) -> Batch:
-    """The Batch of some scenes at `config`: the model inputs and, `with_targets`, the training targets of
-    `classes` (a model's `output_classes`)."""
+                 classes: Sequence[str] = VEHICLES_ONLY, device: torch.device | str | None = None) -> Batch:
+    """The Batch of some scenes at `config`, built together on `device` (CPU by default): the model inputs
+    and, `with_targets`, the training targets of `classes` (a model's `output_classes`). A batch of scenes
+    built together equals their samples built one by one and collated, bit for bit on the CPU
+    (`tests/test_samples.py`)."""
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
     return Batch(
         scenario_ids=[scene.scenario_id for scene in scenes],
-        inputs=build_inputs(scenes, config),
-        targets=build_targets(scenes, config.task, classes) if with_targets else None,
+        inputs=build_inputs(scenes, config, device),
+        targets=build_targets(scenes, config.task, classes, device) if with_targets else None,
     )
 
 
-def collate(items: Sequence[Batch | Tagged]) -> Batch:
-    """DataLoader's `collate_fn`: Batches (or the `Tagged` Batches of a tagged SceneShards, whose
-    consumers and record positions are kept) joined into one."""
+# Where samples are built (`data.build_on`, `--build-on`): in the DataLoader workers, one scene at a time
+# (`SampleBuilder` as the SceneShards transform), or where the model runs, a batch at a time (the workers
+# only parse: `ParsedScenes`, then `SampleBuilder.build`); "auto" is "device" on a GPU, else "worker".
+BUILD_ON = ("auto", "worker", "device")
+
+
+def builds_on_device(build_on: str, device: torch.device | str) -> bool:
+    """Whether samples for a model on `device` are built there (`BUILD_ON`)."""
+    if build_on not in BUILD_ON:
+        raise ValueError(f"build_on must be one of {', '.join(BUILD_ON)}, not {build_on!r}")
+    return build_on == "device" or (build_on == "auto" and torch.device(device).type == "cuda")
+
+
+@dataclasses.dataclass
+class ParsedScenes:
+    """Parsed scenes on their way from the DataLoader workers to the device that builds their samples
+    (`SampleBuilder.build`): what `collate` makes of raw Scenes. `consumers` and `records` as `Batch`'s. It
+    moves nowhere itself (`to` and `pin_memory` give it back): its arrays go to the device as the build
+    stacks them."""
+
+    scenes: list[Scene]
+    consumers: torch.Tensor | None = None
+    records: torch.Tensor | None = None
+
+    @property
+    def scenario_ids(self) -> list[str]:
+        return [scene.scenario_id for scene in self.scenes]
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> ParsedScenes:
+        return self
+
+    def pin_memory(self) -> ParsedScenes:
+        return self
+
+
+def collate(items: Sequence[Batch | Scene | Tagged]) -> Batch | ParsedScenes:
+    """DataLoader's `collate_fn`: Batches joined into one, or raw Scenes (a SceneShards without a transform)
+    into `ParsedScenes`; the `Tagged` items of a tagged SceneShards keep their consumers and record
+    positions."""
     consumers = records = None
     if isinstance(items[0], Tagged):
         consumers = torch.tensor([item.consumer for item in items], dtype=torch.int64)
         records = torch.tensor([(item.file, item.record) for item in items], dtype=torch.int64)
         items = [item.item for item in items]
+    if isinstance(items[0], Scene):
+        return ParsedScenes(list(items), consumers, records)
     targets = [batch.targets for batch in items]
     return Batch(
         scenario_ids=[scenario_id for batch in items for scenario_id in batch.scenario_ids],
@@ -202,6 +245,12 @@ class SampleBuilder:
 
     def __call__(self, scene: Scene) -> Batch:
         return build_sample(scene, self.config, self.with_targets, self.classes)
+
+    def build(self, parsed: ParsedScenes, device: torch.device | str | None = None) -> Batch:
+        """The Batch of parsed scenes, built together on `device` (what `data.build_on: device` runs where the
+        model is), with their consumers and record positions."""
+        batch = build_sample(parsed.scenes, self.config, self.with_targets, self.classes, device)
+        return dataclasses.replace(batch, consumers=parsed.consumers, records=parsed.records)
 
 
 # Fields `SampleCache` bit-packs (0/1 values); the others stay float32. zlib then shrinks the mostly-zero

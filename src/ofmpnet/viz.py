@@ -46,7 +46,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.data.scene import STEP_SECONDS
 from ofmpnet.errors import ConfigError
-from ofmpnet.inference import Predictor, is_model_name, load_model, no_scenes, predict_scenes, scene_bar
+from ofmpnet.inference import Loading, Predictor, is_model_name, load_model, no_scenes, predict_scenes, scene_bar
 from ofmpnet.losses import grounded_occupancy
 from ofmpnet.metrics import METRICS, MetricsAccumulator
 from ofmpnet.model_inputs import ROAD_MAP_CHANNELS, FeatureConfig
@@ -463,10 +463,11 @@ def scene_views(items: Batch, truth: Mapping[str, torch.Tensor], pred: Mapping[s
 def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike, *, scenes: int = 8,
               preset: str = "paper", scenario_ids: frozenset[str] | None = None, scale: int | None = None,
               device: torch.device | str = "cpu", precision: str = "fp32",
-              progress: bool = True) -> tuple[Path, list[str]]:
+              progress: bool = True, build_on: str = "auto") -> tuple[Path, list[str]]:
     """Frames, GIFs and `index.html` under `out` for the first `scenes` scenes of `data` (those in
-    `scenario_ids` when given), predicted by `source` (a registered model at `preset`, or a checkpoint);
-    returns the index page's path and the scenario ids shown."""
+    `scenario_ids` when given), predicted by `source` (a registered model at `preset`, or a checkpoint), the
+    samples built as `build_on` says (`samples.BUILD_ON`); returns the index page's path and the scenario ids
+    shown."""
     if scenes < 1:
         raise ConfigError(f"scenes must be at least 1, not {scenes}")
     patterns = [data] if isinstance(data, (str, os.PathLike)) else list(data)
@@ -481,8 +482,8 @@ def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike,
     with scene_bar("visualize", total=scenes, progress=progress) as bar:
         # Every process shows the same first scenes: one that a process group holds (after DDP training, say)
         # does not split them.
-        for items, (pred,) in predict_scenes([predictor], files, config, batch_size=min(scenes, 4),
-                                             scenario_ids=scenario_ids, shard=False):
+        for items, (pred,) in predict_scenes([predictor], files, config, scenario_ids=scenario_ids,
+                                             loading=Loading(min(scenes, 4), build_on=build_on), shard=False):
             truth = items.targets.truth_grids()
             for view in itertools.islice(scene_views(items, truth, pred, config), scenes - len(rows)):
                 write_scene(out, view, config.task, scale, label)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ofmpnet.commands.options import (
+    add_build_on,
     add_data,
     add_model_source,
     add_runtime,
@@ -29,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_scenario_ids(parser, "evaluate only the scenarios listed in FILE")
     parser.add_argument("--out", metavar="DIR", help="also write DIR/metrics.json and DIR/metrics.md")
     add_runtime(parser)
+    add_build_on(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
             args.sources, args.data, names=args.names, config=args.task, preset=args.preset,
             scenario_ids=args.scenario_ids,
             batch_size=args.batch_size, num_workers=args.workers, device=device, precision=args.precision,
-            progress=not args.quiet and first,
+            progress=not args.quiet and first, build_on=args.build_on,
         )
         if first:
             print(format_report(rows))

@@ -19,6 +19,7 @@ from ofmpnet.distributed import local_rank, torchrun_world_size
 from ofmpnet.errors import OfmpnetError, UsageError
 from ofmpnet.inference import PRECISIONS, is_model_name, read_scenario_ids
 from ofmpnet.models.registry import PRESETS
+from ofmpnet.samples import BUILD_ON
 
 AUTO_DEVICE = "auto"
 
@@ -140,6 +141,13 @@ def add_runtime(parser: argparse.ArgumentParser, *, batches: bool = True) -> Non
         parser.add_argument("--batch-size", type=positive_int, default=4, help="scenes per batch (default: 4)")
         parser.add_argument("--workers", type=count, default=0, help="DataLoader worker processes (default: 0)")
     add_quiet(parser)
+
+
+def add_build_on(parser: argparse.ArgumentParser) -> None:
+    """`--build-on`: where a model's samples are built (`samples.BUILD_ON`)."""
+    parser.add_argument("--build-on", choices=BUILD_ON, default="auto",
+                        help="where samples are built: in the loader workers, or on the device a batch at a time, "
+                             "the workers only parsing (default: auto, device on a GPU)")
 
 
 def add_quiet(parser: argparse.ArgumentParser) -> None:

@@ -7,6 +7,7 @@ import argparse
 import json
 
 from ofmpnet.commands.options import (
+    add_build_on,
     add_data,
     add_model_source,
     add_runtime,
@@ -49,6 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-any-task", action="store_true",
                         help="write models of grids other than the challenge's (for tests; the server rejects them)")
     add_runtime(parser)
+    add_build_on(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         summary = write_submission(model, args.data, args.out, metadata, scenario_ids=args.scenario_ids,
                                    batch_size=args.batch_size, num_workers=args.workers,
                                    allow_any_task=args.allow_any_task, precision=args.precision,
-                                   progress=not args.quiet and first)
+                                   progress=not args.quiet and first, build_on=args.build_on)
         if first:
             if args.archive:
                 pack_submission(args.out, args.archive)

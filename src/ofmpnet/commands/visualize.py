@@ -6,6 +6,7 @@ import argparse
 import json
 
 from ofmpnet.commands.options import (
+    add_build_on,
     add_data,
     add_model_source,
     add_runtime,
@@ -29,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scale", type=positive_int,
                         help="pixels per grid cell (default: panels about 384 pixels wide)")
     add_runtime(parser, batches=False)
+    add_build_on(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,6 +39,6 @@ def run(args: argparse.Namespace) -> int:
                              preset=args.preset,
                              scenario_ids=args.scenario_ids,
                              scale=args.scale, device=device_of(args), precision=args.precision,
-                             progress=not args.quiet)
+                             progress=not args.quiet, build_on=args.build_on)
     print(json.dumps({"scenes": len(shown), "out": str(index.parent), "index": str(index)}))
     return 0

@@ -16,7 +16,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import expand_paths
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import OfmpnetError, SubmissionError
-from ofmpnet.inference import Predictor, no_scenes, predict_scenes, scene_bar
+from ofmpnet.inference import Loading, Predictor, no_scenes, predict_scenes, scene_bar
 from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.protos import occupancy_flow_submission_pb2 as submission_pb2
@@ -40,6 +40,7 @@ def write_submission(
     allow_any_task: bool = False,
     precision: str = "fp32",
     progress: bool = False,
+    build_on: str = "auto",
 ) -> dict[str, Any]:
     """Writes OUT/`shard_name(i, K)` for the i-th of the K sorted input files (paths or globs): `metadata`
     plus the model's predictions of its scenes (only those in `scenario_ids` when given), in the file's
@@ -51,6 +52,7 @@ def write_submission(
     (`SceneShards`' split) and the first gathers them, file by file, and writes the shards one process
     would write; every rank returns the same summary and raises the same errors."""
     _check_task(model.feature_config.task, allow_any_task)
+    loading = Loading(batch_size, num_workers, build_on)
     files = sorted(set(expand_paths(data)))
     predictor = Predictor(model, precision)
     out = Path(out)
@@ -61,7 +63,7 @@ def write_submission(
     with scene_bar("predict", scenario_ids, progress=progress) as bar:
         for path, name in zip(files, names):
             predictions, ids = _predict_file_on_every_rank(predictor, path, model.feature_config, scenario_ids,
-                                                           batch_size, num_workers, bar)
+                                                           loading, bar)
             found.update(ids)
             written += len(ids)
             if rank_and_world_size()[0] == 0:
@@ -98,14 +100,14 @@ def _refuse_stale_shards(out: Path, names: Sequence[str]) -> None:
 
 
 def _predict_file_on_every_rank(predictor: Predictor, path: str, features: FeatureConfig,
-                                scenario_ids: frozenset[str] | None, batch_size: int, num_workers: int,
+                                scenario_ids: frozenset[str] | None, loading: Loading,
                                 bar: tqdm) -> tuple[_Predictions, list[str]]:
     """One file's predictions (all ranks' on the first, none on the others) and, on every rank, all their
     scenario ids; an error of any rank is raised on every rank."""
     failure: OfmpnetError | None = None
     predictions: _Predictions = []
     try:
-        predictions = _predict_file(predictor, path, features, scenario_ids, batch_size, num_workers, bar)
+        predictions = _predict_file(predictor, path, features, scenario_ids, loading, bar)
     except OfmpnetError as error:  # raised below, on every rank
         failure = error
     ids = [prediction.scenario_id for _, prediction in predictions]
@@ -134,13 +136,12 @@ def _stale_shards(out: Path, names: Sequence[str]) -> list[str]:
 
 
 def _predict_file(predictor: Predictor, path: str, features: FeatureConfig, scenario_ids: frozenset[str] | None,
-                  batch_size: int, num_workers: int, bar: tqdm) -> _Predictions:
+                  loading: Loading, bar: tqdm) -> _Predictions:
     """This rank's share of the (selected) scenes of one file, predicted and encoded, with their record
     indices."""
     predictions: _Predictions = []
     for batch, (predicted,) in predict_scenes([predictor], path, features, scenario_ids=scenario_ids,
-                                              batch_size=batch_size, num_workers=num_workers, with_targets=False,
-                                              tagged=True, bar=bar):
+                                              loading=loading, with_targets=False, tagged=True, bar=bar):
         grids = {key: value.cpu().numpy() for key, value in predicted.items()}
         for j, scenario_id in enumerate(batch.scenario_ids):
             predictions.append((int(batch.records[j, 1]),

@@ -16,7 +16,7 @@ from ofmpnet.data.shards import SceneShards
 from ofmpnet.distributed import collective_device, rank_and_world_size
 from ofmpnet.errors import ConfigError
 from ofmpnet.run_config import RunConfig
-from ofmpnet.samples import Batch, SampleBuilder, SampleCache, collate
+from ofmpnet.samples import Batch, ParsedScenes, SampleBuilder, SampleCache, collate
 
 
 class ShardLoader(DataLoader):
@@ -95,27 +95,39 @@ class DataPosition(Callback):
 
 
 class ShardDataModule(L.LightningDataModule):
-    """Training and validation loaders over the config's record shards, built at the model's inputs."""
+    """Training and validation loaders over the config's record shards: samples built at the model's inputs
+    by `transform` in the workers; or, with `device_builder` (and no transform), the workers only parse and
+    each batch of scenes (`samples.ParsedScenes`) is built on the training device once it is there."""
 
-    def __init__(self, run: RunConfig, builder: SampleBuilder | SampleCache) -> None:
+    def __init__(self, run: RunConfig, transform: SampleBuilder | SampleCache | None,
+                 device_builder: SampleBuilder | None = None) -> None:
         super().__init__()
+        if (transform is None) == (device_builder is None):
+            raise ValueError("give a transform (samples built in the workers) or a device_builder, not both")
         self.run = run
-        self.builder = builder
+        self.transform = transform
+        self.device_builder = device_builder
         self.position = DataPosition(run.data.num_workers)
 
     def train_dataloader(self) -> ShardLoader:
         section = self.run.data
-        dataset = SceneShards(section.train_paths(), self.builder, shuffle=True, shuffle_buffer=section.shuffle_buffer,
-                              seed=self.run.seed, rank=self.trainer.global_rank, world_size=self.trainer.world_size,
-                              tagged=True)
+        dataset = SceneShards(section.train_paths(), self.transform, shuffle=True,
+                              shuffle_buffer=section.shuffle_buffer, seed=self.run.seed,
+                              rank=self.trainer.global_rank, world_size=self.trainer.world_size, tagged=True)
         batch_size = section.device_batch_size(self.trainer.world_size)
         self.position.attach(dataset, self.trainer.current_epoch, batch_size)
         return ShardLoader(dataset, batch_size, section.num_workers,
                            section.pin_memory and torch.cuda.is_available())
 
+    def on_after_batch_transfer(self, batch: Batch | ParsedScenes, dataloader_idx: int) -> Batch:
+        """Parsed scenes become their Batch here, on the training device, a batch at a time."""
+        if isinstance(batch, ParsedScenes):
+            return self.device_builder.build(batch, self.trainer.strategy.root_device)
+        return batch
+
     def val_dataloader(self) -> ShardLoader:
         section = self.run.data
-        dataset = SceneShards(section.val_paths(), self.builder, rank=self.trainer.global_rank,
+        dataset = SceneShards(section.val_paths(), self.transform, rank=self.trainer.global_rank,
                               world_size=self.trainer.world_size, tagged=True)
         workers = min(section.num_workers, len(dataset.files))
         return ShardLoader(dataset, section.device_batch_size(self.trainer.world_size, validation=True), workers,

@@ -107,10 +107,13 @@ def build_trainer(run: RunConfig, *, max_time: str | None = None, max_steps: int
     val_batch_size = _validation_batch_size(run, world_size)
     L.seed_everything(run.seed, workers=True, verbose=False)
     module = OccupancyFlowModule(run.to_dict())
-    builder = SampleBuilder(module.model.feature_config, classes=module.model.output_classes)
-    data = ShardDataModule(run, builder if run.data.cache is None else SampleCache(builder, run.data.cache))
-    callbacks = _callbacks(section, run.run_dir / "checkpoints", data.position)
     accelerator, precision = _hardware(section.accelerator, section.precision)
+    builder = SampleBuilder(module.model.feature_config, classes=module.model.output_classes)
+    if run.data.builds_on_device(accelerator):  # the workers only parse; each batch is built on the device
+        data = ShardDataModule(run, None, device_builder=builder)
+    else:
+        data = ShardDataModule(run, builder if run.data.cache is None else SampleCache(builder, run.data.cache))
+    callbacks = _callbacks(section, run.run_dir / "checkpoints", data.position)
     distributed = world_size > 1
     if distributed and section.sync_batchnorm and accelerator == "cpu":
         _refuse_cpu_sync_batchnorm(run, module)
