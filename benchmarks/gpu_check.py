@@ -10,7 +10,10 @@ Prints one JSON object:
   (bf16 autocast, the loss in float32, clipping, NAdam: `benchmarks/train.py`'s step) fits in memory;
 - "train_step": at that batch, samples/s with `torch.compile` off and on;
 - "data_pipeline": one DataLoader worker's samples/s at the preset (`benchmarks/train.py`'s pass), and
-  "workers_per_gpu", how many such workers feed the fastest of those steps.
+  "workers_per_gpu", how many such workers feed the fastest of those steps;
+- "device_build" (`data.build_on: device`): a worker's parse alone (records/s), the device's build of whole
+  batches (samples/s at batches of 8 and `--scenes`, with their peak memory), and "parse_workers_per_gpu",
+  how many parsing workers feed the fastest step, so that one sees whether the loader still limits it.
 Probing stops once `--budget` seconds have passed, and says so. On a machine without CUDA it prints
 {"cuda": false, "reason": ...} and exits 0 at once, so that the script can sit in CPU-only CI. `--device cpu`
 runs the same probing on the CPU (bf16 autocast there), so that the script is tested where no GPU is.
@@ -30,10 +33,13 @@ from pathlib import Path
 import torch
 from train import machine, measure_training, pipeline_pass  # benchmarks/train.py, this script's neighbour
 
+from ofmpnet.data import TFRecordReader, parse_scene
+from ofmpnet.data.io import expand_paths
 from ofmpnet.data.womd import split_glob
 from ofmpnet.models.base import feature_config_for
-from ofmpnet.samples import Batch, collate
+from ofmpnet.samples import Batch, ParsedScenes, SampleBuilder, collate
 from ofmpnet.sim.writer import write_dataset
+from ofmpnet.timing import best_seconds
 
 REPO = Path(__file__).resolve().parents[1]
 CUDA_TESTS = ("tests/test_grids.py::test_gpu_grids_equal_cpu_grids", "tests/test_metrics.py::test_cuda_matches_cpu")
@@ -80,6 +86,8 @@ def main() -> None:
         write_dataset(out, seed=0, num_scenes=args.scenes, splits=["training"])
         samples, pipeline = pipeline_pass(split_glob(out, "training"),
                                           feature_config_for(args.preset))
+        report["device_build"] = device_build(split_glob(out, "training"), feature_config_for(args.preset), device,
+                                              sorted({min(8, args.scenes), args.scenes}))
     report["data_pipeline"] = pipeline
 
     def measure(batch_size: int, compiled: bool) -> dict[str, float]:
@@ -114,9 +122,33 @@ def main() -> None:
     rates = [timing["samples_per_second"] for timing in timings.values() if "samples_per_second" in timing]
     if rates:
         report["workers_per_gpu"] = math.ceil(max(rates) / pipeline["samples_per_second_per_worker"])
+        report["parse_workers_per_gpu"] = math.ceil(max(rates) / report["device_build"]["parse_records_per_second"])
     report["stopped"] = stopped
     report["seconds"] = round(time.monotonic() - started, 1)
     print(json.dumps(report, indent=2))
+
+
+def device_build(pattern: str, config, device: torch.device, batch_sizes: list[int]) -> dict[str, object]:
+    """The two halves of `data.build_on: device`: a worker's parse (records/s, one thread), and the device's
+    build of whole batches (samples/s and peak memory per batch size, the best of 3 after a warm-up)."""
+    payloads = []
+    for path in expand_paths(pattern):
+        with TFRecordReader(path) as records:
+            payloads += [record.data for record in records]
+    start = time.perf_counter()
+    scenes = [parse_scene(payload) for payload in payloads]
+    parse_seconds = (time.perf_counter() - start) / len(payloads)
+    builder = SampleBuilder(config)
+    batches = {}
+    for size in batch_sizes:
+        parsed = ParsedScenes(scenes[:size])
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        seconds = best_seconds(lambda parsed=parsed: builder.build(parsed, device), repeat=3, device=device)
+        batches[str(size)] = {"samples_per_second": size / seconds,
+                              "peak_memory_mb": torch.cuda.max_memory_allocated(device) / 2**20
+                              if device.type == "cuda" else None}
+    return {"parse_records_per_second": 1 / parse_seconds, "batches": batches}
 
 
 if __name__ == "__main__":

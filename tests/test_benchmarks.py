@@ -36,3 +36,5 @@ def test_gpu_check_probing_dry_run_on_the_cpu():
     assert report["train_step"]["compile_off"]["samples_per_second"] > 0
     assert report["workers_per_gpu"] >= 1
     assert report["data_pipeline"]["output_grid"] == [128, 128]  # the small preset's
+    assert report["device_build"]["parse_records_per_second"] > 0 and report["parse_workers_per_gpu"] >= 1
+    assert report["device_build"]["batches"]["2"]["samples_per_second"] > 0  # the device's half, batches of 2

@@ -3,6 +3,7 @@ to `SceneShards`, collated, pinned and cached bit for bit, on simulated and real
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import torch
 from torch.utils.data import DataLoader
 from torch.utils.data._utils.pin_memory import pin_memory
 
+from ofmpnet import samples
 from ofmpnet.data import SceneShards, read_scenes, write_scenes
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import TYPE_VEHICLE
@@ -134,6 +136,14 @@ def test_sample_cache_reads_back_bit_for_bit_and_rebuilds_bad_entries(
         assert _tensors(original).keys() == _tensors(copy).keys()
         for name, value in _tensors(original).items():
             assert torch.equal(value, getattr(copy, name)) and value.dtype == getattr(copy, name).dtype, name
+            if value.is_floating_point():  # bit for bit: the sign of a zero too
+                assert torch.equal(value.view(torch.int32), getattr(copy, name).view(torch.int32)), name
+    signed = built.targets.flow.clone()
+    signed.view(-1)[:2] = torch.tensor([-0.0, 0.1])
+    signed_sample = Batch(built.scenario_ids, built.inputs, dataclasses.replace(built.targets, flow=signed))
+    np.savez_compressed(tmp_path / "signed.npz", **samples._encode_sample(signed_sample))
+    back = samples._decode_sample(tmp_path / "signed.npz", "signed").targets.flow.view(-1)
+    assert back[0].item() == 0 and torch.signbit(back[0]) and back[1].item() == np.float32(0.1)
 
     entry.write_bytes(b"not an npz")
     with caplog.at_level("WARNING"):

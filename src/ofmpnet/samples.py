@@ -247,16 +247,23 @@ class SampleBuilder:
         return build_sample(scene, self.config, self.with_targets, self.classes)
 
     def build(self, parsed: ParsedScenes, device: torch.device | str | None = None) -> Batch:
-        """The Batch of parsed scenes, built together on `device` (what `data.build_on: device` runs where the
-        model is), with their consumers and record positions."""
-        batch = build_sample(parsed.scenes, self.config, self.with_targets, self.classes, device)
+        """The Batch of parsed scenes, built on `device` (what `data.build_on: device` runs where the model is),
+        with their consumers and record positions: on an accelerator all together, on the CPU scene by scene
+        and joined, where one scene's grids stay in the caches (the whole batch at once, memory-bound, took
+        twice as long a sample at 32 scenes: benchmarks/data_pipeline.py). The same samples either way."""
+        if torch.device(device or "cpu").type == "cpu":
+            batch = collate([build_sample(scene, self.config, self.with_targets, self.classes)
+                             for scene in parsed.scenes])
+        else:
+            batch = build_sample(parsed.scenes, self.config, self.with_targets, self.classes, device)
         return dataclasses.replace(batch, consumers=parsed.consumers, records=parsed.records)
 
 
-# Fields `SampleCache` bit-packs (0/1 values); the others stay float32. zlib then shrinks the mostly-zero
-# flows far below float16 or int8 (which would not be exact: flows have fractional cells): a challenge-config
-# sample of a simulated scene is 34-47 KB against 42 MB of float32, and reads back bit for bit in ~10 ms.
-_CACHE_FORMAT = 4  # 4: the other classes' targets, when asked for
+# Fields `SampleCache` bit-packs (0/1 values); the others, mostly-zero flows, are stored sparse: the flat
+# indices of their non-zero float32 bit patterns (so -0.0 survives) and those values, exact where float16
+# or int8 would not be (flows have fractional cells). zlib then shrinks both; reading a sample back is
+# unzipping small arrays and one scatter, not inflating megabytes of zeros (README, "The sample cache").
+_CACHE_FORMAT = 5  # 4: the other classes' targets, when asked for; 5: sparse floats
 _PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "agent_valid", "observed", "occluded",
                             "flow_origin", "other_observed", "other_occluded", "other_flow_origin"})
 
@@ -315,7 +322,10 @@ def _encode_sample(sample: Batch) -> dict[str, np.ndarray]:
                     raise ValueError(f"cannot cache {field.name}: it holds values other than 0 and 1")
                 arrays[field.name] = np.packbits(array.astype(bool), axis=None)
             else:
-                arrays[field.name] = array.astype(np.float32)
+                flat = array.astype(np.float32).reshape(-1)
+                index = np.flatnonzero(flat.view(np.uint32))
+                arrays[f"{field.name}.index"] = index.astype(np.int32 if flat.size < 2**31 else np.int64)
+                arrays[f"{field.name}.values"] = flat[index]
     return arrays
 
 
@@ -323,14 +333,16 @@ def _decode_sample(path: Path, scenario_id: str) -> Batch:
     with np.load(path) as arrays:
         def tensor(name: str) -> torch.Tensor:
             shape = tuple(arrays[f"{name}.shape"])
-            array = arrays[name]
             if name in _PACKED_FIELDS:
-                array = np.unpackbits(array, count=int(np.prod(shape))).reshape(shape)
-            dtype = torch.bool if name == "agent_valid" else torch.float32
-            return torch.from_numpy(array.astype(np.float32).reshape(shape)).to(dtype)
+                bits = torch.from_numpy(np.unpackbits(arrays[name], count=int(np.prod(shape))).reshape(shape))
+                return bits.to(torch.bool if name == "agent_valid" else torch.float32)
+            values = torch.zeros(int(np.prod(shape)), dtype=torch.float32)
+            index = torch.from_numpy(arrays[f"{name}.index"].astype(np.int64))
+            values[index] = torch.from_numpy(arrays[f"{name}.values"])
+            return values.view(shape)
 
         def build(cls: type[TensorFields]) -> TensorFields:
             return cls(**{field.name: tensor(field.name) for field in dataclasses.fields(cls)
-                          if field.name in arrays or field.default is dataclasses.MISSING})
+                          if f"{field.name}.shape" in arrays or field.default is dataclasses.MISSING})
 
         return Batch([scenario_id], build(ModelInputs), build(Targets))
