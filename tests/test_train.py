@@ -460,6 +460,20 @@ def test_ddp_sigkill_of_both_processes_then_resume_is_bit_identical(tmp_path: Pa
     _assert_same_training_state(read_checkpoint(straight / "checkpoints" / "last.ckpt"), read_checkpoint(last))
 
 
+def test_ddp_with_samples_built_on_the_device_is_the_worker_built_run(tmp_path: Path,
+                                                                     two_process_run: tuple[Path, Path]):
+    """2 processes that build their batches on their device (`data.build_on: device`, each rank's share
+    parsed by its loader) end where the worker-built 2-process run ends, to the bit."""
+    data, worker_built = two_process_run
+    args = _cli_args(tmp_path, data, "device", *GLOBAL_BATCH_4, "trainer.devices=2", *DDP, "data.build_on=device",
+                     config=SWIN_T)
+    process = _cli(*args, env=ONE_THREAD)
+    output = process.communicate(timeout=300)[0]
+    assert process.returncode == 0, output
+    _assert_same_training_state(read_checkpoint(worker_built / "checkpoints" / "last.ckpt"),
+                                read_checkpoint(tmp_path / "device" / "checkpoints" / "last.ckpt"))
+
+
 def test_two_torchrun_nodes_on_one_machine_train_as_two_processes_of_one_node(tmp_path: Path,
                                                                                two_process_run: tuple[Path, Path]):
     """The README's multi-node launch: two torchrun agents, `--nnodes 2` of one process each, meeting by c10d
