@@ -54,6 +54,7 @@ zero) and length (sqrt of the squared norm). An empty polygon is skipped (the C+
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import operator
 from typing import Literal
 
@@ -77,6 +78,7 @@ from ofmpnet.protos import map_pb2, scenario_pb2
 _POLYGON_TYPES = {"crosswalk": CROSSWALK_TYPE, "speed_bump": SPEED_BUMP_TYPE, "driveway": DRIVEWAY_TYPE}
 _TYPE_PRIORITY = ("lane", "road_line", "stop_sign", "crosswalk", "speed_bump", "road_edge")
 _LAST_POINT_MIN_DISTANCE = 0.01
+_XYZ = operator.attrgetter("x", "y", "z")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,8 +179,12 @@ class _TrackArrays:
                     f"scenario {scenario_id!r}: track {index} (id {track.id}) has {len(track.states)} states "
                     f"for {num_steps} timestamps"
                 )
-            rows.append([self._GET(state) for state in track.states])
-        table = np.asarray(rows, dtype=np.float64).reshape(len(rows), num_steps, len(self._FIELDS) + 1)
+            rows.append(map(self._GET, track.states))
+        # One flat pass over every state's fields: far faster than numpy reading nested lists.
+        values = itertools.chain.from_iterable(itertools.chain.from_iterable(rows))
+        width = len(self._FIELDS) + 1
+        table = np.fromiter(values, dtype=np.float64, count=len(rows) * num_steps * width)
+        table = table.reshape(len(rows), num_steps, width)
         self.values = {name: table[:, :, i] for i, name in enumerate(self._FIELDS)}
         self.raw_valid = table[:, :, -1] > 0
         self.ids = np.array([track.id for track in scenario.tracks], dtype=np.int64)
@@ -291,34 +297,128 @@ def _agent_fields(
 
 
 def _roadgraph_fields(scenario: scenario_pb2.Scenario, config: ConversionConfig) -> dict[str, np.ndarray]:
+    """The roadgraph samples of the map features in `roadgraph_order`, up to the budget: every polyline
+    resampled at once (`_sample_polylines`, the converter's floats operation by operation), the polygons and
+    stop signs one by one, and the feature that crosses the budget sampled again within what is left of it.
+    A feature sampled within a budget at least its own count of samples gives the samples it gives without
+    one, so the result is the feature-by-feature converter's."""
     budget = config.max_roadgraph_samples
+    spacing = config.polyline_sample_spacing if config.polyline_sample_spacing > 0 else config.source_polyline_spacing
+    features = [(feature, feature.WhichOneof("feature_data"))
+                for feature in _ordered_features(scenario.map_features, config.roadgraph_order)]
+    features = [(feature, kind) for feature, kind in features if kind is not None]
+    polylines = [getattr(feature, kind).polyline for feature, kind in features if _is_polyline(kind)]
+    # Non-finite or huge coordinates give inf and NaN samples, as in the C++ code.
+    with np.errstate(invalid="ignore", over="ignore"):
+        resampled = iter(_sample_polylines([line for line in polylines if line], spacing,
+                                           config.source_polyline_spacing))
+        pieces, ids, types, count = [], [], [], 0
+        for feature, kind in features:
+            if count >= budget:
+                break
+            data = getattr(feature, kind)
+            if _is_polyline(kind):
+                if not data.polyline:
+                    continue
+                points, sample_type = next(resampled), _polyline_type(kind, data.type)
+                if len(points) > budget - count:  # the feature that crosses the budget
+                    points = sample_polyline(_points(data.polyline), spacing, config.source_polyline_spacing,
+                                             budget - count)
+            else:
+                sampled = _sample_feature(feature, config, budget - count)
+                if sampled is None:
+                    continue
+                points, sample_type = sampled
+            pieces.append(points)
+            ids.append(feature.id)
+            types.append(sample_type)
+            count += len(points)
+        return _roadgraph_arrays(pieces, ids, types, budget)
+
+
+def _is_polyline(kind: str) -> bool:
+    return kind != "stop_sign" and kind not in _POLYGON_TYPES
+
+
+def _polyline_type(kind: str, subtype: int) -> int:
+    return POLYLINE_TYPE_OFFSETS[kind] + subtype if 0 <= subtype < POLYLINE_SUBTYPE_COUNTS[kind] else INVALID
+
+
+def _roadgraph_arrays(pieces: list[np.ndarray], ids: list[int], types: list[int], budget: int) -> dict[str, np.ndarray]:
+    """The roadgraph fields of the features' samples (float64 [n_i, 3] each, in order, at most `budget` in
+    all), padded to `budget`; each sample's direction is to the next of its own feature."""
     xyz = np.full((budget, 3), INVALID, dtype=np.float32)
     direction = np.full((budget, 3), INVALID, dtype=np.float32)
-    ids = np.full(budget, INVALID, dtype=np.int64)
-    types = np.full(budget, INVALID, dtype=np.int64)
-    count = 0
-    for feature in _ordered_features(scenario.map_features, config.roadgraph_order):
-        if count >= budget:
-            break
-        # Non-finite or huge coordinates give inf and NaN samples, as in the C++ code.
-        with np.errstate(invalid="ignore", over="ignore"):
-            sampled = _sample_feature(feature, config, budget - count)
-            if sampled is None:
-                continue
-            points, sample_type = sampled
-            end = count + len(points)
-            xyz[count:end] = points
-            direction[count:end] = sample_directions(points)
-        ids[count:end] = feature.id
-        types[count:end] = sample_type
-        count = end
+    ids_out = np.full(budget, INVALID, dtype=np.int64)
+    types_out = np.full(budget, INVALID, dtype=np.int64)
+    counts = np.array([len(piece) for piece in pieces], dtype=np.int64)
+    count = int(counts.sum())
+    if count:
+        samples = np.concatenate(pieces)
+        xyz[:count] = samples
+        direction[:count] = _segment_directions(samples, counts)
+        ids_out[:count] = np.repeat(np.array(ids, dtype=np.int64), counts)
+        types_out[:count] = np.repeat(np.array(types, dtype=np.int64), counts)
     return {
         "roadgraph_xyz": xyz,
         "roadgraph_dir": direction,
-        "roadgraph_type": types,
-        "roadgraph_id": ids,
+        "roadgraph_type": types_out,
+        "roadgraph_id": ids_out,
         "roadgraph_valid": np.arange(budget) < count,
     }
+
+
+def _segment_directions(samples: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """`sample_directions` of each feature's run of `samples` (float64 [N, 3], runs of `counts`), at once."""
+    out = np.zeros_like(samples)
+    delta = samples[1:] - samples[:-1]
+    length = np.sqrt(_squared_norm(delta))
+    last_of_run = np.zeros(len(samples), dtype=bool)
+    last_of_run[np.cumsum(counts) - 1] = True
+    moving = (length > 0) & ~last_of_run[:-1]
+    out[:-1][moving] = delta[moving] * (1.0 / length[moving])[:, None]
+    return out
+
+
+def _sample_polylines(polylines: list, spacing: float, source_spacing: float) -> list[np.ndarray]:
+    """`sample_polyline` of each polyline (repeated MapPoints, at least one each) with no budget, all at once:
+    the same float64 operations on every sample, in the same order, so the same samples to the bit."""
+    if not polylines:
+        return []
+    n = np.array([len(line) for line in polylines], dtype=np.int64)
+    points = np.array(list(map(_XYZ, itertools.chain.from_iterable(polylines))), dtype=np.float64).reshape(-1, 3)
+    first_point = np.cumsum(n) - n
+    limit = ((n - 1) * source_spacing / spacing).astype(np.int64) + 2  # at least 2 a polyline
+    start = np.cumsum(limit) - limit
+    local = np.arange(int(limit.sum()), dtype=np.int64) - np.repeat(start, limit)
+    distance = local.astype(np.float64) * spacing
+    left = (distance / source_spacing).astype(np.int64)
+    size = np.repeat(n, limit)
+    # Each polyline's samples stop before the first that reaches its last source point.
+    keep = np.minimum.reduceat(np.where(left >= size - 1, local, np.repeat(limit, limit)), start)
+    kept = local < np.repeat(keep, limit)
+    distance, left, size = distance[kept], left[kept], size[kept]
+    index = np.repeat(first_point, keep) + left
+    alpha = ((distance - left * source_spacing) / source_spacing)[:, None]
+    samples = np.empty((len(index), 3), dtype=np.float64)
+    linear = (left < 1) | (left > size - 3)
+    p1, p2, a = points[index[linear]], points[index[linear] + 1], alpha[linear]
+    samples[linear] = p1 + a * (p2 - p1)
+    cubic = ~linear
+    i, a = index[cubic], alpha[cubic]
+    p0, p1, p2, p3 = points[i - 1], points[i], points[i + 1], points[i + 2]
+    # Catmull-Rom, evaluated in the converter's order of operations (as `sample_polyline`).
+    ca = 0.5 * (-p0 + 3.0 * p1 - 3.0 * p2 + p3)
+    cb = 0.5 * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3)
+    cc = 0.5 * (-p0 + p2)
+    samples[cubic] = p1 + a * (cc + a * (cb + a * ca))
+    # The last source point closes a polyline unless its last sample is within 1 cm of it.
+    last = points[first_point + n - 1]
+    ends = np.cumsum(keep) - 1
+    gap = last - samples[np.maximum(ends, 0)] if len(samples) else np.zeros_like(last)
+    closed = (keep == 0) | (_squared_norm(gap) > _LAST_POINT_MIN_DISTANCE * _LAST_POINT_MIN_DISTANCE)
+    return [np.concatenate([piece, end[None]]) if close else piece
+            for piece, end, close in zip(np.split(samples, np.cumsum(keep)[:-1]), last, closed)]
 
 
 def _ordered_features(features, order: str) -> list[map_pb2.MapFeature]:
