@@ -322,3 +322,23 @@ def test_std_sort_with_ties_keeps_every_element_in_order(items):
     result = std_sort(items, lambda a, b: a[0] < b[0])
     assert sorted(result) == sorted(items)
     assert [key for key, _ in result] == sorted(key for key, _ in items)
+
+
+@pytest.mark.parametrize("spacing", [0.5, 0.3, 1.7])
+def test_all_polylines_at_once_are_each_polyline_resampled_alone_to_the_bit(spacing):
+    """`_sample_polylines`, which resamples a map's polylines together, gives every polyline's samples of
+    `sample_polyline` without a budget, bit for bit: polylines of 1, 2, 3 and many points, some repeated."""
+    from ofmpnet.data.scenario import _sample_polylines
+    from ofmpnet.protos import map_pb2
+
+    generator = np.random.default_rng(7)
+    lines = []
+    for length in [1, 2, 3, 4, 17, 1, 60, 2, 250, 5]:
+        points = np.cumsum(generator.normal(0, 0.6, (length, 3)), axis=0) * generator.uniform(0.1, 3)
+        if length > 3:  # a repeated point mid-way
+            points[length // 2] = points[length // 2 - 1]
+        lines.append([map_pb2.MapPoint(x=x, y=y, z=z) for x, y, z in points])
+    together = _sample_polylines(lines, spacing, 0.5)
+    for line, samples in zip(lines, together, strict=True):
+        alone = sample_polyline(np.array([(p.x, p.y, p.z) for p in line]), spacing, 0.5, 10**9)
+        assert samples.dtype == alone.dtype and samples.tobytes() == alone.tobytes()
