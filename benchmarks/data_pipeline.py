@@ -14,7 +14,8 @@ For each `--build-on` (`samples.BUILD_ON`):
   (`read_ms_per_sample`), beside building it (`build_ms_per_sample`), one sample at a time.
 
 Each build mode with the peak memory of one batch (CUDA: torch's peak allocation; CPU: the growth of the process's peak
-resident set, which only grows: so each mode's largest batch first, the worker mode's first of all).
+resident set, which only grows, so that only the first measurement, the worker mode's largest batch, is a
+figure: run `--build-on device` alone for the device's).
 
 Times are medians over the samples (or batches), after one untimed warm-up, on `--threads` intra-op threads
 (one worker's share); parsing per kind of record (`Example`, `Scenario`), and `worker_ms_per_sample` over the

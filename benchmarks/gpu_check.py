@@ -42,7 +42,8 @@ from ofmpnet.sim.writer import write_dataset
 from ofmpnet.timing import best_seconds
 
 REPO = Path(__file__).resolve().parents[1]
-CUDA_TESTS = ("tests/test_grids.py::test_gpu_grids_equal_cpu_grids", "tests/test_metrics.py::test_cuda_matches_cpu")
+CUDA_TESTS = ("tests/test_grids.py::test_gpu_grids_equal_cpu_grids", "tests/test_metrics.py::test_cuda_matches_cpu",
+              "tests/test_samples.py::test_a_batch_built_on_a_gpu_is_the_cpus")
 
 
 def cuda_tests() -> dict[str, object]:
@@ -139,12 +140,20 @@ def device_build(pattern: str, config, device: torch.device, batch_sizes: list[i
     scenes = [parse_scene(payload) for payload in payloads]
     parse_seconds = (time.perf_counter() - start) / len(payloads)
     builder = SampleBuilder(config)
-    batches = {}
+    out_of_memory = torch.cuda.OutOfMemoryError if device.type == "cuda" else MemoryError
+    batches: dict[str, dict[str, object]] = {}
     for size in batch_sizes:
         parsed = ParsedScenes(scenes[:size])
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        seconds = best_seconds(lambda parsed=parsed: builder.build(parsed, device), repeat=3, device=device)
+        try:
+            seconds = best_seconds(lambda parsed=parsed: builder.build(parsed, device), repeat=3, device=device)
+        except out_of_memory:
+            batches[str(size)] = {"error": f"out of memory at batch {size}"}
+            break
+        finally:
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
         batches[str(size)] = {"samples_per_second": size / seconds,
                               "peak_memory_mb": torch.cuda.max_memory_allocated(device) / 2**20
                               if device.type == "cuda" else None}

@@ -22,6 +22,7 @@ from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig
 from ofmpnet.samples import (
     WAYPOINT_KEYS,
     Batch,
+    ParsedScenes,
     SampleBuilder,
     SampleCache,
     Targets,
@@ -241,3 +242,23 @@ def test_a_batch_built_on_the_device_is_the_workers_samples_bit_for_bit(data: st
     built = [builder.build(batch, "cpu") for batch in parsed]
     for on_device, in_workers in zip(built, batches(builder), strict=True):
         _assert_batches_equal(on_device, in_workers)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_batch_built_on_a_gpu_is_the_cpus(womd_dir: Path):
+    """The whole-batch build on a GPU (`SampleBuilder.build` on CUDA builds the batch at once, the CPU scene by
+    scene) gives the CPU's samples: occupancy, maps and validity exactly, the float features and flows within
+    float32 rounding (the GPU's arithmetic may fuse or order differently)."""
+    real = read_scenes([womd_dir / "motion_data_one_example.tfrecord", womd_dir / "motion_data_one_scenario.tfrecord"])
+    scenes = [*real, *(random_scene(seed) for seed in range(4))]
+    builder = SampleBuilder(FeatureConfig(), classes=ALL_CLASSES)
+    cpu, gpu = builder.build(ParsedScenes(scenes), "cpu"), builder.build(ParsedScenes(scenes), "cuda")
+    for part in ("inputs", "targets"):
+        for name, value in vars(getattr(cpu, part)).items():
+            if value is None:
+                continue
+            other = getattr(getattr(gpu, part), name).cpu()
+            if value.dtype == torch.bool or name in samples._PACKED_FIELDS:
+                assert torch.equal(value, other), (part, name)
+            else:
+                torch.testing.assert_close(other, value, rtol=1e-5, atol=1e-4, msg=f"{part}.{name}")

@@ -258,6 +258,8 @@ def predict_scenes(
     process's share where torch.distributed is initialised (else every scene), each batch with every
     predictor's predictions (`predict`); each batch's scenes are counted on `bar` once the caller has taken
     it."""
+    if not predictors:
+        raise ValueError("predict_scenes needs at least one predictor")
     rank, world_size = rank_and_world_size() if shard else (0, 1)
     device = predictors[0].device if builds_on_device(loading.build_on, predictors[0].device) else None
     for batch in sample_batches(data, config, batch_size=loading.batch_size, num_workers=loading.num_workers,

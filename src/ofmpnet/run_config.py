@@ -113,7 +113,8 @@ class DataSection(_Section):
 
     def builds_on_device(self, accelerator: str) -> bool:
         """Whether this run's samples are built on the training device (`accelerator`: Lightning's, resolved)."""
-        return self.cache is None and builds_on_device(self.build_on, "cuda" if accelerator == "gpu" else "cpu")
+        gpu = accelerator in ("gpu", "cuda")
+        return self.cache is None and builds_on_device(self.build_on, "cuda" if gpu else "cpu")
 
     def device_batch_size(self, world_size: int, validation: bool = False) -> int:
         """The training (or `validation`) batch of one process among `world_size`: the configured batch, or

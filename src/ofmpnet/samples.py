@@ -262,7 +262,7 @@ class SampleBuilder:
 # Fields `SampleCache` bit-packs (0/1 values); the others, mostly-zero flows, are stored sparse: the flat
 # indices of their non-zero float32 bit patterns (so -0.0 survives) and those values, exact where float16
 # or int8 would not be (flows have fractional cells). zlib then shrinks both; reading a sample back is
-# unzipping small arrays and one scatter, not inflating megabytes of zeros (README, "The sample cache").
+# unzipping small arrays and one scatter, not inflating megabytes of zeros (README, "Feeding the model").
 _CACHE_FORMAT = 5  # 4: the other classes' targets, when asked for; 5: sparse floats
 _PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "agent_valid", "observed", "occluded",
                             "flow_origin", "other_observed", "other_occluded", "other_flow_origin"})
@@ -289,7 +289,9 @@ class SampleCache:
         if path.is_file():
             try:
                 return _decode_sample(path, scene.scenario_id)
-            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+            # torch's IndexError and RuntimeError: indices or sizes that do not fit the entry's shapes
+            except (OSError, ValueError, KeyError, IndexError, RuntimeError, EOFError, zipfile.BadZipFile,
+                    zlib.error) as error:
                 logger.warning("rebuilding cached sample %s: %s", path, error)
         sample = self.builder(scene)
         with atomic_path(path) as temp:

@@ -15,11 +15,15 @@ import multiprocessing.pool
 import multiprocessing.synchronize
 import os
 import signal
-import sys
+import threading
 from collections.abc import Iterator
 from types import FrameType
 
+from ofmpnet.errors import OfmpnetError
+
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# How long a stopped `quiet_pool` waits for its workers before it terminates them.
+POOL_PATIENCE_SECONDS = 30.0
 
 
 class Interrupted(KeyboardInterrupt):
@@ -84,9 +88,10 @@ def deferred_signals() -> Iterator[DeferredSignals]:
         yield received
 
 
-class Stopped(Exception):
-    """Raised in a `quiet_pool` worker by `raise_if_stopped` once its parent stops the pool: an Exception, so
-    that the pool hands it back like any task's error and the worker lives on to take the next task."""
+class Stopped(OfmpnetError):
+    """Raised in a `quiet_pool` worker by `raise_if_stopped` once its parent stops the pool (or the worker
+    got SIGTERM): an Exception, so that the pool hands it back like any task's error and the worker lives on
+    to take the next task; an OfmpnetError, one line where it reaches the command line."""
 
 
 _STOP: multiprocessing.synchronize.Event | None = None  # a quiet_pool worker's stop request
@@ -121,22 +126,54 @@ def quiet_pool(processes: int) -> Iterator[multiprocessing.pool.Pool]:
         raise
     finally:
         pool.close()  # queued tasks stop at once once `stop` is set; else they run to their end
-        pool.join()
+        _join(pool, stop)
+
+
+def _join(pool: multiprocessing.pool.Pool, stop: multiprocessing.synchronize.Event) -> None:
+    """Waits for a closed pool's workers. An interrupt meanwhile stops them too and the wait goes on (then it
+    is raised). A worker that died with its task (killed, out of memory) never reports back, and the pool
+    would wait for it for ever: `POOL_PATIENCE_SECONDS` after the stop, the pool is terminated, its workers idle
+    by then, so that no SIGTERM lands in a message on its way."""
+    patience = POOL_PATIENCE_SECONDS
+    joiner = threading.Thread(target=pool.join, daemon=True)
+    joiner.start()
+    interrupted: BaseException | None = None
+    while joiner.is_alive():
+        try:
+            joiner.join(patience if stop.is_set() else None)
+        except KeyboardInterrupt as error:
+            interrupted = interrupted or error
+            stop.set()
+            continue
+        if joiner.is_alive():
+            pool.terminate()
+            break
+    if interrupted is not None:
+        raise interrupted
+
+
+_TERMINATED = False  # a quiet_pool worker's SIGTERM, read by raise_if_stopped
 
 
 def quiet_worker(stop: multiprocessing.synchronize.Event | None = None) -> None:
     """A pool worker's initializer: SIGINT ignored (Ctrl-C reaches every process of the group; the parent
-    decides), SIGTERM (`kill`) a quiet exit that still runs `finally` blocks; `stop`, the parent's request
-    that `raise_if_stopped` reads."""
+    decides); SIGTERM (a `kill` of the group, SLURM's pre-emption) noted, for `raise_if_stopped` to end the
+    task with, so that the task still reports back (a worker that exits with its task leaves the pool
+    waiting for it); `stop`, the parent's request that `raise_if_stopped` reads."""
     global _STOP
     _STOP = stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    signal.signal(signal.SIGTERM, _note_termination)
+
+
+def _note_termination(signum: int, frame: FrameType | None) -> None:
+    global _TERMINATED
+    _TERMINATED = True
 
 
 def raise_if_stopped() -> None:
-    """Raises `Stopped` in a `quiet_pool` worker whose parent stops the pool; nothing elsewhere. A task calls
-    it where stopping leaves nothing half-done behind (between two scenes, inside the writer that removes
-    its temporary file on an error)."""
-    if _STOP is not None and _STOP.is_set():
-        raise Stopped("the pool's parent stopped it")
+    """Raises `Stopped` in a `quiet_pool` worker whose parent stops the pool, or that received SIGTERM;
+    nothing elsewhere. A task calls it where stopping leaves nothing half-done behind (between two scenes,
+    inside the writer that removes its temporary file on an error)."""
+    if _TERMINATED or (_STOP is not None and _STOP.is_set()):
+        raise Stopped("the pool's parent stopped it" if not _TERMINATED else "the worker received SIGTERM")

@@ -338,7 +338,11 @@ def test_all_polylines_at_once_are_each_polyline_resampled_alone_to_the_bit(spac
         if length > 3:  # a repeated point mid-way
             points[length // 2] = points[length // 2 - 1]
         lines.append([map_pb2.MapPoint(x=x, y=y, z=z) for x, y, z in points])
-    together = _sample_polylines(lines, spacing, 0.5)
+    together = _sample_polylines(lines, spacing, 0.5, 20000)
     for line, samples in zip(lines, together, strict=True):
         alone = sample_polyline(np.array([(p.x, p.y, p.z) for p in line]), spacing, 0.5, 10**9)
         assert samples.dtype == alone.dtype and samples.tobytes() == alone.tobytes()
+    # A spacing far below the source's sizes nothing past the budget (a longer polyline is cut, for the
+    # caller to resample within what is left): no huge arrays, no overflow.
+    tiny = _sample_polylines(lines, 1e-300, 0.5, 5)
+    assert all(len(samples) <= 5 + 3 for samples in tiny)  # the budget, 2 samples more and the closing point

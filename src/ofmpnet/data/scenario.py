@@ -311,7 +311,7 @@ def _roadgraph_fields(scenario: scenario_pb2.Scenario, config: ConversionConfig)
     # Non-finite or huge coordinates give inf and NaN samples, as in the C++ code.
     with np.errstate(invalid="ignore", over="ignore"):
         resampled = iter(_sample_polylines([line for line in polylines if line], spacing,
-                                           config.source_polyline_spacing))
+                                           config.source_polyline_spacing, budget) if budget else ())
         pieces, ids, types, count = [], [], [], 0
         for feature, kind in features:
             if count >= budget:
@@ -380,15 +380,17 @@ def _segment_directions(samples: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return out
 
 
-def _sample_polylines(polylines: list, spacing: float, source_spacing: float) -> list[np.ndarray]:
-    """`sample_polyline` of each polyline (repeated MapPoints, at least one each) with no budget, all at once:
-    the same float64 operations on every sample, in the same order, so the same samples to the bit."""
+def _sample_polylines(polylines: list, spacing: float, source_spacing: float, budget: int) -> list[np.ndarray]:
+    """`sample_polyline` of each polyline (repeated MapPoints, at least one each) within `budget`, all at once:
+    the same float64 operations on every sample, in the same order, so the same samples to the bit. A polyline
+    whose samples would run past the budget is cut there (as `sample_polyline` cuts it), to be resampled
+    within what is left of the budget by the caller, so that a tiny spacing never sizes arrays past it."""
     if not polylines:
         return []
     n = np.array([len(line) for line in polylines], dtype=np.int64)
     points = np.array(list(map(_XYZ, itertools.chain.from_iterable(polylines))), dtype=np.float64).reshape(-1, 3)
     first_point = np.cumsum(n) - n
-    limit = ((n - 1) * source_spacing / spacing).astype(np.int64) + 2  # at least 2 a polyline
+    limit = np.minimum((n - 1) * source_spacing / spacing, budget).astype(np.int64) + 2  # at least 2 a polyline
     start = np.cumsum(limit) - limit
     local = np.arange(int(limit.sum()), dtype=np.int64) - np.repeat(start, limit)
     distance = local.astype(np.float64) * spacing

@@ -120,9 +120,11 @@ class ShardDataModule(L.LightningDataModule):
                            section.pin_memory and torch.cuda.is_available())
 
     def on_after_batch_transfer(self, batch: Batch | ParsedScenes, dataloader_idx: int) -> Batch:
-        """Parsed scenes become their Batch here, on the training device, a batch at a time."""
+        """Parsed scenes become their Batch here, on the training device, a batch at a time, then take the
+        precision's input dtype as a worker-built Batch does before its transfer (`bf16-true`, `64-true`)."""
         if isinstance(batch, ParsedScenes):
-            return self.device_builder.build(batch, self.trainer.strategy.root_device)
+            built = self.device_builder.build(batch, self.trainer.strategy.root_device)
+            return self.trainer.precision_plugin.convert_input(built)
         return batch
 
     def val_dataloader(self) -> ShardLoader:
