@@ -402,18 +402,7 @@ def _sample_polylines(polylines: list, spacing: float, source_spacing: float, bu
     distance, left, size = distance[kept], left[kept], size[kept]
     index = np.repeat(first_point, keep) + left
     alpha = ((distance - left * source_spacing) / source_spacing)[:, None]
-    samples = np.empty((len(index), 3), dtype=np.float64)
-    linear = (left < 1) | (left > size - 3)
-    p1, p2, a = points[index[linear]], points[index[linear] + 1], alpha[linear]
-    samples[linear] = p1 + a * (p2 - p1)
-    cubic = ~linear
-    i, a = index[cubic], alpha[cubic]
-    p0, p1, p2, p3 = points[i - 1], points[i], points[i + 1], points[i + 2]
-    # Catmull-Rom, evaluated in the converter's order of operations (as `sample_polyline`).
-    ca = 0.5 * (-p0 + 3.0 * p1 - 3.0 * p2 + p3)
-    cb = 0.5 * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3)
-    cc = 0.5 * (-p0 + p2)
-    samples[cubic] = p1 + a * (cc + a * (cb + a * ca))
+    samples = _interpolate(points, index, alpha, (left < 1) | (left > size - 3))
     # The last source point closes a polyline unless its last sample is within 1 cm of it.
     last = points[first_point + n - 1]
     ends = np.cumsum(keep) - 1
@@ -472,24 +461,28 @@ def sample_polyline(points: np.ndarray, spacing: float, source_spacing: float, b
     keep = min(keep, budget)
     distance, left = distance[:keep], left[:keep]
     alpha = ((distance - left * source_spacing) / source_spacing)[:, None]
-    samples = np.empty((keep, 3), dtype=np.float64)
-    linear = (left < 1) | (left > n - 3)
-    if linear.any():
-        p1, p2, a = points[left[linear]], points[left[linear] + 1], alpha[linear]
-        samples[linear] = p1 + a * (p2 - p1)
-    cubic = ~linear
-    if cubic.any():
-        index, a = left[cubic], alpha[cubic]
-        p0, p1, p2, p3 = points[index - 1], points[index], points[index + 1], points[index + 2]
-        # Catmull-Rom, evaluated in the converter's order of operations.
-        ca = 0.5 * (-p0 + 3.0 * p1 - 3.0 * p2 + p3)
-        cb = 0.5 * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3)
-        cc = 0.5 * (-p0 + p2)
-        samples[cubic] = p1 + a * (cc + a * (cb + a * ca))
+    samples = _interpolate(points, left, alpha, (left < 1) | (left > n - 3))
     if keep < budget:
         last = points[-1]
         if keep == 0 or _squared_norm(last - samples[-1]) > _LAST_POINT_MIN_DISTANCE * _LAST_POINT_MIN_DISTANCE:
             samples = np.concatenate([samples, last[None]])
+    return samples
+
+
+def _interpolate(points: np.ndarray, index: np.ndarray, alpha: np.ndarray, linear: np.ndarray) -> np.ndarray:
+    """The converter's samples [k, 3] between source points `index` and `index + 1` at fractions `alpha`
+    [k, 1]: linear where `linear` (the first and last segments), else Catmull-Rom over the four points
+    around, evaluated in the converter's order of operations."""
+    samples = np.empty((len(index), 3), dtype=np.float64)
+    p1, p2, a = points[index[linear]], points[index[linear] + 1], alpha[linear]
+    samples[linear] = p1 + a * (p2 - p1)
+    cubic = ~linear
+    i, a = index[cubic], alpha[cubic]
+    p0, p1, p2, p3 = points[i - 1], points[i], points[i + 1], points[i + 2]
+    ca = 0.5 * (-p0 + 3.0 * p1 - 3.0 * p2 + p3)
+    cb = 0.5 * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3)
+    cc = 0.5 * (-p0 + p2)
+    samples[cubic] = p1 + a * (cc + a * (cb + a * ca))
     return samples
 
 
