@@ -388,7 +388,8 @@ def _sample_polylines(polylines: list, spacing: float, source_spacing: float, bu
     if not polylines:
         return []
     n = np.array([len(line) for line in polylines], dtype=np.int64)
-    points = np.array(list(map(_XYZ, itertools.chain.from_iterable(polylines))), dtype=np.float64).reshape(-1, 3)
+    coordinates = itertools.chain.from_iterable(map(_XYZ, itertools.chain.from_iterable(polylines)))
+    points = np.fromiter(coordinates, dtype=np.float64, count=3 * int(n.sum())).reshape(-1, 3)
     first_point = np.cumsum(n) - n
     limit = np.minimum((n - 1) * source_spacing / spacing, budget).astype(np.int64) + 2  # at least 2 a polyline
     start = np.cumsum(limit) - limit
