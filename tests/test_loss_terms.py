@@ -97,6 +97,7 @@ _DDP_WORKER = textwrap.dedent("""
     loss = OccupancyFlowLoss(LossConfig(term_weights={{NAME: 1.0}}))
     mine = targets.map(lambda tensor: tensor[rank::2])
     print(json.dumps({{over: loss(output[rank::2], mine, over_ranks=over)[NAME].item() for over in (True, False)}}))
+    dist.barrier()  # both ranks done before either tears gloo down (a peer gone mid-teardown aborts the other)
     dist.destroy_process_group()
 """)
 

@@ -641,6 +641,7 @@ _DDP_LOSS_WORKER = textwrap.dedent("""
             results[f"{{name}} {{over_ranks}}"] = {{
                 "terms": {{term: value.item() for term, value in terms.items()}},
                 "grad": torch.cat([p.grad.flatten() for p in model.parameters()]).tolist()}}
+    dist.barrier()  # both ranks done before either tears gloo down (a peer gone mid-teardown aborts the other)
     dist.destroy_process_group()
     print(json.dumps(results))
 """)

@@ -523,6 +523,7 @@ _DDP_WORKER = textwrap.dedent("""
         if not pooled:
             results["per_waypoint"] = accumulator.compute_per_waypoint()
             results["per_waypoint own"] = accumulator.compute_per_waypoint(sync=False)
+    dist.barrier()  # both ranks done before either tears gloo down (a peer gone mid-teardown aborts the other)
     dist.destroy_process_group()
     print(json.dumps(results))
 """)
