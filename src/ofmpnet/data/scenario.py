@@ -325,7 +325,7 @@ def _roadgraph_fields(scenario: scenario_pb2.Scenario, config: ConversionConfig)
                     points = sample_polyline(_points(data.polyline), spacing, config.source_polyline_spacing,
                                              budget - count)
             else:
-                sampled = _sample_feature(feature, config, budget - count)
+                sampled = _sample_stop_sign_or_polygon(kind, data, config, budget - count)
                 if sampled is None:
                     continue
                 points, sample_type = sampled
@@ -423,27 +423,16 @@ def _ordered_features(features, order: str) -> list[map_pb2.MapFeature]:
     return sorted(features, key=rank)  # stable: scenario order within a type
 
 
-def _sample_feature(
-    feature: map_pb2.MapFeature, config: ConversionConfig, budget: int
-) -> tuple[np.ndarray, int] | None:
-    """The samples (float64 [n, 3], 1 <= n <= budget) and sample type of one map feature; None if it has none."""
-    kind = feature.WhichOneof("feature_data")
-    if kind is None:
-        return None
-    data = getattr(feature, kind)
+def _sample_stop_sign_or_polygon(kind: str, data, config: ConversionConfig,
+                                 budget: int) -> tuple[np.ndarray, int] | None:
+    """The samples (float64 [n, 3], 1 <= n <= budget) and sample type of a stop sign or a polygon (crosswalk,
+    speed bump, driveway); None for a polygon without points. Polylines are `_sample_polylines`'."""
     if kind == "stop_sign":
         point = data.position
         return np.array([[point.x, point.y, point.z]]), STOP_SIGN_TYPE
-    if kind in _POLYGON_TYPES:
-        if not data.polygon:
-            return None
-        return sample_polygon(_points(data.polygon), config.polygon_sample_spacing, budget), _POLYGON_TYPES[kind]
-    if not data.polyline:
+    if not data.polygon:
         return None
-    subtype = data.type
-    sample_type = POLYLINE_TYPE_OFFSETS[kind] + subtype if 0 <= subtype < POLYLINE_SUBTYPE_COUNTS[kind] else INVALID
-    spacing = config.polyline_sample_spacing if config.polyline_sample_spacing > 0 else config.source_polyline_spacing
-    return sample_polyline(_points(data.polyline), spacing, config.source_polyline_spacing, budget), sample_type
+    return sample_polygon(_points(data.polygon), config.polygon_sample_spacing, budget), _POLYGON_TYPES[kind]
 
 
 def _points(points) -> np.ndarray:
