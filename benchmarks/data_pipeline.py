@@ -80,11 +80,16 @@ def _payloads(args: argparse.Namespace, folder: Path) -> tuple[str, list[bytes]]
     else:
         paths, what = [str(folder / "random.tfrecord")], "random scenes"
         write_scenes(paths[0], (random_scene(seed) for seed in range(args.random)))
+    return what, record_payloads(paths)[: args.limit]
+
+
+def record_payloads(paths: Sequence[str]) -> list[bytes]:
+    """The bytes of every record of `paths`, in order (what a worker reads before it parses)."""
     payloads = []
     for path in paths:
         with TFRecordReader(path) as records:
             payloads += [record.data for record in records]
-    return what, payloads[: args.limit]
+    return payloads
 
 
 def _peak_memory_mb(device: torch.device, run: Callable[[], object]) -> float:

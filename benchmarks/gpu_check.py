@@ -31,9 +31,10 @@ import time
 from pathlib import Path
 
 import torch
+from data_pipeline import record_payloads  # benchmarks/data_pipeline.py, a neighbour too
 from train import machine, measure_training, pipeline_pass  # benchmarks/train.py, this script's neighbour
 
-from ofmpnet.data import TFRecordReader, parse_scene
+from ofmpnet.data import parse_scene
 from ofmpnet.data.io import expand_paths
 from ofmpnet.data.womd import split_glob
 from ofmpnet.models.base import feature_config_for
@@ -132,10 +133,7 @@ def main() -> None:
 def device_build(pattern: str, config, device: torch.device, batch_sizes: list[int]) -> dict[str, object]:
     """The two halves of `data.build_on: device`: a worker's parse (records/s, one thread), and the device's
     build of whole batches (samples/s and peak memory per batch size, the best of 3 after a warm-up)."""
-    payloads = []
-    for path in expand_paths(pattern):
-        with TFRecordReader(path) as records:
-            payloads += [record.data for record in records]
+    payloads = record_payloads(expand_paths(pattern))
     start = time.perf_counter()
     scenes = [parse_scene(payload) for payload in payloads]
     parse_seconds = (time.perf_counter() - start) / len(payloads)

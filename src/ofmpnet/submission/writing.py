@@ -58,6 +58,7 @@ def write_submission(
     out = Path(out)
     names = [shard_name(i, len(files)) for i in range(len(files))]
     _refuse_stale_shards(out, names)
+    first = rank_and_world_size()[0] == 0  # the rank that writes the shards and says what is missing
     found: set[str] = set()
     written = 0
     with scene_bar("predict", scenario_ids, progress=progress) as bar:
@@ -66,15 +67,15 @@ def write_submission(
                                                            loading, bar)
             found.update(ids)
             written += len(ids)
-            if rank_and_world_size()[0] == 0:
+            if first:
                 _write_shard(out / name, metadata, predictions)
     if not written:  # shards with no scenario would only be rejected by the server
-        if rank_and_world_size()[0] == 0:
+        if first:
             for name in names:
                 (out / name).unlink(missing_ok=True)
         raise no_scenes(files, scenario_ids, "submit")
     missing = len(scenario_ids - found) if scenario_ids else 0
-    if missing and rank_and_world_size()[0] == 0:
+    if missing and first:
         logger.warning("%d of the %d requested scenario ids are not in the data", missing, len(scenario_ids))
     return {"shards": len(files), "scenarios": written, "missing": missing, "out": str(out)}
 
