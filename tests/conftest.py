@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -91,6 +92,15 @@ def two_gloo_workers(tmp_path: Path) -> Callable[[str], list[dict]]:
         return [json.loads(output) for output in outputs]
 
     return run
+
+
+@pytest.fixture
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now, for a torchrun rendezvous: a fixed one can still be held by an earlier
+    run's socket (TIME_WAIT) or by a test running beside it, and torchrun then fails with EADDRINUSE."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 @pytest.fixture(scope="session")

@@ -188,13 +188,13 @@ def test_unknown_model_is_a_usage_error(capsys) -> None:
 
 
 def test_two_torchrun_processes_give_the_single_process_rows(sim_dataset: Path, small_checkpoint: Path,
-                                                              tmp_path: Path) -> None:
+                                                              tmp_path: Path, free_port: int) -> None:
     data = str(sim_dataset / "tf_example" / "validation" / "*")
     args = ["evaluate", "--checkpoint", str(small_checkpoint), "--model", "cv", "--preset", "small", "--data", data,
             "--quiet", "--device", "cpu"]
     assert main([*args, "--out", str(tmp_path / "one")]) == 0
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port),
                "-m", "ofmpnet.cli", *args, "--out", str(tmp_path / "two")]
     result = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr

@@ -298,7 +298,8 @@ def test_round_trip_loses_only_the_quantisation(sim_dataset, small_checkpoint, t
 
 # Several processes.
 
-def test_two_torchrun_processes_write_the_single_process_submission(sim_dataset, small_checkpoint, tmp_path):
+def test_two_torchrun_processes_write_the_single_process_submission(sim_dataset, small_checkpoint, tmp_path,
+                                                                   free_port):
     # 2 files of 3 scenes, batches of 2: the ranks get 2 and 1 scenes of the first file; the listed ids leave
     # out the second file's record 1, rank 1's only scene there, and add one that no file holds.
     files = sorted((sim_dataset / "tf_example" / "validation").glob("*"))
@@ -315,7 +316,7 @@ def test_two_torchrun_processes_write_the_single_process_submission(sim_dataset,
                          text=True, timeout=300)
     assert one.returncode == 0, one.stderr
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
-                          "29518", "-m", "ofmpnet.cli", *args, "--out", str(tmp_path / "two"),
+                          str(free_port), "-m", "ofmpnet.cli", *args, "--out", str(tmp_path / "two"),
                           "--archive", str(tmp_path / "two.tar.gz")], env=environment, capture_output=True,
                          text=True, timeout=300)
     assert two.returncode == 0, two.stdout + two.stderr
@@ -348,7 +349,7 @@ def test_two_torchrun_processes_write_the_single_process_submission(sim_dataset,
 
 @pytest.mark.parametrize("case, message", [("stale", "holds shards of another submission"),
                                            ("nothing listed", "none of the 1 listed scenario ids is in")])
-def test_two_torchrun_processes_refuse_alike(case, message, sim_dataset, tmp_path):
+def test_two_torchrun_processes_refuse_alike(case, message, sim_dataset, tmp_path, free_port):
     (tmp_path / "ids.txt").write_text("not-in-the-data\n")
     out = tmp_path / "out"
     out.mkdir()
@@ -356,7 +357,7 @@ def test_two_torchrun_processes_refuse_alike(case, message, sim_dataset, tmp_pat
     for name in stale:
         (out / name).write_bytes(b"")
     args = {"stale": [], "nothing listed": ["--scenario-ids", str(tmp_path / "ids.txt")]}[case]
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29519",
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port),
                "-m", "ofmpnet.cli", "predict", "--model", "cv", "--preset", "small", "--allow-any-task",
                "--data", str(sim_dataset / "tf_example" / "testing" / "*"), "--out", str(out),
                "--metadata", str(EXAMPLE_METADATA), "--device", "cpu", "--quiet", *args]

@@ -7,7 +7,6 @@ from __future__ import annotations
 import copy
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -475,18 +474,16 @@ def test_ddp_with_samples_built_on_the_device_is_the_worker_built_run(tmp_path: 
 
 
 def test_two_torchrun_nodes_on_one_machine_train_as_two_processes_of_one_node(tmp_path: Path,
-                                                                               two_process_run: tuple[Path, Path]):
+                                                                               two_process_run: tuple[Path, Path],
+                                                                               free_port: int):
     """The README's multi-node launch: two torchrun agents, `--nnodes 2` of one process each, meeting by c10d
     rendezvous on 127.0.0.1, with `trainer.num_nodes=2`. Their first 2 steps log the losses of the 2-process
     run on one node to the bit: the node ranks give the same global ranks, so the same share of the data."""
     data, one_node = two_process_run
-    with socket.socket() as probe:  # a free port for the rendezvous
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
     args = _cli_args(tmp_path, data, "nodes", "data.batch_size=2", "trainer.devices=1", "trainer.num_nodes=2",
                      *DDP, "trainer.max_steps=2", config=SWIN_T)
     agents = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--nproc-per-node",
-                                "1", "--rdzv-backend", "c10d", "--rdzv-endpoint", f"127.0.0.1:{port}",
+                                "1", "--rdzv-backend", "c10d", "--rdzv-endpoint", f"127.0.0.1:{free_port}",
                                 "--rdzv-id", "multi-node-test", "-m", "ofmpnet.cli", "train", *args],
                                cwd=REPO, env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True) for _ in range(2)]
