@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -299,15 +299,9 @@ def _flow_term(batch: ClassBatch) -> torch.Tensor:
     return masked_flow_l1(output[:, :, 2:], targets.flow, weights, cells, mask)
 
 
-class LossTermRegistry(Registry[LossTerm]):
-    """The loss terms in order: the paper's four (ofmpnet.tex:284-288), the soft-IoU terms beyond it, then
-    those registered (`register`); "total" is the loss's own key."""
-
-    def register(self, entry: LossTerm, reserved: Iterable[str] = ()) -> LossTerm:
-        return super().register(entry, (*reserved, "total"))
-
-
-LOSS_TERMS = LossTermRegistry((
+# The loss terms in order: the paper's four (ofmpnet.tex:284-288), the soft-IoU terms beyond it, then those
+# registered (`LOSS_TERMS.register`); "total" is the loss's own key.
+LOSS_TERMS: Registry[LossTerm] = Registry((
     LossTerm("observed", lambda b: occupancy_xe(b.output[:, :, 0], b.targets.observed, b.config), "observed_weight",
              always=True),
     LossTerm("occluded", lambda b: occupancy_xe(b.output[:, :, 1], b.targets.occluded, b.config), "occluded_weight",
@@ -317,7 +311,7 @@ LOSS_TERMS = LossTermRegistry((
     LossTerm("observed_iou", lambda b: soft_iou_loss(torch.sigmoid(b.output[:, :, 0]), b.targets.observed,
                                                      b.global_sum), "observed_iou_weight"),
     LossTerm("trace_iou", lambda b: soft_iou_loss(*b.grounded, b.global_sum), "trace_iou_weight"),
-), "loss term", ConfigError)
+), "loss term", ConfigError, reserved=("total",))
 
 
 class OccupancyFlowLoss(torch.nn.Module):

@@ -19,18 +19,21 @@ T = TypeVar("T", bound=Keyed)
 
 class Registry(Sequence[T], Generic[T]):
     """The built-in entries, then the registered ones, in order; indexed by position or by key. `kind` names
-    an entry in errors ("metric"), which are `error`s."""
+    an entry in errors ("metric"), which are `error`s; `reserved`, keys that no entry may take (the other keys
+    beside the entries' where their values end up)."""
 
-    def __init__(self, builtin: Iterable[T], kind: str, error: type[OfmpnetError] = OfmpnetError) -> None:
+    def __init__(self, builtin: Iterable[T], kind: str, error: type[OfmpnetError] = OfmpnetError,
+                 reserved: Iterable[str] = ()) -> None:
         self._entries = {entry.key: entry for entry in builtin}
         self._builtin = frozenset(self._entries)
+        self._reserved = frozenset(reserved)
         self._kind, self._error = kind, error
 
-    def register(self, entry: T, reserved: Iterable[str] = ()) -> T:
-        """Adds `entry` after the others; its key must be new, and none of `reserved` either."""
+    def register(self, entry: T) -> T:
+        """Adds `entry` after the others; its key must be new, and not a reserved one."""
         if entry.key in self._entries:
             raise self._error(f"a {self._kind} named {entry.key!r} is registered already")
-        if entry.key in set(reserved):
+        if entry.key in self._reserved:
             raise self._error(f"{entry.key!r} is a reserved name, not one a {self._kind} may take")
         self._entries[entry.key] = entry
         return entry

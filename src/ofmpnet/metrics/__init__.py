@@ -28,7 +28,6 @@ from ofmpnet.metrics.definitions import (
     WAYPOINT_COUNT_NAMES,
     Count,
     Metric,
-    MetricRegistry,
     compute_metrics,
 )
 from ofmpnet.metrics.files import metrics_of_files, truth_from_grids
@@ -37,6 +36,6 @@ from ofmpnet.metrics.kernel import Statistic, Stats
 
 __all__ = [
     "CHALLENGE_METRICS", "COUNTS", "COUNT_NAMES", "METRICS", "METRIC_NAMES", "PRED_KEYS", "TRUE_KEYS",
-    "WAYPOINT_COUNT_NAMES", "Count", "GridMapping", "Metric", "MetricRegistry", "MetricsAccumulator", "Statistic",
+    "WAYPOINT_COUNT_NAMES", "Count", "GridMapping", "Metric", "MetricsAccumulator", "Statistic",
     "Stats", "compute_metrics", "metrics_of_files", "truth_from_grids",
 ]

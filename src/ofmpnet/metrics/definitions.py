@@ -10,7 +10,7 @@ is the mean over the waypoints its `Count` counts, and over a data set the mean 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -114,19 +114,11 @@ METRIC_NAMES = tuple(metric.key for metric in CHALLENGE_METRICS)
 RESERVED_KEYS = ("name", "model", "source", "num_scenes", "processes", "per_waypoint")
 
 
-class MetricRegistry(Registry[Metric]):
-    """The metrics every table and accumulator reports, in order: the challenge's seven, then those registered
-    (`register`; an accumulator made before keeps the metrics it was made with). Indexed by position or by
-    key."""
-
-    def __init__(self) -> None:
-        super().__init__(CHALLENGE_METRICS, "metric", MetricsError)
-
-    def register(self, entry: Metric, reserved: Iterable[str] = ()) -> Metric:
-        return super().register(entry, (*reserved, *COUNT_NAMES, *WAYPOINT_COUNT_NAMES, *RESERVED_KEYS))
-
-
-METRICS = MetricRegistry()
+# The metrics every table and accumulator reports, in order: the challenge's seven, then those registered
+# (`METRICS.register`; an accumulator made before keeps the metrics it was made with). No metric may take the
+# name of a count or of another key of a result row.
+METRICS: Registry[Metric] = Registry(CHALLENGE_METRICS, "metric", MetricsError,
+                                     reserved=(*COUNT_NAMES, *WAYPOINT_COUNT_NAMES, *RESERVED_KEYS))
 
 
 def statistics_of(metrics: Sequence[Metric]) -> dict[str, Statistic]:
