@@ -44,9 +44,6 @@ class Registry(Sequence[T], Generic[T]):
             raise self._error(f"{key!r} is not a registered {self._kind} of one's own")
         del self._entries[key]
 
-    def is_builtin(self, key: str) -> bool:
-        return key in self._builtin
-
     def keys(self) -> tuple[str, ...]:
         return tuple(self._entries)
 

@@ -76,10 +76,6 @@ class Metric:
             raise MetricsError(f"metric {self.key!r}: counted_by must be one of {WAYPOINT_COUNT_NAMES}, "
                                f"got {self.counted_by!r}")
 
-    @property
-    def count(self) -> Count:
-        return COUNTS[WAYPOINT_COUNT_NAMES.index(self.counted_by)]
-
 
 def _auc(family: int, stats: Stats) -> torch.Tensor:
     return interpolated_pr_auc(stats.histograms[..., family, :, :])
