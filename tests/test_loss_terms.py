@@ -85,7 +85,7 @@ def test_term_weights_in_a_run_config_name_the_registered_terms(observed_l1: Los
 
 
 _DDP_WORKER = textwrap.dedent("""
-    import json, sys
+    import json, os, sys
     import torch.distributed as dist
     sys.path.insert(0, {tests!r})
     from test_loss_terms import NAME, batch, register
@@ -99,6 +99,8 @@ _DDP_WORKER = textwrap.dedent("""
     print(json.dumps({{over: loss(output[rank::2], mine, over_ranks=over)[NAME].item() for over in (True, False)}}))
     dist.barrier()  # both ranks done before either tears gloo down (a peer gone mid-teardown aborts the other)
     dist.destroy_process_group()
+    sys.stdout.flush()
+    os._exit(0)  # the results are out; torch's own teardown at exit aborted a rank now and then (gloo threads)
 """)
 
 
