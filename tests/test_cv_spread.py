@@ -17,7 +17,7 @@ def test_the_spread_moves_only_the_epe():
     )
     assert result.returncode == 0, result.stderr[-3000:]
     cv, spread = json.loads(result.stdout)
-    assert (cv["name"], spread["name"]) == ("cv", "cv, flow spread 8 cells")
+    assert (cv["name"], spread["name"]) == ("boxes, flow unspread", "boxes, flow spread 8 cells")
     assert cv["num_scenes"] == spread["num_scenes"] == 6
     assert spread["vehicles_flow_epe"] < cv["vehicles_flow_epe"]
     for metric in ("vehicles_observed_auc", "vehicles_observed_iou", "vehicles_flow_warped_occupancy_auc",

@@ -4,8 +4,8 @@ measurement behind `layers.present.FLOW_SPREAD_CELLS` (docs/demo.md).
     .venv/bin/python tools/cv_spread.py --seed 11 --scenes 200 [--cells 0,4,8,16,32] [--json]
 
 It simulates the validation split of world `--seed` (or reads `--data`, a folder in WOMD's layout) and
-scores, on the small preset's grid, cv as it is and cv with its flow spread by each `--cells`. It prints
-a markdown table, or JSON.
+scores, on the small preset's grid, the box extrapolation with its flow unspread and spread by each `--cells`
+(16 is the registered `cv`). It prints a markdown table, or JSON.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ BATCH = 20
 
 
 def score(files: list[str], cells: list[int]) -> list[dict]:
-    """Rows in `evaluate`'s format: cv, then cv with its flow spread by each of `cells`."""
+    """Rows in `evaluate`'s format: the box extrapolation unspread, then spread by each of `cells`."""
     config = small_feature_config()
     accumulators = {radius: MetricsAccumulator(config.task) for radius in [0, *cells]}
     scenes = list(read_scenes(files))
@@ -44,8 +44,8 @@ def score(files: list[str], cells: list[int]) -> list[dict]:
             accumulator.update(truth, {"observed_occupancy": occupancy[..., None],
                                        "occluded_occupancy": 0 * occupancy[..., None],
                                        "flow": spread.movedim(2, -1)})
-    return [{"name": "cv" if radius == 0 else f"cv, flow spread {radius} cells",
-             "model": "cv" if radius == 0 else "cv_spread", **accumulator.compute(),
+    return [{"name": "boxes, flow unspread" if radius == 0 else f"boxes, flow spread {radius} cells",
+             "model": "cv_unspread" if radius == 0 else "cv_spread", **accumulator.compute(),
              "num_scenes": accumulator.num_scenes()} for radius, accumulator in accumulators.items()]
 
 

@@ -1,5 +1,6 @@
 """The zoo on the synthetic world: every registered learned model, trained for the same wall-clock budget on
-the same simulated world, scored beside constant velocity on the same validation scenes.
+the same simulated world, scored beside the constant-velocity baselines (`cv`, `cv_halo`) on the same
+validation scenes.
 
     .venv/bin/python tools/zoo_table.py --minutes 10 [--out runs/zoo] [--seed 7]
         [--models ofmpnet_swin_t,ofmpnet_unext] [--train-scenes 600] [--val-scenes 200] [--curve-scenes 32]
@@ -11,7 +12,7 @@ the same simulated world, scored beside constant velocity on the same validation
    clock (`trainer.max_time`; the in-training validations count in it), validating every `--val-every` steps
    on the first `--curve-scenes` validation scenes; runs go to OUT/runs/<model>. `--reuse` keeps the runs
    that already have a last checkpoint (an interrupted zoo run with the same flags).
-3. Scores every last checkpoint and cv on all `--val-scenes` validation scenes (`evaluate_models`).
+3. Scores every last checkpoint, cv and cv_halo on all `--val-scenes` validation scenes (`evaluate_models`).
 4. Writes OUT/zoo.md (the paper-style table, best per column in bold, then which metrics each model beats cv
    on, then steps, validations and parameters per model), OUT/zoo.json (rows, curves, machine, command) and
    OUT/zoo.png (validation flow-grounded AUC against training minutes, validation excluded, one line a model;
@@ -35,7 +36,7 @@ from ofmpnet import models
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.womd import split_glob
-from ofmpnet.evaluate import BASELINE, evaluate_models, format_table
+from ofmpnet.evaluate import BASELINE, REPORTED_BASELINES, evaluate_models, format_table
 from ofmpnet.inference import load_model
 from ofmpnet.models.registry import count_parameters
 from ofmpnet.run_config import load_run_config
@@ -47,8 +48,8 @@ CURVE_METRIC = "vehicles_flow_warped_occupancy_auc"
 
 
 def learned_models() -> list[str]:
-    """Every registered model but the baseline."""
-    return [name for name in models.list_models() if name != BASELINE]
+    """Every registered model with parameters (the parameter-free baselines left out)."""
+    return [name for name in models.list_models() if count_parameters(models.create(name, preset="small"))]
 
 
 def curve(run_dir: Path) -> list[tuple[float, float]]:
@@ -123,10 +124,12 @@ def main() -> None:
             train(config, max_time=f"{args.minutes * 60:g}s", overwrite=True)
         runs[name] = config.run_dir
 
-    print(f"scoring {len(runs)} models and {BASELINE} on the {args.val_scenes} validation scenes", flush=True)
+    print(f"scoring {len(runs)} models and {', '.join(REPORTED_BASELINES)} on the {args.val_scenes} validation "
+          f"scenes", flush=True)
     checkpoints = [last_checkpoint(run_dir) for run_dir in runs.values()]
-    rows = evaluate_models([*checkpoints, BASELINE], split_glob(data, "validation"),
-                           names=[*runs, BASELINE], preset="small", num_workers=args.workers, progress=True)
+    rows = evaluate_models([*checkpoints, *REPORTED_BASELINES], split_glob(data, "validation"),
+                           names=[*runs, *REPORTED_BASELINES], preset="small", num_workers=args.workers,
+                           progress=True)
     curves = {name: curve(run_dir) for name, run_dir in runs.items()}
     training = {name: {"steps": int(read_checkpoint(path)["global_step"]), "validations": len(curves[name]),
                        "parameters": count_parameters(load_model(path))}

@@ -22,8 +22,10 @@ A result row (`evaluate_models`, `metrics.json` is a list of them), JSON-ready:
      "per_waypoint": [{<each key of METRICS>: float | None (no scene counts it), <the 3 WAYPOINT_COUNT_NAMES>: int},
                       ...one per waypoint]}
 
-`format_table` / `format_report` render rows as markdown; a row whose "model" is `BASELINE` ("cv") is
-the constant-velocity baseline that the other rows are compared with.
+`format_table` / `format_report` render rows as markdown; a row whose "model" is `BASELINE` ("cv", the
+box extrapolation with its flow spread, `models.baseline`) is the constant-velocity baseline that the other rows
+are compared with. `REPORTED_BASELINES` are the parameter-free predictions that the demo's and the tools'
+tables report: cv, and beside it each one that beats it on a metric.
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ from ofmpnet.task import TaskConfig
 logger = logging.getLogger(__name__)
 
 BASELINE = "cv"  # the registered model that the table compares every other row with
+# cv, and cv_halo, which beats it on both AUCs (docs/demo.md, "Baselines"); cv_grid beats it on none.
+REPORTED_BASELINES = (BASELINE, "cv_halo")
 RESULTS_JSON, RESULTS_MARKDOWN = "metrics.json", "metrics.md"
 
 

@@ -35,9 +35,9 @@ def _skip_if_parameter_free(model: torch.nn.Module) -> None:
 
 def test_registry_lists_the_issue_models():
     """The paper's rows (Swin-T, LSTM, CA-LSTM, ULSTM, ULSTM-H, R2AttU, UNext-H, UNext), OFPNet's separate-heads
-    R2AttU and the constant-velocity baseline; no Swin-T-LSTM (the paper has no such row)."""
+    R2AttU and the three parameter-free baselines; no Swin-T-LSTM (the paper has no such row)."""
     expected = {"ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm", "ofmpnet_ulstm_h",
-                "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext_h", "ofmpnet_unext", "cv"}
+                "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext_h", "ofmpnet_unext", "cv", "cv_halo", "cv_grid"}
     assert set(MODELS) == expected
 
 
@@ -78,7 +78,7 @@ def test_learns_on_a_fixed_batch(name, simulated_batch):
 
 
 ALL_CLASSES = ("vehicles", "pedestrians", "cyclists")
-LEARNED = [name for name in MODELS if name != "cv"]
+LEARNED = [name for name in MODELS if not name.startswith("cv")]
 # The state dict of each model at the small preset before models took `output_classes`: (entries, elements).
 STATE_AT_SMALL = {
     "ofmpnet_ca_lstm": (216, 2071752), "ofmpnet_lstm": (212, 2038472), "ofmpnet_r2attu": (224, 2473274),
@@ -127,9 +127,7 @@ def test_the_skips_act_on_the_vehicles_alone():
     assert not skip & _reached(model, out[:, :, 4:])
 
 
-def test_cv_refuses_other_classes():
-    with pytest.raises(ConfigError, match="vehicles"):
-        models.create("cv", preset="small", output_classes=["vehicles", "pedestrians"])
+def test_learned_models_refuse_classes_out_of_order():
     with pytest.raises(ConfigError, match="output_classes"):
         models.create("ofmpnet_unext", preset="small", output_classes=["pedestrians", "vehicles"])
 

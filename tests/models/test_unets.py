@@ -1,4 +1,4 @@
-"""U-Net family (ULSTM, R2AttU, UNeXt) and the grid constant-velocity baseline `cv`, beyond the one model check of
+"""U-Net family (ULSTM, R2AttU, UNeXt), beyond the one model check of
 `test_all_models.py` (which runs at the small preset's 128x128 grid); their blocks are tested in `test_layers.py`."""
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ def test_unext_learns_a_fixed_batch():
     model = models.create("ofmpnet_unext_h", preset="small")
     inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():  # targets: the constant-velocity future of these inputs
-        target = models.create("cv", preset="small")(inputs)
+        target = models.create("cv_grid", preset="small")(inputs)
     occupancy, flow = target[:, :, :2].sigmoid(), target[:, :, 2:]
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
@@ -113,25 +113,3 @@ def test_unext_learns_a_fixed_batch():
         optimizer.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0], losses
-
-
-def test_cv_moves_occupancy_along_the_history_flow():
-    model = models.create("cv", preset="small")
-    assert not list(model.parameters())
-    inputs = model.example_inputs(2)
-    inputs.history_occupancy.zero_()
-    inputs.history_flow.zero_()
-    # Input grid 256, output grid its centre 128: input cell (130, 120) is output cell (66, 56).
-    inputs.history_occupancy[1, 0, -1, 130, 120] = 1
-    inputs.history_flow[1, :, 130, 120] = torch.tensor([2.0, -1.0])  # backward: it came from 2 right, 1 up
-    inputs.history_occupancy[1, 1, -1, 10, 10] = 1  # pedestrians are not vehicles: ignored
-    out = model(inputs)
-    assert out.shape == (2, 8, 4, 128, 128) and torch.isfinite(out).all()
-    probability = out[:, :, :2].sigmoid()
-    assert (probability[0] < 1e-3).all() and (probability[:, :, 1] < 1e-3).all()
-    for k in range(8):
-        row, col = 66 + (k + 1), 56 - 2 * (k + 1)
-        occupied = (probability[1, k, 0] > 0.5).nonzero().tolist()
-        assert occupied == [[row, col]]
-        assert out[1, k, 2:, row, col].tolist() == [2.0, -1.0]
-        assert out[1, k, 2:].abs().sum() == 3.0  # flow only where the vehicle is

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from ofmpnet.commands.options import count, positive_int
-from ofmpnet.evaluate import BASELINE, evaluate_models, format_table, write_results
+from ofmpnet.evaluate import REPORTED_BASELINES, evaluate_models, format_table, write_results
 from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
 from ofmpnet.viz import visualize
@@ -62,8 +62,10 @@ def run(args: argparse.Namespace) -> int:
     checkpoint = last_checkpoint(run_dir)
 
     validation = config.data.val_paths()
-    step(3, f"scoring {checkpoint} and the constant-velocity baseline on the {args.val_scenes} validation scenes")
-    rows = evaluate_models([checkpoint, BASELINE], validation, names=[f"{config.model.name} (demo)", BASELINE],
+    step(3, f"scoring {checkpoint} and the constant-velocity baselines ({', '.join(REPORTED_BASELINES)}) on the "
+            f"{args.val_scenes} validation scenes")
+    rows = evaluate_models([checkpoint, *REPORTED_BASELINES], validation,
+                           names=[f"{config.model.name} (demo)", *REPORTED_BASELINES],
                            preset=config.model.preset, num_workers=args.workers, progress=True)
     json_path, markdown_path = write_results(rows, out)
 

@@ -1,5 +1,17 @@
-"""`cv`: the grid-level constant-velocity baseline behind the model interface (no trainable parameters).
+"""The parameter-free baselines behind the model interface, the floor every learned model must beat.
 
+`cv` (the tables' baseline) is the box extrapolation: every agent valid now moved on at its current velocity
+and heading as a box, rendered like the truth (`ModelInputs.constant_velocity`, `ofmpnet.extrapolation`),
+with that prediction's flow spread `flow_spread_cells` around its boxes (`layers.present.spread_flow`; 16 by
+default, what the learned models with `extrapolated_skip` start from). On 200 simulated validation scenes
+(world seed 11, small grid) it beats `cv_grid` on every metric (docs/demo.md, "Baselines").
+
+`cv_halo` is `cv` with a Gaussian halo around its boxes that grows with the waypoint: it trades observed soft
+IoU for both AUCs (on those scenes: observed AUC 0.573 against cv's 0.546, flow-grounded AUC 0.654 against
+0.600, observed soft IoU 0.389 against 0.557), so the tables report it beside cv. Its 2 cells a waypoint is
+the best of 0.5, 1 and 2 on those scenes.
+
+`cv_grid` needs only the grids: it moves every currently occupied vehicle cell along its history flow.
 What it does, exactly:
 
 - it takes the current vehicle occupancy (`history_occupancy[:, 0, -1]`) and the history flow, both on the
@@ -11,11 +23,10 @@ What it does, exactly:
   (cells landing off the output grid are dropped); occluded occupancy: 0 everywhere (the model sees no
   occluded agent);
 - flow at waypoint k: constant velocity means the same backward flow one interval later, so each moved
-  cell carries its flow(p); a cell reached by several takes their mean, an empty cell 0;
-- probabilities become logits by `torch.logit(p, eps)`, i.e. clamped into [eps, 1 - eps] first.
+  cell carries its flow(p); a cell reached by several takes their mean, an empty cell 0.
 
-The scene-level baseline that extrapolates agent boxes is `ofmpnet.extrapolation`; this one needs only the
-grids, so it runs wherever a learned model does.
+Both predict the vehicles only, and turn probabilities into logits by `torch.logit(p, eps)`, i.e. clamped
+into [eps, 1 - eps] first.
 """
 
 from __future__ import annotations
@@ -23,23 +34,75 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+from torch.nn import functional as F
 
 from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel, build, output_window
+from ofmpnet.models.layers.present import FLOW_SPREAD_CELLS, spread_flow
 from ofmpnet.models.registry import register_model
 
 
-class ConstantVelocityGrid(OccupancyFlowModel):
-    """Moves every currently occupied vehicle cell along its history flow, one flow per waypoint; it predicts
-    the vehicles only (`output_classes` naming another class is refused)."""
+class _VehiclesOnly(OccupancyFlowModel):
+    """A baseline with no parameters that predicts the vehicles only (`output_classes` naming another class is
+    refused), as logits clamped by `eps`."""
 
     def __init__(self, feature_config: FeatureConfig, eps: float = 1e-4,
                  output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
         super().__init__(feature_config, output_classes)
         if self.output_classes != VEHICLES_ONLY:
-            raise ValueError(f"the constant-velocity baseline moves the vehicles' cells only: output_classes must "
+            raise ValueError(f"the constant-velocity baselines predict the vehicles only: output_classes must "
                              f"be {list(VEHICLES_ONLY)}, not {list(self.output_classes)}")
         self.eps = eps
+
+    def _output(self, observed: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+        """observed probabilities [B, K, 1, H, W] and flow [B, K, 2, H, W] -> the output [B, K, 4, H, W]
+        (occluded: 0)."""
+        logits = torch.logit(torch.cat([observed, torch.zeros_like(observed)], dim=2), eps=self.eps)
+        return torch.cat([logits, flow], dim=2)
+
+
+class ConstantVelocityBoxes(_VehiclesOnly):
+    """The box extrapolation of `ModelInputs.constant_velocity`, its flow spread `flow_spread_cells` (Chebyshev)
+    around its boxes. With `halo_cells_per_waypoint` > 0, the occupancy at waypoint k (0-based) is the larger
+    of the boxes and the boxes blurred by a Gaussian of sigma (k + 1) times that many cells: a halo that grows
+    as the future grows less certain, ranking cells near a box above far ones (AUC) while the boxes stay 1."""
+
+    def __init__(self, feature_config: FeatureConfig, eps: float = 1e-4, flow_spread_cells: int = FLOW_SPREAD_CELLS,
+                 halo_cells_per_waypoint: float = 0.0, output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
+        super().__init__(feature_config, eps, output_classes)
+        if flow_spread_cells < 0:
+            raise ValueError(f"flow_spread_cells must be 0 or more, not {flow_spread_cells}")
+        if not halo_cells_per_waypoint >= 0:
+            raise ValueError(f"halo_cells_per_waypoint must be 0 or more, not {halo_cells_per_waypoint}")
+        self.flow_spread_cells = flow_spread_cells
+        self.halo_cells_per_waypoint = halo_cells_per_waypoint
+
+    def forward(self, inputs: ModelInputs) -> torch.Tensor:
+        occupancy, flow = inputs.constant_velocity_parts()
+        if self.halo_cells_per_waypoint > 0:
+            blurred = [gaussian_blur(occupancy[:, k], self.halo_cells_per_waypoint * (k + 1))
+                       for k in range(occupancy.shape[1])]
+            observed = torch.maximum(occupancy, torch.stack(blurred, dim=1))
+        else:
+            observed = occupancy
+        return self._output(observed[:, :, None], spread_flow(flow, occupancy, self.flow_spread_cells))
+
+
+def gaussian_blur(grid: torch.Tensor, sigma: float) -> torch.Tensor:
+    """grid [..., H, W] blurred by a Gaussian of `sigma` cells (truncated at 3 sigma, zero beyond the edges),
+    as two 1-D convolutions."""
+    radius = max(1, round(3 * sigma))
+    offsets = torch.arange(-radius, radius + 1, dtype=grid.dtype, device=grid.device)
+    kernel = torch.exp(-offsets.square() / (2 * sigma**2))
+    kernel = kernel / kernel.sum()
+    flat = grid.reshape(-1, 1, *grid.shape[-2:])
+    flat = F.conv2d(flat, kernel.view(1, 1, 1, -1), padding=(0, radius))
+    flat = F.conv2d(flat, kernel.view(1, 1, -1, 1), padding=(radius, 0))
+    return flat.reshape(grid.shape)
+
+
+class ConstantVelocityGrid(_VehiclesOnly):
+    """Moves every currently occupied vehicle cell along its history flow, one flow per waypoint."""
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         occupancy = inputs.history_occupancy[:, 0, -1]  # [B, Hin, Win], vehicles now
@@ -71,11 +134,25 @@ class ConstantVelocityGrid(OccupancyFlowModel):
 
         observed = observed.view(batch, waypoints, 1, height, width)
         moved_flow = moved_flow.view(2, batch, waypoints, height, width).movedim(0, 2)
-        logits = torch.logit(torch.cat([observed, torch.zeros_like(observed)], dim=2), eps=self.eps)
-        return torch.cat([logits, moved_flow], dim=2)
+        return self._output(observed, moved_flow)
 
 
 @register_model
-def cv(preset: str = "paper", **overrides) -> ConstantVelocityGrid:
-    """The grid-level constant-velocity baseline (no parameters; presets only set the grid sizes)."""
+def cv(preset: str = "paper", **overrides) -> ConstantVelocityBoxes:
+    """The constant-velocity box extrapolation with its flow spread: the tables' baseline (no parameters;
+    presets only set the grid sizes)."""
+    return build(ConstantVelocityBoxes, {"paper": {}, "small": {}}, preset, overrides)
+
+
+@register_model
+def cv_halo(preset: str = "paper", **overrides) -> ConstantVelocityBoxes:
+    """`cv` with a halo around its boxes that grows 2 cells of Gaussian sigma a waypoint: higher AUCs than cv,
+    lower observed soft IoU (no parameters)."""
+    return build(ConstantVelocityBoxes, {"paper": {"halo_cells_per_waypoint": 2.0},
+                                         "small": {"halo_cells_per_waypoint": 2.0}}, preset, overrides)
+
+
+@register_model
+def cv_grid(preset: str = "paper", **overrides) -> ConstantVelocityGrid:
+    """The grid-level constant-velocity baseline: occupied cells moved along the history flow (no parameters)."""
     return build(ConstantVelocityGrid, {"paper": {}, "small": {}}, preset, overrides)
