@@ -17,15 +17,18 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from ofmpnet import models
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.cli import main
 from ofmpnet.configs import ROOT as BUILTIN_CONFIGS
 from ofmpnet.errors import CheckpointError, ConfigError, OutputExistsError
 from ofmpnet.inference import load_model, model_from_checkpoint
 from ofmpnet.metrics import METRIC_NAMES
+from ofmpnet.models.registry import learned_models
 from ofmpnet.run_config import load_run_config, max_time_delta
+from ofmpnet.signals import Interrupted
 from ofmpnet.training import OccupancyFlowModule, build_trainer, logged, train
+from ofmpnet.training.checkpoints import LastCheckpoint
+from ofmpnet.training.schedule import budget_factor
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = BUILTIN_CONFIGS / "small.yaml"
@@ -84,9 +87,8 @@ def test_config_extends_overrides_and_strict_keys(tmp_path: Path):
 
 
 def test_every_variant_has_womd_and_small_configs():
-    learned = [name for name in models.list_models() if name != "cv"]
     for folder, preset in (("womd", "paper"), ("small", "small")):
-        for name in learned:
+        for name in learned_models():
             run = load_run_config(BUILTIN_CONFIGS / folder / f"{name}.yaml")
             assert (run.model.name, run.model.preset) == (name, preset)
     womd = load_run_config(BUILTIN_CONFIGS / "womd" / "ofmpnet_swin_t.yaml")
@@ -551,3 +553,39 @@ def test_build_on_device_trains_as_build_on_worker_and_resumes_exactly(tmp_path:
     assert data.transform is None and data.device_builder is not None  # the workers only parse
     with pytest.raises(ConfigError, match="build_on"):
         _config(tmp_path, sim_dataset, "cached", "data.build_on=device", f"data.cache={tmp_path / 'cache'}")
+
+
+def test_a_budget_schedule_and_an_ema_resume_exactly_after_a_stop(tmp_path: Path, sim_dataset: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch):
+    """Cosine to its floor over max_steps with a warm-up, and a moving average of the weights: a run stopped
+    by a signal after step 5 (mid-epoch) and resumed ends as the straight run, average included; the learning rate of
+    every step is the schedule's; the checkpoint loads its average by default and its trained weights on
+    request."""
+    shared = ("trainer.max_steps=7", "data.num_workers=2", "model.overrides.drop_path=0.3",
+              "optimizer.schedule=cosine", "optimizer.warmup_steps=2", "optimizer.lr_floor=0.05",
+              "trainer.ema_decay=0.8", "trainer.val_every_n_epochs=1000")
+    straight = train(_config(tmp_path, sim_dataset, "straight", *shared))
+    stopped = _config(tmp_path, sim_dataset, "stopped", *shared)
+    signalled = LastCheckpoint._signalled
+    monkeypatch.setattr(LastCheckpoint, "_signalled",
+                        lambda self, trainer: signal.SIGINT if trainer.global_step == 5 else signalled(self, trainer))
+    with pytest.raises(Interrupted, match="after step 5"):
+        train(stopped)
+    monkeypatch.setattr(LastCheckpoint, "_signalled", signalled)
+    train(stopped, resume=True)
+    first, second = (_state(run_dir / "checkpoints" / "last.ckpt") for run_dir in (straight, stopped.run_dir))
+    _assert_same_training_state(first, second)  # the averages (state_dict), optimizer and schedule
+    for key, value in first["current_model_state"].items():
+        assert torch.equal(value, second["current_model_state"][key]), key
+    assert torch.equal(first["averaging_state"]["n_averaged"], torch.tensor(7))
+
+    rates = logged(straight, "lr-NAdam")
+    assert sorted(rates) == list(range(7))
+    for step, rate in rates.items():
+        assert rate == pytest.approx(1e-3 * budget_factor("cosine", step / 7, step, 2, 0.05)), step
+    path = straight / "checkpoints" / "last.ckpt"
+    average, trained = load_model(path), load_model(path, weights="trained")
+    key = next(name for name, value in trained.state_dict().items() if value.is_floating_point())
+    assert torch.equal(average.state_dict()[key], first["state_dict"][f"model.{key}"])
+    assert torch.equal(trained.state_dict()[key], first["current_model_state"][f"model.{key}"])
+    assert not torch.equal(average.state_dict()[key], trained.state_dict()[key])

@@ -73,13 +73,14 @@ class _Candidate:
 
 
 def _load(source: str | os.PathLike, preset: str, device: torch.device | str, name: str | None,
-          precision: str) -> _Candidate:
-    """The model of `source` (a registered name, built at `preset`, or a checkpoint path, as `load_model`
-    reads it), predicting at `precision`; its row is called `name`, by default the model name (plus the
-    file stem for a checkpoint)."""
-    model = load_model(source, preset=preset, device=device)
+          precision: str, weights: str) -> _Candidate:
+    """The model of `source` (a registered name, built at `preset`, or a checkpoint path with its `weights`,
+    as `load_model` reads it), predicting at `precision`; its row is called `name`, by default the model name
+    (plus the file stem for a checkpoint, and which weights where they are the trained ones)."""
+    model = load_model(source, preset=preset, device=device, weights=weights)
     model_name = model.spec.name
-    default = model_name if is_model_name(source) else f"{model_name} ({Path(source).stem})"
+    label = Path(source).stem + (", trained weights" if weights == "trained" else "")
+    default = model_name if is_model_name(source) else f"{model_name} ({label})"
     return _Candidate(name or default, model_name, os.fspath(source), model, Predictor(model, precision))
 
 
@@ -191,10 +192,12 @@ def evaluate_models(
     precision: str = "fp32",
     progress: bool = False,
     build_on: str = "auto",
+    weights: str | Sequence[str] = "ema",
 ) -> list[dict[str, Any]]:
     """One result row (see the module doc) per source, in the order given: the metrics of each model over
     the scenes of `data` (record paths or globs), only those in `scenario_ids` when given, predicted at
-    `precision` (`inference.Predictor`), the samples built as `build_on` says (`samples.BUILD_ON`).
+    `precision` (`inference.Predictor`), the samples built as `build_on` says (`samples.BUILD_ON`), the
+    checkpoints with their `weights` (`inference.WEIGHTS`; one for all, or one per source).
 
     `sources` are registered model names (built at `preset`; by default the preset of the checkpoints' task,
     or of `config`, else paper) or checkpoint paths; `names` override the rows' names, one per source.
@@ -213,13 +216,18 @@ def evaluate_models(
         given = (config, "the given config")
     elif config is not None:  # read once
         given = (TaskConfig.load(config), f"config {os.fspath(config)}")
-    loaded = {index: _load(source, "paper", device, None if names is None else names[index], precision)
+    weights = [weights] * len(sources) if isinstance(weights, str) else list(weights)
+    if len(weights) != len(sources):
+        raise EvaluationError(f"{len(weights)} weights for {len(sources)} model(s): give one per model or one for all")
+    loaded = {index: _load(source, "paper", device, None if names is None else names[index], precision,
+                           weights[index])
               for index, source in enumerate(sources) if not is_model_name(source)}
     if preset is None:
         checkpoint_task = next((c.model.feature_config.task for c in loaded.values()), None)
         preset = _fitting_preset(checkpoint_task or (None if given is None else given[0])) or "paper"
     candidates = [loaded[index] if index in loaded
-                  else _load(source, preset, device, None if names is None else names[index], precision)
+                  else _load(source, preset, device, None if names is None else names[index], precision,
+                             weights[index])
                   for index, source in enumerate(sources)]
     _distinct_names(candidates, given=names is not None)
     task = _common_task(candidates, given)

@@ -9,7 +9,10 @@ predictions as Waymo's grids.
 
 A checkpoint (written by `ofmpnet train`) names its model in `hyper_parameters["model"]`
 (`{"name", "preset", "overrides"}`) and holds its weights under `state_dict` with the prefix `model.`;
-it is read with `torch.load(weights_only=True)` only (`checkpoint.read_checkpoint`).
+it is read with `torch.load(weights_only=True)` only (`checkpoint.read_checkpoint`). A run with
+`trainer.ema_decay` keeps the moving average there and the trained weights under `current_model_state`:
+`weights="ema"` (the default) loads the former, `weights="trained"` the latter (the same where there is no
+average).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ from ofmpnet.models.base import OccupancyFlowModel
 from ofmpnet.samples import BUILD_ON, Batch, SampleBuilder, builds_on_device, collate
 
 STATE_PREFIX = "model."  # the LightningModule's attribute that holds the model
+WEIGHTS = ("ema", "trained")  # which of a checkpoint's weights to load (see the module doc)
+TRAINED_STATE = "current_model_state"  # where Lightning's WeightAveraging keeps the trained weights
 
 
 def model_spec(checkpoint: dict[str, Any], path: str | os.PathLike) -> dict[str, Any]:
@@ -61,9 +66,12 @@ def is_model_name(source: str | os.PathLike) -> bool:
     return not Path(source).suffix and str(source) in models.list_models()
 
 
-def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -> OccupancyFlowModel:
-    """The model a read checkpoint names (`model_spec`), built as it was trained, with its weights;
+def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike,
+                          weights: str = "ema") -> OccupancyFlowModel:
+    """The model a read checkpoint names (`model_spec`), built as it was trained, with its `weights` (`WEIGHTS`);
     errors name the file `path` it came from."""
+    if weights not in WEIGHTS:
+        raise ConfigError(f"weights must be one of {', '.join(WEIGHTS)}, not {weights!r}")
     spec = model_spec(checkpoint, path)
     try:
         model = models.create(spec["name"], preset=spec["preset"], **spec["overrides"])
@@ -74,7 +82,10 @@ def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike) -
                               f"does not take ({error.__cause__}); hyper_parameters['model'] must name the model "
                               f"that was trained") from error
     try:
-        model.load_state_dict(_model_weights(checkpoint["state_dict"], model, path))
+        state = checkpoint["state_dict"]
+        if weights == "trained":
+            state = checkpoint.get(TRAINED_STATE, state)
+        model.load_state_dict(_model_weights(state, model, path))
     except RuntimeError as error:
         raise CheckpointError(f"weights in {path} do not fit model {spec['name']!r}: {error}") from error
     return model
@@ -113,14 +124,14 @@ def _some(names: list[str], shown: int = 3) -> str:
     return f"{len(names)} ({listed})" if names else "0"
 
 
-def load_model(source: str | os.PathLike, *, preset: str = "paper",
-               device: torch.device | str = "cpu") -> OccupancyFlowModel:
+def load_model(source: str | os.PathLike, *, preset: str = "paper", device: torch.device | str = "cpu",
+               weights: str = "ema") -> OccupancyFlowModel:
     """A model in eval mode on `device`: `source` is a registered model name (built at `preset`) or the
-    path of a checkpoint (built as it was trained; `preset` is ignored)."""
+    path of a checkpoint (built as it was trained, with its `weights`; `preset` is ignored)."""
     if is_model_name(source):
         model = models.create(str(source), preset=preset)
     else:
-        model = model_from_checkpoint(read_checkpoint(source), source)
+        model = model_from_checkpoint(read_checkpoint(source), source, weights)
     return model.to(device).eval()
 
 

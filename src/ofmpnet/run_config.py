@@ -143,21 +143,28 @@ class DataSection(_Section):
 
 
 OPTIMIZERS = {"nadam": torch.optim.NAdam, "adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
+SCHEDULES = ("step", "cosine", "linear")  # `training.schedule`
 
 
 @dataclasses.dataclass
 class OptimizerSection(_Section):
     """The original code's recipe by default (OFMPNet tools/train.py:138-139): NAdam at 1e-4, halved every
-    3 epochs. The paper states Adam.
+    3 epochs (`schedule: step`). The paper states Adam. `schedule: cosine` or `linear` warms up over
+    `warmup_steps` and decays to `lr * lr_floor` where the run's budget (max_steps, max_epochs or max_time)
+    ends (`training.schedule`).
 
-    Bounds: a learning rate in (0, 10], weight decay in [0, 10], a step of 1 to 10^6 epochs, gamma in (0, 1].
+    Bounds: a learning rate in (0, 10], weight decay in [0, 10], a step of 1 to 10^6 epochs, gamma in (0, 1],
+    0 to 10^9 warm-up steps, a floor in [0, 1].
     """
 
     name: str = one_of(OPTIMIZERS, default="nadam")
     lr: float = within(0, 10, low_open=True, default=1e-4)
     weight_decay: float = within(0, 10, default=0.0)
+    schedule: str = one_of(SCHEDULES, default="step")
     lr_step_epochs: int = within(1, 10**6, default=3)
     lr_gamma: float = within(0, 1, low_open=True, default=0.5)
+    warmup_steps: int = within(0, 10**9, default=0)
+    lr_floor: float = within(0, 1, default=0.01)
 
 
 @dataclasses.dataclass
@@ -168,7 +175,7 @@ class TrainerSection(_Section):
 
     Bounds: 1 to 10^6 epochs and 1 to 10^9 steps (-1: no bound), at most 365 days, 1 to 1024 devices a node
     (a count, "auto" or ids like "0,1"), 1 to 10^4 nodes, a clipping norm in [0, 10^6], step intervals of 1
-    to 10^9 steps (validation: or a fraction of an epoch in (0, 1]), 0 to 100 images.
+    to 10^9 steps (validation: or a fraction of an epoch in (0, 1]), 0 to 100 images, an EMA decay in (0, 1].
     """
 
     max_epochs: int = within(1, 10**6, special=_NO_BOUND, default=15)
@@ -179,6 +186,9 @@ class TrainerSection(_Section):
     num_nodes: int = within(1, 10**4, default=1)
     precision: str = one_of(PRECISIONS, default="auto")
     gradient_clip_val: float | None = within(0, 1e6, default=5.0)
+    # a moving average of the weights with this decay (`training.schedule.ema_average`), validated, saved and
+    # loaded by evaluate and predict; None: none
+    ema_decay: float | None = within(0, 1, low_open=True, default=None)
     log_every_n_steps: int = within(1, 10**9, default=50)
     val_every_n_epochs: int = within(1, 10**6, default=1)
     val_check_interval: int | float | None = None  # steps (int, across epochs) or fraction of an epoch

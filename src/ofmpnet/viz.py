@@ -463,16 +463,17 @@ def scene_views(items: Batch, truth: Mapping[str, torch.Tensor], pred: Mapping[s
 def visualize(source: str | os.PathLike, data: PathSpec, out: str | os.PathLike, *, scenes: int = 8,
               preset: str = "paper", scenario_ids: frozenset[str] | None = None, scale: int | None = None,
               device: torch.device | str = "cpu", precision: str = "fp32",
-              progress: bool = True, build_on: str = "auto") -> tuple[Path, list[str]]:
+              progress: bool = True, build_on: str = "auto", weights: str = "ema") -> tuple[Path, list[str]]:
     """Frames, GIFs and `index.html` under `out` for the first `scenes` scenes of `data` (those in
-    `scenario_ids` when given), predicted by `source` (a registered model at `preset`, or a checkpoint), the
+    `scenario_ids` when given), predicted by `source` (a registered model at `preset`, or a checkpoint with its
+    `weights`, `inference.WEIGHTS`), the
     samples built as `build_on` says (`samples.BUILD_ON`); returns the index page's path and the scenario ids
     shown."""
     if scenes < 1:
         raise ConfigError(f"scenes must be at least 1, not {scenes}")
     patterns = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     files = expand_paths(patterns)  # a bad path fails before the model loads
-    model = load_model(source, preset=preset, device=device)
+    model = load_model(source, preset=preset, device=device, weights=weights)
     predictor = Predictor(model, precision)
     config = model.feature_config
     label = str(source) if is_model_name(source) else Path(source).name

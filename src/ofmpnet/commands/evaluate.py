@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
             args.sources, args.data, names=args.names, config=args.task, preset=args.preset,
             scenario_ids=args.scenario_ids,
             batch_size=args.batch_size, num_workers=args.workers, device=device, precision=args.precision,
-            progress=not args.quiet and first, build_on=args.build_on,
+            progress=not args.quiet and first, build_on=args.build_on, weights=args.weights,
         )
         if first:
             print(format_report(rows))

@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Exports (on the CPU) and prints a JSON summary of the graph's interface."""
-    model = load_model(args.checkpoint or args.model, preset=args.preset)
+    model = load_model(args.checkpoint or args.model, preset=args.preset, weights=args.weights)
     path = export_onnx(model, args.out, batch_size=args.batch_size, dynamic_batch=args.dynamic_batch)
     print(json.dumps({"out": str(path), "opset": OPSET, "inputs": list(INPUT_NAMES), "output": OUTPUT_NAME,
                       "batch_size": "dynamic" if args.dynamic_batch else args.batch_size,

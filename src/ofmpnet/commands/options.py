@@ -17,7 +17,7 @@ from ofmpnet import models
 from ofmpnet.data.womd import split_folder
 from ofmpnet.distributed import local_rank, torchrun_world_size
 from ofmpnet.errors import OfmpnetError, UsageError
-from ofmpnet.inference import PRECISIONS, is_model_name, read_scenario_ids
+from ofmpnet.inference import PRECISIONS, WEIGHTS, is_model_name, read_scenario_ids
 from ofmpnet.models.registry import PRESETS
 from ofmpnet.samples import BUILD_ON
 
@@ -79,9 +79,9 @@ def boolean(text: str) -> bool:
 
 
 def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = False, precision: bool = True) -> None:
-    """`--checkpoint CKPT` or `--model NAME` (with `--preset`), and with `precision` the `--precision` it
-    predicts at. One of them, into `args.checkpoint` and `args.model`; `repeatable`: any number of both, in
-    order, into `args.sources`."""
+    """`--checkpoint CKPT` or `--model NAME` (with `--preset`), a checkpoint's `--weights`, and with
+    `precision` the `--precision` it predicts at. One of them, into `args.checkpoint` and `args.model`;
+    `repeatable`: any number of both, in order, into `args.sources`."""
     checkpoint_help = "a checkpoint written by `ofmpnet train`"
     model_help = "a registered model (e.g. cv, the constant-velocity baseline; fresh weights)"
     if repeatable:
@@ -100,6 +100,9 @@ def add_model_source(parser: argparse.ArgumentParser, *, repeatable: bool = Fals
     else:
         parser.add_argument("--preset", choices=PRESETS, default="paper",
                             help="model size of a --model (default: paper, the challenge's 256x256 grid)")
+    parser.add_argument("--weights", choices=WEIGHTS, default="ema",
+                        help="a checkpoint's weights: ema, the moving average where the run kept one "
+                             "(trainer.ema_decay), else the trained ones; trained, those (default: ema)")
     if precision:
         parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
                             help="bf16: bf16 autocast, faster on CPUs with AMX-BF16 and on GPUs (default: fp32)")

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     values = read_metadata_file(args.metadata) if args.metadata else {}
     values.update({name: getattr(args, name) for name in METADATA_FIELDS if getattr(args, name) is not None})
     with process_group(device_of(args)) as device:
-        model = load_model(args.checkpoint or args.model, preset=args.preset, device=device)
+        model = load_model(args.checkpoint or args.model, preset=args.preset, device=device, weights=args.weights)
         if values.get("num_model_parameters") is None:  # absent, or left empty in the YAML
             values["num_model_parameters"] = format_parameter_count(count_parameters(model))
         metadata = build_metadata(values)

@@ -39,6 +39,6 @@ def run(args: argparse.Namespace) -> int:
                              preset=args.preset,
                              scenario_ids=args.scenario_ids,
                              scale=args.scale, device=device_of(args), precision=args.precision,
-                             progress=not args.quiet, build_on=args.build_on)
+                             progress=not args.quiet, build_on=args.build_on, weights=args.weights)
     print(json.dumps({"scenes": len(shown), "out": str(index.parent), "index": str(index)}))
     return 0

@@ -61,6 +61,12 @@ def list_models() -> list[str]:
     return sorted(_BUILDERS)
 
 
+def learned_models() -> list[str]:
+    """Names of the registered models with trainable parameters (the parameter-free baselines left out),
+    sorted."""
+    return [name for name in list_models() if count_parameters(create(name, preset="small"))]
+
+
 def create(name: str, preset: str = "paper", **overrides) -> nn.Module:
     """Builds model `name` at `preset` size ("paper": the challenge's 256x256 grid; "small": 128x128 and
     narrow, for a 2-core CPU), with keyword `overrides` of its config; the model's `spec` says so."""

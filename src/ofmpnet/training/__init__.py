@@ -33,6 +33,8 @@ The modules, after Lightning's own layout:
     checkpoints   `last.ckpt` (`LastCheckpoint`, which stops on a signal), atomic checkpoint I/O,
                   `last_checkpoint` and `saved_step` of a run folder
     callbacks     `Throughput` and `TrainingClock`, meters of a fit
+    schedule      the learning-rate schedules (`optimizer.schedule`: step, or cosine and linear to the end of
+                  the budget) and the moving average of the weights (`trainer.ema_decay`)
 
 Importing it changes no global state (warnings filters included: `train` silences its own, while it runs).
 """

@@ -22,6 +22,7 @@ from ofmpnet.metrics import MetricsAccumulator
 from ofmpnet.model_inputs import ModelInputs
 from ofmpnet.run_config import OPTIMIZERS, run_config_from_dict
 from ofmpnet.samples import Batch
+from ofmpnet.training.schedule import build_scheduler
 
 logger = logging.getLogger(__name__)
 
@@ -119,8 +120,7 @@ class OccupancyFlowModule(L.LightningModule):
     def configure_optimizers(self) -> dict[str, Any]:
         section = self.run.optimizer
         optimizer = OPTIMIZERS[section.name](self.parameters(), lr=section.lr, weight_decay=section.weight_decay)
-        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=section.lr_step_epochs, gamma=section.lr_gamma)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        return {"optimizer": optimizer, "lr_scheduler": build_scheduler(optimizer, section, self.trainer)}
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["hyper_parameters"] = _plain(checkpoint.get("hyper_parameters", {}))

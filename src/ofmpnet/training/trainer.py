@@ -37,6 +37,7 @@ from ofmpnet.training.callbacks import Throughput, TrainingClock
 from ofmpnet.training.checkpoints import BEST, AtomicCheckpointIO, LastCheckpoint, Signalled, last_checkpoint
 from ofmpnet.training.data import DataPosition, ShardDataModule
 from ofmpnet.training.module import OccupancyFlowModule
+from ofmpnet.training.schedule import ema_callback
 
 logger = logging.getLogger(__name__)
 
@@ -153,7 +154,7 @@ def _validation_batch_size(run: RunConfig, world_size: int) -> int:
 
 def _callbacks(section: TrainerSection, checkpoints: Path, position: DataPosition) -> list[Callback]:
     """The fit's callbacks: the data position, its meters, the learning rate, `last.ckpt` and `best.ckpt`,
-    and the progress bar if wanted."""
+    the moving average of the weights and the progress bar if wanted."""
     last = LastCheckpoint(checkpoints, section.checkpoint_every_n_steps)
     best = ModelCheckpoint(dirpath=checkpoints, filename=BEST, monitor=f"val/{section.monitor}",
                            mode="max" if METRICS[section.monitor].higher_is_better else "min", save_top_k=1,
@@ -161,6 +162,8 @@ def _callbacks(section: TrainerSection, checkpoints: Path, position: DataPositio
     callbacks: list[Callback] = [
         position, Throughput(), TrainingClock(), LearningRateMonitor(logging_interval="step"), last, best,
     ]
+    if section.ema_decay is not None:
+        callbacks.append(ema_callback(section.ema_decay))
     if section.progress_bar:
         callbacks.append(TQDMProgressBar(refresh_rate=1))
     return callbacks
