@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import resource
 import statistics
 import tempfile
@@ -44,17 +43,7 @@ from ofmpnet.data import TFRecordReader, decode_record, parse_scene, write_scene
 from ofmpnet.data.io import expand_paths
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.samples import BUILD_ON, SampleBuilder, SampleCache, collate
-
-
-def _cpu_model() -> str:
-    """The CPU's model name, as `lscpu` shows it."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+from ofmpnet.timing import cpu_model
 
 
 def _median_ms(items: Sequence, function: Callable, per: int = 1) -> float:
@@ -154,7 +143,7 @@ def main() -> None:
     parse_ms = {kind: _median_ms(items, parse_scene) for kind, items in kinds.items()}
     worker_parse_ms = statistics.fmean(parse_ms[type(decode_record(payload)).__name__] for payload in payloads)
     report = {
-        "cpu": _cpu_model(), "torch": torch.__version__, "threads": args.threads, "build_device": str(device),
+        "cpu": cpu_model(), "torch": torch.__version__, "threads": args.threads, "build_device": str(device),
         "records": what, "samples": len(payloads), "preset": args.preset,
         "input_grid": [config.input_height_cells, config.input_width_cells],
         "output_grid": [config.task.grid_height_cells, config.task.grid_width_cells],

@@ -23,33 +23,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import sys
 import time
 from pathlib import Path
 
-import torch
-
-from ofmpnet import models
+from ofmpnet import timing
 from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.womd import split_glob
 from ofmpnet.evaluate import BASELINE, REPORTED_BASELINES, evaluate_models, format_table
 from ofmpnet.inference import load_model
-from ofmpnet.models.registry import count_parameters
+from ofmpnet.models.registry import count_parameters, learned_models
 from ofmpnet.run_config import load_run_config
 from ofmpnet.sim.writer import write_dataset
 from ofmpnet.training import last_checkpoint, logged, train
 
 REPO = Path(__file__).resolve().parents[1]
 CURVE_METRIC = "vehicles_flow_warped_occupancy_auc"
-
-
-def learned_models() -> list[str]:
-    """Every registered model with parameters (the parameter-free baselines left out)."""
-    return [name for name in models.list_models() if count_parameters(models.create(name, preset="small"))]
 
 
 def curve(run_dir: Path) -> list[tuple[float, float]]:
@@ -135,14 +126,12 @@ def main() -> None:
                        "parameters": count_parameters(load_model(path))}
                 for name, path in zip(runs, checkpoints)}
     command = " ".join(shlex.quote(part) for part in ["tools/zoo_table.py", *sys.argv[1:]])
-    machine = {"cpu_count": os.cpu_count(), "cores_used": len(os.sched_getaffinity(0)),
-               "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-               "python": platform.python_version(), "processor": platform.processor() or platform.machine()}
+    machine = timing.machine()
 
     lines = [f"# The zoo: {args.minutes:g} minutes of training each on the synthetic world (seed {args.seed})", "",
              f"`{command}`; {args.train_scenes} training scenes; scored on {args.val_scenes} validation scenes; "
-             f"{machine['cores_used']} of {machine['cpu_count']} CPU cores, {machine['torch_threads']} torch threads, "
-             f"torch {machine['torch']}.", "", format_table(rows),
+             f"{machine['cpu']}, {machine['cores_used']} of {machine['cpu_count']} CPU cores, "
+             f"{machine['torch_threads']} torch threads, torch {machine['torch']}.", "", format_table(rows),
              "| model | steps | in-training validations | parameters |", "| --- | ---: | ---: | ---: |"]
     lines += [f"| {name} | {entry['steps']} | {entry['validations']} | {entry['parameters']:,} |"
               for name, entry in training.items()]
