@@ -30,6 +30,7 @@ from ofmpnet.losses import (
     masked_flow_l1,
     recursive_trace,
     soft_iou_loss,
+    trace_bce,
     warp,
 )
 from ofmpnet.model_inputs import class_output, vehicle_output
@@ -133,6 +134,38 @@ def test_trace_is_lowest_for_the_true_flow():
         return loss(output, targets)["trace"].item()
 
     assert trace(2.0) < trace(1.0) < trace(0.0)
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 0.01])
+def test_trace_smoothing_keeps_the_true_flow_best_and_bounds_the_gradient_at_a_boxs_edge(smoothing):
+    """A true vehicle cell that samples the origin a distance t inside a box's edge: without smoothing the
+    trace's gradient in the flow grows as 1/t; with smoothing s it stays below 1/s."""
+    targets = _empty_targets()
+    targets.observed[:, :, 5:8, 5:8] = 1
+    targets.flow_origin[:, :, 5:8, 7:10] = 1  # the true backward flow is dx = +2
+    config = LossConfig(observed_weight=0, occluded_weight=0, flow_weight=0, trace_weight=1, trace_smoothing=smoothing)
+    loss = OccupancyFlowLoss(config)
+
+    def trace(dx: float) -> tuple[float, float]:
+        output = torch.full((B, K, 4, H, W), 8.0)
+        output[:, :, 2], output[:, :, 3] = dx, 0.0
+        output.requires_grad_(True)
+        value = loss(output, targets)["trace"]
+        value.backward()
+        return value.item(), output.grad[:, :, 2].abs().max().item() * B * K * H * W  # one cell's, unaveraged
+
+    assert trace(2.0)[0] < trace(1.0)[0] < trace(0.0)[0]
+    # dx = 1 + t: the cells at column 5 sample column 6 + t, t inside the origin's edge at column 7 - 1
+    near, nearer = trace(1 + 1e-2)[1], trace(1 + 1e-4)[1]
+    if smoothing:
+        assert nearer < 1 / smoothing and nearer < 2 * near
+    else:
+        assert nearer > 50 * near > 50
+    truth = torch.tensor([1.0, 0.0, 1.0])
+    p = torch.tensor([0.3, 0.2, 0.0])
+    expected = -(truth * torch.log(p + smoothing) + (1 - truth) * torch.log(1 - p + smoothing)) if smoothing else \
+        -(truth * torch.log(p.clamp(1e-6)) + (1 - truth) * torch.log(1 - p))
+    assert trace_bce(p, truth, smoothing).item() == pytest.approx(expected.mean().item(), rel=1e-6)
 
 
 def test_weights_scale_terms():

@@ -85,6 +85,8 @@ class LossConfig:
     trace_weight: float = within(0, 1e6, default=1000.0)
     observed_iou_weight: float = within(0, 1e6, default=0.0)
     trace_iou_weight: float = within(0, 1e6, default=0.0)
+    # s of the trace's cross-entropy: log(p + s) and log(1 - p + s) (`trace_bce`); 0: log(p) clamped at 1e-6
+    trace_smoothing: float = within(0, 0.5, default=0.0)
     focal_alpha: float = within(0, 1, default=0.25)
     focal_gamma: float = within(0, 10, default=2.0)
     # "linear" (the Swin-T-WL row's time weights) or "none"
@@ -224,9 +226,21 @@ def _itself(value: torch.Tensor) -> torch.Tensor:
     return value
 
 
-def trace_bce(predicted: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+def trace_bce(predicted: torch.Tensor, truth: torch.Tensor, smoothing: float = 0.0) -> torch.Tensor:
     """Flow-trace loss: BCE of the flow-grounded occupancy against the true occupancy of all vehicles
-    (`flow_grounded`'s pair), mean over cells and waypoints."""
+    (`flow_grounded`'s pair), mean over cells and waypoints.
+
+    `smoothing` s > 0 takes -(t log(p + s) + (1 - t) log(1 - p + s)), still least at p = t. Without it
+    (the original's form, which clamps at 1e-7, OFMPNet core/losses/loss.py:270), the trace's gradient
+    is explosive: where a true vehicle cell samples the warped origin just inside a box's edge, p is about
+    the distance t to the edge and d(-log p)/d flow about 1/t. On a demo batch at init (4 scenes,
+    `tools/trace_sensitivity.py`) ten cells of 524,288 hold 93% of the squared norm of the trace's gradient
+    in the flow, and moving the flow by 1e-4 cells changes that gradient by 19%; with s = 0.01, 45% and
+    0.8%. Six training steps on 1 thread and on 2 then end 0.19 of the weights' movement apart, with
+    s = 0.01 1.3e-5 (docs/demo.md, "Float rounding and the trace term")."""
+    if smoothing > 0:
+        p = predicted.clamp(0, 1)
+        return -(truth * torch.log(p + smoothing) + (1 - truth) * torch.log1p(smoothing - p)).mean()
     p = predicted.clamp(_EPS, 1 - _EPS)
     return -(truth * torch.log(p) + (1 - truth) * torch.log1p(-p)).mean()
 
@@ -307,7 +321,7 @@ LOSS_TERMS: Registry[LossTerm] = Registry((
     LossTerm("occluded", lambda b: occupancy_xe(b.output[:, :, 1], b.targets.occluded, b.config), "occluded_weight",
              always=True),
     LossTerm("flow", _flow_term, "flow_weight", always=True),
-    LossTerm("trace", lambda b: trace_bce(*b.grounded), "trace_weight", always=True),
+    LossTerm("trace", lambda b: trace_bce(*b.grounded, b.config.trace_smoothing), "trace_weight", always=True),
     LossTerm("observed_iou", lambda b: soft_iou_loss(torch.sigmoid(b.output[:, :, 0]), b.targets.observed,
                                                      b.global_sum), "observed_iou_weight"),
     LossTerm("trace_iou", lambda b: soft_iou_loss(*b.grounded, b.global_sum), "trace_iou_weight"),
