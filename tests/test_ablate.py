@@ -62,3 +62,12 @@ def test_ablation_trains_each_run_once_and_pairs_the_scores(tmp_path: Path):
     with Image.open(out / "ablation.png") as image:
         assert image.format == "PNG" and image.size[0] > 400
     assert not list(out.glob(".*")), "no temporary files may be left behind"
+
+    # One more arm with --reuse trains that arm alone; a run cut short (no done mark) is trained again.
+    (out / "runs" / "no_time_weights_s2" / "ablation_done.json").unlink()
+    again = subprocess.run([*command, "--arm", "flow_weight_1", "loss.flow_weight=1", "data.batch_size=2", "--reuse"],
+                           cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert "6 runs, 3 reused, 3 to train" in again.stdout
+    rerun = json.loads((out / "ablation.json").read_text())["scores"]
+    assert rerun["1"]["base"] == report["scores"]["1"]["base"]  # the reused run scores as before

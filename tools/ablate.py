@@ -16,8 +16,9 @@ each metric's paired difference against the base arm over the seeds.
 - Writes OUT/ablation.md: per arm and the baselines, each metric's mean over seeds; then per arm the paired
   difference against the base (mean, sample standard deviation, and in how many seeds the arm is better),
   OUT/ablation.json (every score of every seed, the command, the machine) and OUT/ablation.png (the paired
-  differences, a dot a seed). `--reuse` keeps the runs that have a last checkpoint (an interrupted ablation
-  with the same flags). `--pair ARM:BASE` adds the paired differences of ARM against another arm.
+  differences, a dot a seed). `--reuse` keeps the runs that ended within the same budget (an interrupted
+  ablation with the same flags, or one with more arms). `--pair ARM:BASE` adds the paired differences of
+  ARM against another arm.
 """
 
 from __future__ import annotations
@@ -92,13 +93,27 @@ def with_runs(arms: list[Arm]) -> list[Arm]:
             for arm in arms]
 
 
+DONE = "ablation_done.json"  # in a run folder: the run ended within its budget (what --reuse keeps)
+
+
 def _train_one(config_name: str, overrides: list[str], budget: dict[str, Any]) -> str:
     """A training job in a worker process of one torch thread, Lightning's INFO lines off; returns its run
-    folder."""
+    folder, marked done."""
     torch.set_num_threads(1)
     logging.getLogger("lightning").setLevel(logging.WARNING)
     config = load_run_config(config_name, overrides)
-    return str(train(config, overwrite=True, **budget))
+    run_dir = train(config, overwrite=True, **budget)
+    with atomic_path(run_dir / DONE) as temporary:
+        temporary.write_text(json.dumps(budget))
+    return str(run_dir)
+
+
+def _done(run_dir: Path, budget: dict[str, Any]) -> bool:
+    """Whether the run in `run_dir` ended within this `budget` (a run cut short, or of another budget, is not)."""
+    try:
+        return json.loads((run_dir / DONE).read_text()) == budget
+    except (OSError, ValueError):
+        return False
 
 
 def _overrides(arm: Arm, seed: int, out: Path) -> list[str]:
@@ -116,7 +131,7 @@ def train_all(arms: list[Arm], seeds: list[int], out: Path, budget: dict[str, An
     for arm in arms:
         for seed in seeds:
             runs.setdefault((arm.run, seed), (arm, out / "runs" / f"{arm.run}_s{seed}"))
-    todo = {key: arm for key, (arm, run_dir) in runs.items() if not (reuse and last_checkpoint(run_dir).is_file())}
+    todo = {key: arm for key, (arm, run_dir) in runs.items() if not (reuse and _done(run_dir, budget))}
     print(f"{len(runs)} runs, {len(runs) - len(todo)} reused, {len(todo)} to train, {jobs} at a time", flush=True)
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
@@ -231,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="trainings at once, one torch thread each (default: one a core)")
     parser.add_argument("--pair", action="append", default=[], metavar="ARM:BASE",
                         help="a paired difference to report besides those against the first arm; repeatable")
-    parser.add_argument("--reuse", action="store_true", help="keep runs in OUT that have a last checkpoint")
+    parser.add_argument("--reuse", action="store_true", help="keep the runs in OUT that ended within this budget")
     args = parser.parse_args(argv)
     arms = with_runs([parse_arm(tokens, args.config) for tokens in args.arm])
     if len({arm.name for arm in arms}) != len(arms) or len(arms) < 2:
