@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import ctypes
 import dataclasses
 import json
 import logging
@@ -32,6 +33,7 @@ import math
 import multiprocessing
 import os
 import shlex
+import signal
 import statistics
 import sys
 import time
@@ -47,6 +49,7 @@ from ofmpnet.data.womd import split_glob
 from ofmpnet.evaluate import REPORTED_BASELINES, evaluate_models
 from ofmpnet.metrics import METRICS, Metric
 from ofmpnet.run_config import load_run_config
+from ofmpnet.signals import Interrupted
 from ofmpnet.sim.writer import write_dataset
 from ofmpnet.training import last_checkpoint, train
 
@@ -93,16 +96,35 @@ def with_runs(arms: list[Arm]) -> list[Arm]:
             for arm in arms]
 
 
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent dies
 DONE = "ablation_done.json"  # in a run folder: the run ended within its budget (what --reuse keeps)
 
 
-def _train_one(config_name: str, overrides: list[str], budget: dict[str, Any]) -> str:
+def _die_with_the_parent() -> None:
+    """A worker's initializer: on Linux, SIGTERM when the ablation's process dies (the run saves and stops, as
+    `ofmpnet train` does on SIGTERM, and `_train_one` then exits), so that no orphan trains on into a folder
+    that a rerun uses."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _exit_if_orphaned(parent: int) -> None:
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _train_one(config_name: str, overrides: list[str], budget: dict[str, Any], parent: int) -> str:
     """A training job in a worker process of one torch thread, Lightning's INFO lines off; returns its run
-    folder, marked done."""
+    folder, marked done. A worker whose ablation (`parent`) is gone takes no further job."""
+    _exit_if_orphaned(parent)
     torch.set_num_threads(1)
     logging.getLogger("lightning").setLevel(logging.WARNING)
     config = load_run_config(config_name, overrides)
-    run_dir = train(config, overwrite=True, **budget)
+    try:
+        run_dir = train(config, overwrite=True, **budget)
+    except Interrupted:
+        _exit_if_orphaned(parent)
+        raise
     with atomic_path(run_dir / DONE) as temporary:
         temporary.write_text(json.dumps(budget))
     return str(run_dir)
@@ -134,8 +156,9 @@ def train_all(arms: list[Arm], seeds: list[int], out: Path, budget: dict[str, An
     todo = {key: arm for key, (arm, run_dir) in runs.items() if not (reuse and _done(run_dir, budget))}
     print(f"{len(runs)} runs, {len(runs) - len(todo)} reused, {len(todo)} to train, {jobs} at a time", flush=True)
     context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-        futures = {pool.submit(_train_one, arm.config, _overrides(arm, seed, out), budget): (name, seed)
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context,
+                                                initializer=_die_with_the_parent) as pool:
+        futures = {pool.submit(_train_one, arm.config, _overrides(arm, seed, out), budget, os.getpid()): (name, seed)
                    for (name, seed), arm in todo.items()}
         for done, future in enumerate(concurrent.futures.as_completed(futures), start=1):
             name, seed = futures[future]
