@@ -62,7 +62,7 @@ def test_an_unknown_loss_key_lists_the_valid_ones(tmp_path: Path):
     assert _error(path) == (
         f"{path}: unknown key(s) 'loss.flow_wieght'; the keys of loss are: flow_average, flow_mask, "
         "flow_weight, focal_alpha, focal_gamma, observed_iou_weight, observed_weight, occluded_weight, occupancy_loss, "
-        "term_weights, time_weighting, trace, trace_iou_weight, trace_weight"
+        "term_weights, time_weighting, trace, trace_iou_weight, trace_smoothing, trace_weight"
     )
     assert "unknown key(s) 'unknown'; the keys are: data, loss, model, name" in _error(SMALL, ["unknown=1"])
 
@@ -180,3 +180,19 @@ def test_sections_built_in_python_are_checked_too():
     with pytest.raises(FieldError, match=r"^hyper-parameters: field 'optimizer.lr'"):
         run_config_from_dict({"optimizer": {"lr": math.nan}}, source="hyper-parameters")
     assert RunConfig().loss == LossConfig()
+
+
+@pytest.mark.parametrize(("overrides", "message"), [
+    (["optimizer.warmup_steps=10"], "field 'optimizer.warmup_steps' must be 0 with schedule: step"),
+    (["trainer.ema_decay=1.0"], "field 'trainer.ema_decay' must be a decay in (0, 1) or null"),
+    (["trainer.ema_decay=0.99", "trainer.precision=bf16-true"], "field 'trainer.ema_decay' must be null with "
+                                                                 "precision bf16-true"),
+])
+def test_schedule_and_average_settings_that_would_do_nothing_are_refused(overrides, message):
+    assert message in _error(SMALL, overrides)
+
+
+def test_a_budget_schedule_needs_a_budget(tmp_path: Path):
+    run = load_run_config(SMALL, ["optimizer.schedule=cosine", "trainer.max_epochs=-1", f"data.root={tmp_path}"])
+    with pytest.raises(ConfigError, match="decays over the run's budget: give trainer.max_steps"):
+        run.validate()

@@ -581,11 +581,21 @@ def test_a_budget_schedule_and_an_ema_resume_exactly_after_a_stop(tmp_path: Path
 
     rates = logged(straight, "lr-NAdam")
     assert sorted(rates) == list(range(7))
-    for step, rate in rates.items():
-        assert rate == pytest.approx(1e-3 * budget_factor("cosine", step / 7, step, 2, 0.05)), step
+    for step, rate in rates.items():  # the decay after the 2 warm-up steps, at the floor on the last
+        assert rate == pytest.approx(1e-3 * budget_factor("cosine", max(0, step - 1) / 5, step, 2, 0.05)), step
+    assert rates[6] == pytest.approx(0.05 * 1e-3)
     path = straight / "checkpoints" / "last.ckpt"
     average, trained = load_model(path), load_model(path, weights="trained")
     key = next(name for name, value in trained.state_dict().items() if value.is_floating_point())
     assert torch.equal(average.state_dict()[key], first["state_dict"][f"model.{key}"])
     assert torch.equal(trained.state_dict()[key], first["current_model_state"][f"model.{key}"])
     assert not torch.equal(average.state_dict()[key], trained.state_dict()[key])
+
+    # Resumed without trainer.ema_decay, the run trains on from the trained weights, not the average.
+    without = _config(tmp_path, sim_dataset, "stopped", *shared[:-2], "trainer.max_steps=8",
+                      "trainer.val_every_n_epochs=1000")
+    trainer, module, data = build_trainer(without)
+    module.trainer = trainer
+    checkpoint = read_checkpoint(path)
+    module.on_load_checkpoint(checkpoint)
+    assert torch.equal(checkpoint["state_dict"][f"model.{key}"], first["current_model_state"][f"model.{key}"])

@@ -166,6 +166,12 @@ class OptimizerSection(_Section):
     warmup_steps: int = within(0, 10**9, default=0)
     lr_floor: float = within(0, 1, default=0.01)
 
+    def check(self) -> None:
+        super().check()
+        if self.warmup_steps and self.schedule == "step":
+            raise FieldError("warmup_steps", "0 with schedule: step (a warm-up belongs to the budget schedules, "
+                                             "cosine and linear)", self.warmup_steps)
+
 
 @dataclasses.dataclass
 class TrainerSection(_Section):
@@ -210,6 +216,11 @@ class TrainerSection(_Section):
             else devices == "auto" or re.fullmatch(r"\d+(,\d+)*,?", devices.replace(" ", ""))
         ):
             raise FieldError("devices", "a count in [1, 1024], auto or device ids like '0,1'", devices)
+        if self.ema_decay is not None and self.ema_decay >= 1:
+            raise FieldError("ema_decay", "a decay in (0, 1) or null (1 would never move the average)", self.ema_decay)
+        if self.ema_decay is not None and self.precision in ("bf16-true", "16-true"):
+            raise FieldError("ema_decay", f"null with precision {self.precision}: a half-precision average cannot "
+                                          f"take steps of (1 - decay) of a weight's change", self.ema_decay)
         interval = self.val_check_interval
         if not (interval is None or (1 <= interval <= 10**9 if isinstance(interval, int) else 0 < interval <= 1)):
             raise FieldError(
@@ -255,6 +266,10 @@ class RunConfig(_Section):
                 section.check()
             except FieldError as error:
                 raise error.located(None, name) from None
+        bounded = self.trainer.max_steps > 0 or self.trainer.max_epochs > 0 or self.trainer.max_time is not None
+        if self.optimizer.schedule != "step" and not bounded:
+            raise ConfigError(f"optimizer.schedule={self.optimizer.schedule} decays over the run's budget: give "
+                              f"trainer.max_steps, max_epochs or max_time")
         for split, paths in (("train", self.data.train_paths()), ("val", self.data.val_paths())):
             if not paths:
                 raise ConfigError(f"data.{split}: no paths (set data.root or data.{split})")

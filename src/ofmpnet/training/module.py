@@ -13,10 +13,11 @@ import lightning as L
 import numpy as np
 import torch
 import torch.distributed as dist
+from lightning.pytorch.callbacks import WeightAveraging
 from lightning.pytorch.loggers import TensorBoardLogger
 
 from ofmpnet import models
-from ofmpnet.inference import to_predictions
+from ofmpnet.inference import TRAINED_STATE, to_predictions
 from ofmpnet.losses import OccupancyFlowLoss
 from ofmpnet.metrics import MetricsAccumulator
 from ofmpnet.model_inputs import ModelInputs
@@ -128,6 +129,10 @@ class OccupancyFlowModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.skipped_steps = int(checkpoint.get("skipped_steps", 0))
+        trainer = self._trainer
+        averaging = trainer is not None and any(isinstance(callback, WeightAveraging) for callback in trainer.callbacks)
+        if TRAINED_STATE in checkpoint and not averaging:  # resumed without trainer.ema_decay: train on from the
+            checkpoint["state_dict"] = checkpoint[TRAINED_STATE]  # trained weights, not the average
 
 
 def _plain(value: Any) -> Any:
