@@ -86,8 +86,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="data-loader workers and simulator processes")
     parser.add_argument("--reuse", action="store_true", help="keep runs in OUT that have a last checkpoint")
     args = parser.parse_args()
-    names = args.models.split(",") if args.models else learned_models()
-    unknown = sorted(set(names) - set(learned_models()))
+    learned = learned_models()
+    names = args.models.split(",") if args.models else learned
+    unknown = sorted(set(names) - set(learned))
     if unknown:
         parser.error(f"not registered learned models: {', '.join(unknown)}")
     try:

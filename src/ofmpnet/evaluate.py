@@ -46,7 +46,16 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.data.io import PathSpec, expand_paths
 from ofmpnet.distributed import rank_and_world_size
 from ofmpnet.errors import EvaluationError
-from ofmpnet.inference import Loading, Predictor, is_model_name, load_model, no_scenes, predict_scenes, scene_bar
+from ofmpnet.inference import (
+    WEIGHTS,
+    Loading,
+    Predictor,
+    is_model_name,
+    load_model,
+    no_scenes,
+    predict_scenes,
+    scene_bar,
+)
 from ofmpnet.metrics import METRICS, WAYPOINT_COUNT_NAMES, Metric, MetricsAccumulator
 from ofmpnet.model_inputs import FeatureConfig
 from ofmpnet.models.base import OccupancyFlowModel, feature_config_for
@@ -217,8 +226,9 @@ def evaluate_models(
     elif config is not None:  # read once
         given = (TaskConfig.load(config), f"config {os.fspath(config)}")
     weights = [weights] * len(sources) if isinstance(weights, str) else list(weights)
-    if len(weights) != len(sources):
-        raise EvaluationError(f"{len(weights)} weights for {len(sources)} model(s): give one per model or one for all")
+    if len(weights) != len(sources) or not set(weights) <= set(WEIGHTS):
+        raise EvaluationError(f"weights {weights} for {len(sources)} model(s): give one of {', '.join(WEIGHTS)} for "
+                              f"all, or one per model")
     loaded = {index: _load(source, "paper", device, None if names is None else names[index], precision,
                            weights[index])
               for index, source in enumerate(sources) if not is_model_name(source)}

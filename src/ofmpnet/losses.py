@@ -230,8 +230,9 @@ def trace_bce(predicted: torch.Tensor, truth: torch.Tensor, smoothing: float = 0
     """Flow-trace loss: BCE of the flow-grounded occupancy against the true occupancy of all vehicles
     (`flow_grounded`'s pair), mean over cells and waypoints.
 
-    `smoothing` s > 0 takes -(t log(p + s) + (1 - t) log(1 - p + s)), still least at p = t. Without it
-    (the original's form, which clamps at 1e-7, OFMPNet core/losses/loss.py:270), the trace's gradient
+    `smoothing` s > 0 takes -(t log(p + s) + (1 - t) log(1 - p + s)), still least at p = t for a binary
+    truth t. Without it (p clamped at 1e-6; the original's form, which clamps at 1e-7, OFMPNet
+    core/losses/loss.py:270), the trace's gradient
     is explosive: where a true vehicle cell samples the warped origin just inside a box's edge, p is about
     the distance t to the edge and d(-log p)/d flow about 1/t. On a demo batch at init (4 scenes,
     `tools/trace_sensitivity.py`) ten cells of 524,288 hold 93% of the squared norm of the trace's gradient
