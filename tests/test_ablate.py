@@ -26,8 +26,18 @@ def test_arms_parse_and_share_their_runs():
     ])
     assert (base.weights, ema.weights, base.run, ema.run, other.run) == ("trained", "ema", "base", "base", "unext")
     assert other.config == "small/ofmpnet_unext" and other.overrides == ("trainer.ema_decay=0.9",)
-    with pytest.raises(ValueError, match="not key=value"):
-        ablate.parse_arm(["bad", "loss.flow_weight"], "small/ofmpnet_swin_t")
+    for tokens, message in ((["bad", "loss.flow_weight"], "not key=value"), (["bad", "weights=raw"], "weights=raw"),
+                            (["(cv)"], "not an arm's name"), (["a/b"], "not an arm's name")):
+        with pytest.raises(ValueError, match=message):
+            ablate.parse_arm(tokens, "small/ofmpnet_swin_t")
+
+
+@pytest.mark.parametrize("flags", [["--steps", "0"], ["--steps", "2", "--seeds", "x"], ["--minutes", "-1"],
+                                   ["--steps", "2", "--pair", "a:nobody"], ["--steps", "2", "--arm", "a"]])
+def test_bad_flags_are_usage_errors(flags, capsys):
+    with pytest.raises(SystemExit) as stop:
+        ablate.parse_args(["--out", "unused", "--arm", "a", "--arm", "b", "loss.flow_weight=1", *flags])
+    assert stop.value.code == 2 and "error:" in capsys.readouterr().err
 
 
 def test_ablation_trains_each_run_once_and_pairs_the_scores(tmp_path: Path):

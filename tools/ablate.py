@@ -47,6 +47,7 @@ from ofmpnet.atomic import atomic_path
 from ofmpnet.checkpoint import read_checkpoint
 from ofmpnet.data.womd import split_glob
 from ofmpnet.evaluate import REPORTED_BASELINES, evaluate_models
+from ofmpnet.inference import WEIGHTS
 from ofmpnet.metrics import METRICS, Metric
 from ofmpnet.run_config import load_run_config
 from ofmpnet.signals import Interrupted
@@ -76,6 +77,8 @@ class Arm:
 def parse_arm(tokens: list[str], default_config: str) -> Arm:
     """`NAME [key=value ...]` -> an Arm; `config=` and `weights=` are the tool's own keys."""
     name, *pairs = tokens
+    if "=" in name or "/" in name or name.startswith("("):
+        raise ValueError(f"{name!r} is not an arm's name: it comes first, without '=', '/' or a leading '('")
     config, weights, overrides = default_config, "ema", []
     for pair in pairs:
         key, separator, value = pair.partition("=")
@@ -84,6 +87,8 @@ def parse_arm(tokens: list[str], default_config: str) -> Arm:
         if key == "config":
             config = value
         elif key == "weights":
+            if value not in WEIGHTS:
+                raise ValueError(f"arm {name}: weights={value}, not one of {', '.join(WEIGHTS)}")
             weights = value
         else:
             overrides.append(pair)
@@ -97,7 +102,7 @@ def with_runs(arms: list[Arm]) -> list[Arm]:
 
 
 PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent dies
-DONE = "ablation_done.json"  # in a run folder: the run ended within its budget (what --reuse keeps)
+DONE = "ablation_done.json"  # in a run or data folder: what it was made of (what --reuse compares)
 
 
 def _die_with_the_parent() -> None:
@@ -115,7 +120,8 @@ def _exit_if_orphaned(parent: int) -> None:
 
 def _train_one(config_name: str, overrides: list[str], budget: dict[str, Any], parent: int) -> str:
     """A training job in a worker process of one torch thread, Lightning's INFO lines off; returns its run
-    folder, marked done. A worker whose ablation (`parent`) is gone takes no further job."""
+    folder, marked done with what it was trained on. A worker whose ablation (`parent`) is gone takes no
+    further job."""
     _exit_if_orphaned(parent)
     torch.set_num_threads(1)
     logging.getLogger("lightning").setLevel(logging.WARNING)
@@ -125,15 +131,24 @@ def _train_one(config_name: str, overrides: list[str], budget: dict[str, Any], p
     except Interrupted:
         _exit_if_orphaned(parent)
         raise
-    with atomic_path(run_dir / DONE) as temporary:
-        temporary.write_text(json.dumps(budget))
+    _mark_done(run_dir, _made_of(config_name, overrides, budget))
     return str(run_dir)
 
 
-def _done(run_dir: Path, budget: dict[str, Any]) -> bool:
-    """Whether the run in `run_dir` ended within this `budget` (a run cut short, or of another budget, is not)."""
+def _made_of(config_name: str, overrides: list[str], budget: dict[str, Any]) -> dict[str, Any]:
+    return {"config": config_name, "overrides": list(overrides), "budget": budget}
+
+
+def _mark_done(folder: Path, made_of: dict[str, Any]) -> None:
+    with atomic_path(folder / DONE) as temporary:
+        temporary.write_text(json.dumps(made_of))
+
+
+def _done(folder: Path, made_of: dict[str, Any]) -> bool:
+    """Whether `folder` was finished from what `made_of` says (a run cut short, or of another config, arm or
+    budget, was not; nor data of other sizes)."""
     try:
-        return json.loads((run_dir / DONE).read_text()) == budget
+        return json.loads((folder / DONE).read_text()) == made_of
     except (OSError, ValueError):
         return False
 
@@ -153,7 +168,8 @@ def train_all(arms: list[Arm], seeds: list[int], out: Path, budget: dict[str, An
     for arm in arms:
         for seed in seeds:
             runs.setdefault((arm.run, seed), (arm, out / "runs" / f"{arm.run}_s{seed}"))
-    todo = {key: arm for key, (arm, run_dir) in runs.items() if not (reuse and _done(run_dir, budget))}
+    todo = {(name, seed): arm for (name, seed), (arm, run_dir) in runs.items()
+            if not (reuse and _done(run_dir, _made_of(arm.config, _overrides(arm, seed, out), budget)))}
     print(f"{len(runs)} runs, {len(runs) - len(todo)} reused, {len(todo)} to train, {jobs} at a time", flush=True)
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=context,
@@ -173,7 +189,7 @@ def score_seed(arms: list[Arm], seed: int, checkpoints: dict[tuple[str, int], Pa
     sources = [checkpoints[(arm.run, seed)] for arm in arms] + list(REPORTED_BASELINES)
     weights = [arm.weights for arm in arms] + ["ema"] * len(REPORTED_BASELINES)
     names = [arm.name for arm in arms] + list(BASELINE_ARMS)
-    rows = evaluate_models(sources, split_glob(data, "validation"), names=names, preset="small", weights=weights,
+    rows = evaluate_models(sources, split_glob(data, "validation"), names=names, weights=weights,
                            progress=True)
     for arm, row in zip(arms, rows):
         row["steps"] = int(read_checkpoint(checkpoints[(arm.run, seed)])["global_step"])
@@ -253,7 +269,15 @@ def plot(arms: list[Arm], scores: dict[int, dict[str, dict[str, Any]]], path: Pa
     plt.close(figure)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} is not a positive whole number")
+    return value
+
+
+def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, list[Arm], list[tuple[str, str]], list[int]]:
+    """The flags, the arms (runs named), the extra pairs and the seeds; a usage error for bad ones."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--config", default=DEFAULT_CONFIG, help=f"the arms' config (default: {DEFAULT_CONFIG})")
@@ -261,41 +285,60 @@ def main(argv: list[str] | None = None) -> int:
                         help="an arm and its overrides; repeatable, the first is the base")
     parser.add_argument("--seeds", default="0,1,2", help="world (and training) seeds, comma-separated")
     budget = parser.add_mutually_exclusive_group(required=True)
-    budget.add_argument("--steps", type=int, help="training steps per run (comparable across machines)")
+    budget.add_argument("--steps", type=_positive_int, help="training steps per run (comparable across machines)")
     budget.add_argument("--minutes", type=float, help="training wall-clock minutes per run")
-    parser.add_argument("--train-scenes", type=int, default=600)
-    parser.add_argument("--val-scenes", type=int, default=200)
-    parser.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)),
+    parser.add_argument("--train-scenes", type=_positive_int, default=600)
+    parser.add_argument("--val-scenes", type=_positive_int, default=200)
+    parser.add_argument("--jobs", type=_positive_int, default=len(os.sched_getaffinity(0)),
                         help="trainings at once, one torch thread each (default: one a core)")
     parser.add_argument("--pair", action="append", default=[], metavar="ARM:BASE",
                         help="a paired difference to report besides those against the first arm; repeatable")
-    parser.add_argument("--reuse", action="store_true", help="keep the runs in OUT that ended within this budget")
+    parser.add_argument("--reuse", action="store_true",
+                        help="keep the runs (and data) in OUT made as these flags would make them")
     args = parser.parse_args(argv)
-    arms = with_runs([parse_arm(tokens, args.config) for tokens in args.arm])
-    if len({arm.name for arm in arms}) != len(arms) or len(arms) < 2:
-        parser.error("give at least two arms, each its own name")
+    try:
+        arms = with_runs([parse_arm(tokens, args.config) for tokens in args.arm])
+        seeds = [int(part) for part in args.seeds.split(",") if part]
+    except ValueError as error:
+        parser.error(str(error))
+    if len({arm.name for arm in arms}) != len(arms) or len(arms) < 2 or not seeds:
+        parser.error("give at least two arms, each its own name, and a seed")
+    if args.minutes is not None and not args.minutes > 0:
+        parser.error("--minutes must be more than 0")
     pairs = [tuple(pair.split(":", 1)) for pair in args.pair]
     known = {arm.name for arm in arms} | set(BASELINE_ARMS)
     if any(len(pair) != 2 or not set(pair) <= known for pair in pairs):
         parser.error(f"--pair takes ARM:BASE of the arms ({', '.join(sorted(known))})")
-    seeds = [int(part) for part in args.seeds.split(",") if part]
-    started = time.monotonic()
+    return args, arms, pairs, seeds
+
+
+def simulate(out: Path, seeds: list[int], train_scenes: int, val_scenes: int, reuse: bool) -> None:
+    """Each seed's world into OUT/data/seed_S (kept with `reuse` where made with these sizes)."""
     for seed in seeds:
-        data = args.out / "data" / f"seed_{seed}"
-        for split, scenes, shards in (("training", args.train_scenes, 4), ("validation", args.val_scenes, 2)):
-            if not (args.reuse and (data / "tf_example" / split).is_dir()):
-                write_dataset(data, seed=seed, num_scenes=scenes, shards=min(shards, scenes), splits=[split],
-                              overwrite=True)
-    bound = {"max_steps": args.steps} if args.steps else {"max_time": f"{args.minutes * 60:g}s"}
-    checkpoints = train_all(arms, seeds, args.out, bound, max(1, args.jobs), args.reuse)
+        data = out / "data" / f"seed_{seed}"
+        made_of = {"seed": seed, "training": train_scenes, "validation": val_scenes}
+        if reuse and _done(data, made_of):
+            continue
+        for split, scenes, shards in (("training", train_scenes, 4), ("validation", val_scenes, 2)):
+            write_dataset(data, seed=seed, num_scenes=scenes, shards=min(shards, scenes), splits=[split],
+                          overwrite=True)
+        _mark_done(data, made_of)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, arms, pairs, seeds = parse_args(argv)
+    started = time.monotonic()
+    simulate(args.out, seeds, args.train_scenes, args.val_scenes, args.reuse)
+    bound = {"max_steps": args.steps} if args.steps is not None else {"max_time": f"{args.minutes * 60:g}s"}
+    checkpoints = train_all(arms, seeds, args.out, bound, args.jobs, args.reuse)
     scores = {seed: score_seed(arms, seed, checkpoints, args.out / "data" / f"seed_{seed}") for seed in seeds}
 
     command = " ".join(shlex.quote(part) for part in ["tools/ablate.py", *(argv if argv is not None else sys.argv[1:])])
     machine = timing.machine()
-    budget_words = f"{args.steps} steps" if args.steps else f"{args.minutes:g} minutes"
+    budget_words = f"{args.steps} steps" if args.steps is not None else f"{args.minutes:g} minutes"
     header = (f"# Ablation: {budget_words} a run, seeds {', '.join(map(str, seeds))}\n\n`{command}`; "
               f"{args.train_scenes} training and {args.val_scenes} validation scenes a seed; {machine['cpu']}, "
-              f"{machine['cores_used']} of {machine['cpu_count']} cores, {max(1, args.jobs)} runs at a time, one "
+              f"{machine['cores_used']} of {machine['cpu_count']} cores, {args.jobs} runs at a time, one "
               f"torch thread each; torch {machine['torch']}.")
     text = report(arms, scores, header, pairs)
     args.out.mkdir(parents=True, exist_ok=True)
