@@ -599,3 +599,25 @@ def test_a_budget_schedule_and_an_ema_resume_exactly_after_a_stop(tmp_path: Path
     checkpoint = read_checkpoint(path)
     module.on_load_checkpoint(checkpoint)
     assert torch.equal(checkpoint["state_dict"][f"model.{key}"], first["current_model_state"][f"model.{key}"])
+
+
+def test_a_budget_schedule_bounded_by_epochs_resumes_exactly_mid_epoch(tmp_path: Path, sim_dataset: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch):
+    """max_epochs=2 (4 steps an epoch) with cosine: the schedule counts the batches, which must not set the
+    data up before a resume has restored its epoch and position (stopped after step 5, in epoch 1)."""
+    shared = ("trainer.max_epochs=2", "data.num_workers=2", "model.overrides.drop_path=0.3",
+              "optimizer.schedule=cosine", "trainer.val_every_n_epochs=1000")
+    straight = train(_config(tmp_path, sim_dataset, "straight", *shared))
+    stopped = _config(tmp_path, sim_dataset, "stopped", *shared)
+    signalled = LastCheckpoint._signalled
+    monkeypatch.setattr(LastCheckpoint, "_signalled",
+                        lambda self, trainer: signal.SIGINT if trainer.global_step == 5 else signalled(self, trainer))
+    with pytest.raises(Interrupted, match="after step 5"):
+        train(stopped)
+    monkeypatch.setattr(LastCheckpoint, "_signalled", signalled)
+    train(stopped, resume=True)
+    first, second = (_state(run_dir / "checkpoints" / "last.ckpt") for run_dir in (straight, stopped.run_dir))
+    assert first["global_step"] == 8
+    _assert_same_training_state(first, second)
+    assert _losses(straight)[7] == _losses(stopped.run_dir)[7]
+    assert logged(straight, "lr-NAdam")[7] == pytest.approx(1e-3 * 0.01)  # the floor on the last step
