@@ -18,3 +18,12 @@ loss:
   observed_iou_weight: 400
   trace_iou_weight: 1000
   flow_weight: 2
+  # Beyond the paper: the trace's cross-entropy smoothed (losses.trace_bce), so that float rounding no longer
+  # makes runs chaotic: 6 steps on 1 thread against 2 end 1.3e-5 apart, not 0.19. Paired over world seeds
+  # 101-103 (600 steps, docs/demo.md "Ablations"): flow-grounded soft IoU +0.007 on 3 of 3 seeds, EPE +0.011
+  # (0.1%) on 3 of 3, the rest mixed within 0.002.
+  trace_smoothing: 0.01
+trainer:
+  # Beyond the paper: a moving average of the weights, validated and evaluated (the same ablation:
+  # flow-grounded soft IoU +0.005 on 3 of 3 seeds, EPE -0.013 on 2 of 3, the rest within 0.002).
+  ema_decay: 0.99
