@@ -32,7 +32,9 @@ def test_every_config_loads(path: Path):
 
 def test_the_loss_section_is_typed():
     run = load_run_config(CONFIGS / "small" / "ofmpnet_swin_t.yaml")
-    assert run.loss == LossConfig(observed_iou_weight=400.0, trace_iou_weight=1000.0, flow_weight=2.0)
+    assert run.loss == LossConfig(observed_iou_weight=400.0, trace_iou_weight=1000.0, flow_weight=2.0,
+                                  trace_smoothing=0.01)
+    assert run.trainer.ema_decay == 0.99
     # A checkpoint of an earlier version holds only the loss keys its config set.
     assert run_config_from_dict({"loss": {"flow_weight": 2}}).loss == LossConfig(flow_weight=2.0)
 
