@@ -555,6 +555,22 @@ def test_build_on_device_trains_as_build_on_worker_and_resumes_exactly(tmp_path:
         _config(tmp_path, sim_dataset, "cached", "data.build_on=device", f"data.cache={tmp_path / 'cache'}")
 
 
+def _straight_and_stopped_after_step_5(tmp_path: Path, sim_dataset: Path, monkeypatch: pytest.MonkeyPatch,
+                                       overrides: tuple[str, ...]) -> tuple[Path, Path]:
+    """The run folders of a run of `overrides` straight through, and of one stopped by a signal after step 5
+    (the stop signal LastCheckpoint reads) and resumed."""
+    straight = train(_config(tmp_path, sim_dataset, "straight", *overrides))
+    stopped = _config(tmp_path, sim_dataset, "stopped", *overrides)
+    signalled = LastCheckpoint._signalled
+    monkeypatch.setattr(LastCheckpoint, "_signalled",
+                        lambda self, trainer: signal.SIGINT if trainer.global_step == 5 else signalled(self, trainer))
+    with pytest.raises(Interrupted, match="after step 5"):
+        train(stopped)
+    monkeypatch.setattr(LastCheckpoint, "_signalled", signalled)
+    train(stopped, resume=True)
+    return straight, stopped.run_dir
+
+
 def test_a_budget_schedule_and_an_ema_resume_exactly_after_a_stop(tmp_path: Path, sim_dataset: Path,
                                                                    monkeypatch: pytest.MonkeyPatch):
     """Cosine to its floor over max_steps with a warm-up, and a moving average of the weights: a run stopped
@@ -564,16 +580,8 @@ def test_a_budget_schedule_and_an_ema_resume_exactly_after_a_stop(tmp_path: Path
     shared = ("trainer.max_steps=7", "data.num_workers=2", "model.overrides.drop_path=0.3",
               "optimizer.schedule=cosine", "optimizer.warmup_steps=2", "optimizer.lr_floor=0.05",
               "trainer.ema_decay=0.8", "trainer.val_every_n_epochs=1000")
-    straight = train(_config(tmp_path, sim_dataset, "straight", *shared))
-    stopped = _config(tmp_path, sim_dataset, "stopped", *shared)
-    signalled = LastCheckpoint._signalled
-    monkeypatch.setattr(LastCheckpoint, "_signalled",
-                        lambda self, trainer: signal.SIGINT if trainer.global_step == 5 else signalled(self, trainer))
-    with pytest.raises(Interrupted, match="after step 5"):
-        train(stopped)
-    monkeypatch.setattr(LastCheckpoint, "_signalled", signalled)
-    train(stopped, resume=True)
-    first, second = (_state(run_dir / "checkpoints" / "last.ckpt") for run_dir in (straight, stopped.run_dir))
+    straight, stopped = _straight_and_stopped_after_step_5(tmp_path, sim_dataset, monkeypatch, shared)
+    first, second = (_state(run_dir / "checkpoints" / "last.ckpt") for run_dir in (straight, stopped))
     _assert_same_training_state(first, second)  # the averages (state_dict), optimizer and schedule
     for key, value in first["current_model_state"].items():
         assert torch.equal(value, second["current_model_state"][key]), key
@@ -607,17 +615,9 @@ def test_a_budget_schedule_bounded_by_epochs_resumes_exactly_mid_epoch(tmp_path:
     data up before a resume has restored its epoch and position (stopped after step 5, in epoch 1)."""
     shared = ("trainer.max_epochs=2", "data.num_workers=2", "model.overrides.drop_path=0.3",
               "optimizer.schedule=cosine", "trainer.val_every_n_epochs=1000")
-    straight = train(_config(tmp_path, sim_dataset, "straight", *shared))
-    stopped = _config(tmp_path, sim_dataset, "stopped", *shared)
-    signalled = LastCheckpoint._signalled
-    monkeypatch.setattr(LastCheckpoint, "_signalled",
-                        lambda self, trainer: signal.SIGINT if trainer.global_step == 5 else signalled(self, trainer))
-    with pytest.raises(Interrupted, match="after step 5"):
-        train(stopped)
-    monkeypatch.setattr(LastCheckpoint, "_signalled", signalled)
-    train(stopped, resume=True)
-    first, second = (_state(run_dir / "checkpoints" / "last.ckpt") for run_dir in (straight, stopped.run_dir))
+    straight, stopped = _straight_and_stopped_after_step_5(tmp_path, sim_dataset, monkeypatch, shared)
+    first, second = (_state(run_dir / "checkpoints" / "last.ckpt") for run_dir in (straight, stopped))
     assert first["global_step"] == 8
     _assert_same_training_state(first, second)
-    assert _losses(straight)[7] == _losses(stopped.run_dir)[7]
+    assert _losses(straight)[7] == _losses(stopped)[7]
     assert logged(straight, "lr-NAdam")[7] == pytest.approx(1e-3 * 0.01)  # the floor on the last step

@@ -191,8 +191,9 @@ def score_seed(arms: list[Arm], seed: int, checkpoints: dict[tuple[str, int], Pa
     names = [arm.name for arm in arms] + list(BASELINE_ARMS)
     rows = evaluate_models(sources, split_glob(data, "validation"), names=names, weights=weights,
                            progress=True)
+    steps = {arm.run: int(read_checkpoint(checkpoints[(arm.run, seed)])["global_step"]) for arm in arms}
     for arm, row in zip(arms, rows):
-        row["steps"] = int(read_checkpoint(checkpoints[(arm.run, seed)])["global_step"])
+        row["steps"] = steps[arm.run]
     return {row["name"]: row for row in rows}
 
 
@@ -227,18 +228,22 @@ def report(arms: list[Arm], scores: dict[int, dict[str, dict[str, Any]]], header
     base = arms[0].name
     lines += ["", f"Paired against `{base}`: arm - base, mean ± sample standard deviation over the seeds, and "
                   f"(k/n) in k of the n seeds the arm is better (lower EPE, higher otherwise):", "",
-              "| arm | " + " | ".join(metric.label for metric in METRICS) + " |", "| --- |" + " --- |" * len(METRICS)]
-    for name in names[1:]:
-        cells = [cell(paired(scores, name, base, metric)) for metric in METRICS]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+              *_paired_table(scores, "arm", [(name, base, name) for name in names[1:]])]
     if pairs:
         lines += ["", "Other pairs, the same way:", "",
-                  "| arm - base | " + " | ".join(metric.label for metric in METRICS) + " |",
-                  "| --- |" + " --- |" * len(METRICS)]
-        for name, other in pairs:
-            cells = [cell(paired(scores, name, other, metric)) for metric in METRICS]
-            lines.append(f"| {name} - {other} | " + " | ".join(cells) + " |")
+                  *_paired_table(scores, "arm - base", [(name, other, f"{name} - {other}") for name, other in pairs])]
     return "\n".join(lines) + "\n"
+
+
+def _paired_table(scores: dict[int, dict[str, dict[str, Any]]], heading: str,
+                  pairs: list[tuple[str, str, str]]) -> list[str]:
+    """Markdown lines: a row per (arm, its base, the row's label) of each metric's paired difference."""
+    lines = [f"| {heading} | " + " | ".join(metric.label for metric in METRICS) + " |",
+             "| --- |" + " --- |" * len(METRICS)]
+    for name, base, label in pairs:
+        lines.append(f"| {label} | " + " | ".join(cell(paired(scores, name, base, metric)) for metric in METRICS)
+                     + " |")
+    return lines
 
 
 def plot(arms: list[Arm], scores: dict[int, dict[str, dict[str, Any]]], path: Path) -> None:

@@ -82,21 +82,21 @@ def model_from_checkpoint(checkpoint: dict[str, Any], path: str | os.PathLike,
                               f"does not take ({error.__cause__}); hyper_parameters['model'] must name the model "
                               f"that was trained") from error
     try:
-        key = TRAINED_STATE if weights == "trained" and TRAINED_STATE in checkpoint else "state_dict"
-        model.load_state_dict(_model_weights(checkpoint[key], model, path, key))
+        entry = TRAINED_STATE if weights == "trained" and TRAINED_STATE in checkpoint else "state_dict"
+        model.load_state_dict(_model_weights(checkpoint[entry], model, path, entry))
     except RuntimeError as error:
         raise CheckpointError(f"weights in {path} do not fit model {spec['name']!r}: {error}") from error
     return model
 
 
 def _model_weights(state: Any, model: OccupancyFlowModel, path: str | os.PathLike,
-                   key: str = "state_dict") -> dict[str, torch.Tensor]:
-    """The model's tensors in a checkpoint's state dict (its entry `key`; keys under STATE_PREFIX, the prefix
-    dropped), checked to be `model`'s keys and shapes, of its kind of dtype (a half-precision copy of float
-    weights loads; integers for floats or the reverse do not, nor does anything complex) and finite; errors
-    name the file and the entry."""
+                   entry: str = "state_dict") -> dict[str, torch.Tensor]:
+    """The model's tensors in a checkpoint's state dict (the checkpoint's `entry`; keys under STATE_PREFIX, the
+    prefix dropped), checked to be `model`'s keys and shapes, of its kind of dtype (a half-precision copy of
+    float weights loads; integers for floats or the reverse do not, nor does anything complex) and finite;
+    errors name the file and the entry."""
     if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: {key} is a {type(state).__name__}, not a dict of tensors")
+        raise CheckpointError(f"{path}: {entry} is a {type(state).__name__}, not a dict of tensors")
     expected = model.state_dict()
     weights = {key[len(STATE_PREFIX):]: value for key, value in state.items()
                if isinstance(key, str) and key.startswith(STATE_PREFIX)}  # Lightning may keep other tensors
@@ -105,7 +105,7 @@ def _model_weights(state: Any, model: OccupancyFlowModel, path: str | os.PathLik
         raise CheckpointError(f"weights in {path} do not fit model {type(model).__name__}: "
                               f"{_some(missing)} missing, {_some(unexpected)} unexpected (another model's?)")
     for name, value in weights.items():
-        where, wanted = f"{path}: {key}[{STATE_PREFIX + name!r}]", expected[name]
+        where, wanted = f"{path}: {entry}[{STATE_PREFIX + name!r}]", expected[name]
         if not isinstance(value, torch.Tensor):
             raise CheckpointError(f"{where} is a {type(value).__name__}, not a tensor")
         if value.is_complex() or value.is_floating_point() != wanted.is_floating_point():

@@ -181,7 +181,7 @@ class TrainerSection(_Section):
 
     Bounds: 1 to 10^6 epochs and 1 to 10^9 steps (-1: no bound), at most 365 days, 1 to 1024 devices a node
     (a count, "auto" or ids like "0,1"), 1 to 10^4 nodes, a clipping norm in [0, 10^6], step intervals of 1
-    to 10^9 steps (validation: or a fraction of an epoch in (0, 1]), 0 to 100 images, an EMA decay in (0, 1].
+    to 10^9 steps (validation: or a fraction of an epoch in (0, 1]), 0 to 100 images, an EMA decay in (0, 1).
     """
 
     max_epochs: int = within(1, 10**6, special=_NO_BOUND, default=15)

@@ -20,7 +20,7 @@ loss:
   flow_weight: 2
   # Beyond the paper: the trace's cross-entropy smoothed (losses.trace_bce), so that float rounding no longer
   # makes runs chaotic: 6 steps on 1 thread against 2 end 1.3e-5 apart, not 0.19. Paired over world seeds
-  # 101-103 (600 steps, docs/demo.md "Ablations"): flow-grounded soft IoU +0.007 on 3 of 3 seeds, EPE +0.011
+  # 101-103 (600 steps, docs/ablation.md): flow-grounded soft IoU +0.007 on 3 of 3 seeds, EPE +0.011
   # (0.1%) on 3 of 3, the rest mixed within 0.002.
   trace_smoothing: 0.01
 trainer:
