@@ -55,7 +55,8 @@ def test_ablation_trains_each_run_once_and_pairs_the_scores(tmp_path: Path):
     report = json.loads((out / "ablation.json").read_text())
     assert report["budget"] == {"max_steps": 2} and report["seeds"] == [1, 2]
     rows = {int(seed): value for seed, value in report["scores"].items()}
-    assert all(list(value) == ["base", "ema", "no_time_weights", "(cv)", "(cv_halo)"] for value in rows.values())
+    expected = ["base", "ema", "no_time_weights", "(cv)", "(cv_halo)", "(cv_lanes)"]
+    assert all(list(value) == expected for value in rows.values())
     assert all(value[arm]["steps"] == 2 and value[arm]["num_scenes"] == 4 for value in rows.values()
                for arm in ("base", "ema", "no_time_weights"))
     assert rows[1]["base"]["vehicles_flow_epe"] != rows[1]["ema"]["vehicles_flow_epe"]  # the average differs

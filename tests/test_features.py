@@ -16,7 +16,8 @@ from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
 from ofmpnet.features import AGENT_SCALES, build_inputs, input_task
 from ofmpnet.grids import build_grids
-from ofmpnet.model_inputs import ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
+from ofmpnet.model_inputs import LANE_DIRECTION_CHANNELS, ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
+from ofmpnet.models.layers.present import spread_flow
 from ofmpnet.task import TaskConfig
 
 TASK = TaskConfig(grid_height_cells=128, grid_width_cells=128, sdc_y_in_grid=96, sdc_x_in_grid=64)
@@ -66,11 +67,12 @@ def test_history_occupancy_and_flow_are_waymo_exact_in_the_output_window(random_
     assert inputs.history_occupancy.sum() > occupancy.sum()  # the margin holds agents too
 
 
-def _scene(*agents: tuple[int, np.ndarray, np.ndarray]) -> Scene:
+def _scene(*agents: tuple[int, np.ndarray, np.ndarray], roadgraph_points: int = 4) -> Scene:
     """A scene whose SDC sits at the world origin heading +y (so the SDC frame is the world frame), with
-    `agents` (type, x [91], y [91]) of 2 m x 2 m, valid at every step; no roadgraph, no lights. The SDC
-    drives at 10 m/s and is at the origin at the current step."""
-    scene = random_scene(0, num_slots=len(agents) + 2, num_agents=len(agents) + 1, num_roadgraph_points=4, num_lights=2)
+    `agents` (type, x [91], y [91]) of 2 m x 2 m, valid at every step; no roadgraph (`roadgraph_points` invalid
+    slots), no lights. The SDC drives at 10 m/s and is at the origin at the current step."""
+    scene = random_scene(0, num_slots=len(agents) + 2, num_agents=len(agents) + 1,
+                         num_roadgraph_points=roadgraph_points, num_lights=2)
     sdc = scene.sdc_index
     others = [slot for slot in range(scene.num_agents) if slot != sdc]
     scene.valid[:] = False
@@ -141,8 +143,31 @@ def test_road_map_draws_continuous_lanes_and_lights_at_their_stop_points():
     assert light[TASK.sdc_y_in_grid, TASK.sdc_x_in_grid + round(10 * ppm)] == 1
     sign = road[ROAD_MAP_CHANNELS.index("stop_sign")]
     assert sign[TASK.sdc_y_in_grid, TASK.sdc_x_in_grid - round(10 * ppm)] == 1
-    others = [c for c, name in enumerate(ROAD_MAP_CHANNELS) if name not in ("lane_center", "light_stop", "stop_sign")]
+    drawn = ("lane_center", "light_stop", "stop_sign", *LANE_DIRECTION_CHANNELS)
+    others = [c for c, name in enumerate(ROAD_MAP_CHANNELS) if name not in drawn]
     assert road[others].sum() == 0
+    # The lane runs from 5 m to 15 m ahead, up the grid (rows falling): direction (0, -1) on it, 0 off it.
+    direction = road[[ROAD_MAP_CHANNELS.index(name) for name in LANE_DIRECTION_CHANNELS]]
+    assert torch.equal(direction[:, lane > 0], torch.tensor([[0.0], [-1.0]]).expand(2, len(rows)))
+    assert (direction[:, lane == 0] == 0).all()
+
+
+def test_lane_direction_is_the_mean_of_the_lanes_in_a_cell():
+    """A lane driving right crossing one driving up, and a lone one driving left: the crossing's cell holds a
+    mean of the two unit directions (not renormalised), the others their lane's own."""
+    scene = _scene(roadgraph_points=6)
+    points = [[-5.0, 10.0], [5.0, 10.0], [0.0, 5.0], [0.0, 15.0], [5.0, 20.0], [-5.0, 20.0]]
+    for index, (point, ident) in enumerate(zip(points, (1, 1, 2, 2, 3, 3))):
+        scene.roadgraph_xyz[index] = [*point, 0.0]
+        scene.roadgraph_type[index], scene.roadgraph_id[index], scene.roadgraph_valid[index] = 2, ident, True
+    road = build_inputs(scene, CONFIG).road_map[0]
+    direction = road[[ROAD_MAP_CHANNELS.index(name) for name in LANE_DIRECTION_CHANNELS]]
+    ppm = TASK.pixels_per_meter
+    row, col = TASK.sdc_y_in_grid - round(10 * ppm), TASK.sdc_x_in_grid
+    dx, dy = direction[:, row, col].tolist()  # right (1, 0) and up (0, -1), by their samples in the cell
+    assert dx > 0 and dy < 0 and dx - dy == pytest.approx(1.0)
+    assert direction[:, row, col + 5].tolist() == [1.0, 0.0]
+    assert direction[:, TASK.sdc_y_in_grid - round(20 * ppm), col].tolist() == [-1.0, 0.0]
 
 
 def test_real_scene(womd_dir):
@@ -154,3 +179,26 @@ def test_real_scene(womd_dir):
     for name in ("lane_center", "road_line", "road_edge"):
         assert road[ROAD_MAP_CHANNELS.index(name)] > 500, name
     assert road[ROAD_MAP_CHANNELS.index("light_go")] > 0  # the lights are drawn in the SDC frame
+
+
+def test_real_vehicles_drive_their_lanes_way(womd_dir):
+    """In a real scene, the lane direction at (or within 6 cells of) a moving vehicle's centre points the way
+    it drives, for most of them (the others are in intersections, where crossing lanes mix): the channels are
+    the direction of travel, in the flow's axes."""
+    scene = next(iter(read_scenes([womd_dir / "motion_data_one_scenario.tfrecord"])))
+    config = FeatureConfig()
+    inputs = build_inputs(scene, config)
+    direction = inputs.road_map[0, [ROAD_MAP_CHANNELS.index(name) for name in LANE_DIRECTION_CHANNELS]]
+    heading = spread_flow(direction[None], (direction != 0).any(0)[None], 6)[0]
+    x, y, vx, vy = (inputs.agents[0, :, -1, :4] * torch.tensor(AGENT_SCALES[:4])).unbind(-1)
+    task = config.task
+    col = (x * task.pixels_per_meter).round().long() + task.sdc_x_in_grid
+    row = (-y * task.pixels_per_meter).round().long() + task.sdc_y_in_grid
+    moving = inputs.agent_valid[0, :, -1] & (inputs.agent_types[0, :, 0] > 0) & (torch.hypot(vx, vy) > 2)
+    moving &= (row >= 0) & (row < task.grid_height_cells) & (col >= 0) & (col < task.grid_width_cells)
+    along = heading[:, row[moving], col[moving]]
+    on_lane = along.norm(dim=0) > 0
+    velocity = torch.stack([vx[moving], -vy[moving]])  # grid rows run against y
+    cosine = (along * velocity).sum(0) / (along.norm(dim=0) * velocity.norm(dim=0)).clamp(min=1e-6)
+    assert on_lane.sum() >= 10
+    assert (cosine[on_lane] > 0.5).sum() >= 0.8 * on_lane.sum(), cosine

@@ -6,7 +6,8 @@ frame of the grids:
   reference's grids cell for cell;
 - the road map draws roadgraph polylines on the output grid densely (samples half a cell apart, so
   0.5 m roadgraph spacing leaves no gaps), stop signs, and each current traffic light at its stop point
-  transformed into the SDC frame;
+  transformed into the SDC frame; and, from the same lane-centre samples, the lanes' direction of travel
+  (the order of a lane's samples, as in WOMD);
 - agents: validity from the valid flags (the SDC at the origin is an agent); observed agents are those
   inside the output grid at some history step, nearest first; approaching ones come from outside and
   get closer over the history;
@@ -30,8 +31,9 @@ from ofmpnet.extrapolation import constant_velocity_prediction
 from ofmpnet.grids import SceneBatch, SdcFrame, build_grids, stack_padded
 from ofmpnet.model_inputs import (
     AGENT_FEATURES,
+    DRAWN_ROAD_MAP_CHANNELS,
     HISTORY_OCCUPANCY_CHANNELS,
-    ROAD_MAP_CHANNELS,
+    LANE_DIRECTION_CHANNELS,
     FeatureConfig,
     ModelInputs,
 )
@@ -143,7 +145,8 @@ def _to_cells(frame: SdcFrame, x: torch.Tensor, y: torch.Tensor, task: TaskConfi
 
 def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.Tensor:
     """[B, len(ROAD_MAP_CHANNELS), H, W] on the output grid: roadgraph polylines sampled every half cell,
-    stop signs and the current traffic-light states at their stop points as squares."""
+    stop signs and the current traffic-light states at their stop points as squares, then the lane
+    centres' mean direction of travel (`LANE_DIRECTION_CHANNELS`)."""
     device = frame.batch.x.device
     b, h, w = len(scenes), task.grid_height_cells, task.grid_width_cells
     px, py = frame.to_frame(frame.batch.roadgraph_x, frame.batch.roadgraph_y, _scene_index(frame.batch.roadgraph_x))
@@ -152,7 +155,7 @@ def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.T
     ident = stack_padded([scene.roadgraph_id for scene in scenes], -1, device)
     channel_of_type = torch.full((_NUM_ROAD_TYPES,), -1, dtype=torch.long, device=device)
     for name, types in ROAD_TYPES.items():
-        channel_of_type[list(types)] = ROAD_MAP_CHANNELS.index(name)
+        channel_of_type[list(types)] = DRAWN_ROAD_MAP_CHANNELS.index(name)
     known = valid & (kind >= 0) & (kind < _NUM_ROAD_TYPES)
     channel = torch.where(known, channel_of_type[kind.clamp(0, _NUM_ROAD_TYPES - 1)], -1)  # -1: not drawn
 
@@ -177,8 +180,11 @@ def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.T
     t = (torch.arange(len(segment), device=device) - first_point[segment]) / steps[segment]
     x = x0[segment] + t * (x1 - x0)[segment]
     y = y0[segment] + t * (y1 - y0)[segment]
-    raster = torch.zeros((b, len(ROAD_MAP_CHANNELS), h, w), dtype=torch.bool, device=device)
+    raster = torch.zeros((b, len(DRAWN_ROAD_MAP_CHANNELS), h, w), dtype=torch.bool, device=device)
     _scatter(raster, frame, task, scene[segment], channel[scene, start][segment], x, y)
+    lane = channel[scene, start] == DRAWN_ROAD_MAP_CHANNELS.index("lane_center")
+    direction = _lane_directions(frame, task, (b, h, w), scene[segment], lane[segment], x, y,
+                                 (x1 - x0)[segment], (y1 - y0)[segment])
     drawn_scene, drawn = (channel >= 0).nonzero(as_tuple=True)  # every sample too: stop signs are single ones
     _scatter(
         raster, frame, task, drawn_scene, channel[drawn_scene, drawn], px[drawn_scene, drawn], py[drawn_scene, drawn]
@@ -189,16 +195,35 @@ def _road_map(scenes: list[Scene], frame: SdcFrame, task: TaskConfig) -> torch.T
     light_state = stack_padded([scene.traffic_light_state[CURRENT_STEP] for scene in scenes], 0, device)
     lx = stack_padded([scene.traffic_light_x[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
     ly = stack_padded([scene.traffic_light_y[CURRENT_STEP].astype(np.float32) for scene in scenes], 0.0, device)
-    light_channel = torch.tensor([ROAD_MAP_CHANNELS.index(name) for name in _LIGHT_CHANNEL_OF_STATE], device=device)
+    light_channel = torch.tensor([DRAWN_ROAD_MAP_CHANNELS.index(name) for name in _LIGHT_CHANNEL_OF_STATE],
+                                 device=device)
     state = torch.where((light_state >= 0) & (light_state < len(light_channel)), light_state, 0)
     light_scene, light = light_valid.nonzero(as_tuple=True)
     lx, ly = frame.to_frame(lx[light_scene, light], ly[light_scene, light], light_scene)
     _scatter(raster, frame, task, light_scene, light_channel[state[light_scene, light]], lx, ly)
 
     _grow_points(
-        raster, ROAD_MAP_CHANNELS.index("stop_sign"), max(int(round(POINT_RADIUS_M * task.pixels_per_meter)), 0)
+        raster, DRAWN_ROAD_MAP_CHANNELS.index("stop_sign"), max(int(round(POINT_RADIUS_M * task.pixels_per_meter)), 0)
     )
-    return raster.float()
+    return torch.cat([raster.float(), direction], dim=1)
+
+
+def _lane_directions(
+    frame: SdcFrame, task: TaskConfig, shape: tuple[int, int, int], scene: torch.Tensor, lane: torch.Tensor,
+    x: torch.Tensor, y: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor,
+) -> torch.Tensor:
+    """[B, 2, H, W]: at every cell that lane-centre points (x, y) of `scene` fall in (where `lane`), the mean of
+    their segments' unit directions (dx, dy, SDC-frame meters) in grid cells (column, row); 0 elsewhere."""
+    row, col = _to_cells(frame, x, y, task)
+    inside = lane & (row >= 0) & (row < task.grid_height_cells) & (col >= 0) & (col < task.grid_width_cells)
+    length = torch.hypot(dx, dy)[inside].clamp(min=1e-6)
+    # The grid's rows run against the frame's y (`SdcFrame.to_cells`).
+    values = torch.stack([dx[inside] / length, -dy[inside] / length, torch.ones_like(length)], dim=1)
+    b, h, w = shape
+    sums = values.new_zeros((b * h * w, 3))
+    sums.index_add_(0, (scene[inside] * h + row[inside]) * w + col[inside], values)
+    sums = sums.view(b, h, w, 3).permute(0, 3, 1, 2)
+    return sums[:, :len(LANE_DIRECTION_CHANNELS)] / sums[:, -1:].clamp(min=1)
 
 
 def _grow_points(raster: torch.Tensor, first_channel: int, radius: int) -> None:

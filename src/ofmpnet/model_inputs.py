@@ -18,7 +18,8 @@ from ofmpnet.data.scene import AGENT_TYPES
 from ofmpnet.errors import ConfigError
 from ofmpnet.task import TaskConfig
 
-ROAD_MAP_CHANNELS = (
+# The drawn channels of `ModelInputs.road_map`: 1 where the feature is, 0 elsewhere.
+DRAWN_ROAD_MAP_CHANNELS = (
     "lane_center",
     "road_line",
     "road_edge",
@@ -29,6 +30,11 @@ ROAD_MAP_CHANNELS = (
     "light_go",
     "light_unknown",
 )
+# The direction of travel of the lane centres in a cell: the mean of their unit directions in grid cells
+# (column, row; the axes of the flow's dx, dy), so 1 long where the lanes there agree, shorter where they
+# cross, 0 where there is no lane.
+LANE_DIRECTION_CHANNELS = ("lane_direction_dx", "lane_direction_dy")
+ROAD_MAP_CHANNELS = DRAWN_ROAD_MAP_CHANNELS + LANE_DIRECTION_CHANNELS
 # Per-step features of `ModelInputs.agents`, in order, in the SDC frame.
 AGENT_FEATURES = ("x", "y", "velocity_x", "velocity_y", "yaw")
 AGENT_TYPE_CHANNELS = ("vehicle", "pedestrian", "cyclist")

@@ -35,9 +35,10 @@ def _skip_if_parameter_free(model: torch.nn.Module) -> None:
 
 def test_registry_lists_the_issue_models():
     """The paper's rows (Swin-T, LSTM, CA-LSTM, ULSTM, ULSTM-H, R2AttU, UNext-H, UNext), OFPNet's separate-heads
-    R2AttU and the three parameter-free baselines; no Swin-T-LSTM (the paper has no such row)."""
+    R2AttU and the four parameter-free baselines; no Swin-T-LSTM (the paper has no such row)."""
     expected = {"ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm", "ofmpnet_ulstm_h",
-                "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext_h", "ofmpnet_unext", "cv", "cv_halo", "cv_grid"}
+                "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext_h", "ofmpnet_unext", "cv", "cv_halo", "cv_lanes",
+                "cv_grid"}
     assert set(MODELS) == expected
 
 
@@ -79,11 +80,12 @@ def test_learns_on_a_fixed_batch(name, simulated_batch):
 
 ALL_CLASSES = ("vehicles", "pedestrians", "cyclists")
 LEARNED = [name for name in MODELS if not name.startswith("cv")]
-# The state dict of each model at the small preset before models took `output_classes`: (entries, elements).
+# The state dict of each model at the small preset before models took `output_classes` (entries, elements),
+# with the road map's two lane-direction channels since.
 STATE_AT_SMALL = {
-    "ofmpnet_ca_lstm": (216, 2071752), "ofmpnet_lstm": (212, 2038472), "ofmpnet_r2attu": (224, 2473274),
-    "ofmpnet_r2attu_h": (260, 2478143), "ofmpnet_swin_t": (216, 1522920), "ofmpnet_ulstm": (108, 1794241),
-    "ofmpnet_ulstm_h": (122, 1798979), "ofmpnet_unext": (98, 611960), "ofmpnet_unext_h": (112, 616698),
+    "ofmpnet_ca_lstm": (216, 2072776), "ofmpnet_lstm": (212, 2039496), "ofmpnet_r2attu": (224, 2473306),
+    "ofmpnet_r2attu_h": (260, 2478175), "ofmpnet_swin_t": (216, 1523944), "ofmpnet_ulstm": (108, 1794529),
+    "ofmpnet_ulstm_h": (122, 1799267), "ofmpnet_unext": (98, 612248), "ofmpnet_unext_h": (112, 616986),
 }
 
 

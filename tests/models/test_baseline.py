@@ -1,4 +1,5 @@
-"""The parameter-free baselines: `cv` (the box extrapolation, flow spread), `cv_halo` and `cv_grid`."""
+"""The parameter-free baselines: `cv` (the box extrapolation, flow spread), `cv_halo`, `cv_lanes` and
+`cv_grid`."""
 
 from __future__ import annotations
 
@@ -12,12 +13,13 @@ from ofmpnet.data.womd import split_glob
 from ofmpnet.errors import ConfigError
 from ofmpnet.inference import to_predictions
 from ofmpnet.metrics import compute_metrics
+from ofmpnet.model_inputs import LANE_DIRECTION_CHANNELS, ROAD_MAP_CHANNELS
 from ofmpnet.models.baseline import gaussian_blur
-from ofmpnet.models.layers.present import spread_flow
+from ofmpnet.models.layers.present import LANE_SPREAD_CELLS, spread_flow
 from ofmpnet.samples import build_sample
 from ofmpnet.sim.writer import write_dataset
 
-BASELINES = ("cv", "cv_halo", "cv_grid")
+BASELINES = ("cv", "cv_halo", "cv_lanes", "cv_grid")
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +63,30 @@ def test_cv_halo_keeps_the_boxes_and_grows_with_the_waypoint(batch):
     assert all(later > earlier > 0 for earlier, later in zip(reach, reach[1:])), reach
 
 
+def test_cv_lanes_fills_what_the_spread_leaves_out_with_driving_the_lane():
+    """A box at the top left, a lane up the grid's middle column far from it: near the box the flow is cv's;
+    within LANE_SPREAD_CELLS of the lane, beyond the box's spread, it is the backward flow of driving up at
+    5 m/s (16 cells a 1 s waypoint at 3.2 px/m); elsewhere 0."""
+    inputs = models.create("cv", preset="small").example_inputs(1).map(torch.zeros_like)
+    inputs.constant_velocity[:, :, 0, 4:8, 4:10] = 1
+    inputs.constant_velocity[:, :, 1:, 4:8, 4:10] = torch.tensor([-3.0, 1.0]).view(2, 1, 1)
+    dy = ROAD_MAP_CHANNELS.index(LANE_DIRECTION_CHANNELS[1])
+    inputs.road_map[:, dy, 40:120, 64] = -1.0  # driving up: rows falling
+    cv = models.create("cv", preset="small")(inputs)[0, :, 2:]
+    lanes = models.create("cv_lanes", preset="small")(inputs)
+    assert torch.equal(lanes[0, :, :2], models.create("cv", preset="small")(inputs)[0, :, :2])  # occupancy is cv's
+    flow = lanes[0, :, 2:]
+    reached = torch.zeros(128, 128, dtype=torch.bool)
+    reached[:8 + 16, :10 + 16] = True
+    assert torch.equal(flow[:, :, reached], cv[:, :, reached])
+    lane = torch.zeros(128, 128, dtype=torch.bool)
+    lane[40 - LANE_SPREAD_CELLS:120 + LANE_SPREAD_CELLS, 64 - LANE_SPREAD_CELLS:64 + LANE_SPREAD_CELLS + 1] = True
+    assert torch.allclose(flow[:, :, lane], torch.tensor([0.0, 16.0]).view(1, 2, 1), atol=1e-5)
+    assert (flow[:, :, ~lane & ~reached] == 0).all()
+    with pytest.raises(ConfigError, match="lane_speed must be 0 or more, not -1"):
+        models.create("cv", preset="small", lane_speed=-1.0)
+
+
 def test_gaussian_blur_keeps_mass_and_matches_its_sigma():
     grid = torch.zeros(1, 101, 101)
     grid[0, 50, 50] = 1
@@ -71,17 +97,24 @@ def test_gaussian_blur_keeps_mass_and_matches_its_sigma():
     assert variance.item() == pytest.approx(16.0, rel=0.02)  # truncated at 3 sigma: a little under
 
 
-def test_cv_beats_cv_grid_on_simulated_scenes(tmp_path):
+def test_cv_beats_cv_grid_and_cv_lanes_beats_cv_on_simulated_scenes(tmp_path):
     """On a few scenes of the simulated world the box extrapolation is the stronger baseline: lower EPE,
-    higher observed soft IoU (200 scenes: docs/demo.md, "Baselines")."""
+    higher observed soft IoU (200 scenes: docs/demo.md, "Baselines"); driving the lanes beyond its spread
+    lowers its EPE further and changes nothing else (but for the flow-grounded metrics, by under 1e-4)."""
     write_dataset(tmp_path, seed=5, num_scenes=12, shards=1, splits=["validation"])
     config = models.create("cv", preset="small").feature_config
     sample = build_sample(list(read_scenes(expand_paths(split_glob(tmp_path, "validation")))), config)
     truth = sample.targets.truth_grids()
     scores = {name: compute_metrics(truth, to_predictions(models.create(name, preset="small")(sample.inputs)),
-                                    config.task) for name in ("cv", "cv_grid")}
+                                    config.task) for name in ("cv", "cv_grid", "cv_lanes")}
     assert scores["cv"]["vehicles_flow_epe"] < 0.9 * scores["cv_grid"]["vehicles_flow_epe"], scores
     assert scores["cv"]["vehicles_observed_iou"] > scores["cv_grid"]["vehicles_observed_iou"], scores
+    assert scores["cv_lanes"]["vehicles_flow_epe"] < 0.95 * scores["cv"]["vehicles_flow_epe"], scores
+    for key, value in scores["cv"].items():
+        if "flow_warped" in key:  # its flow warps into cells of probability eps too
+            assert scores["cv_lanes"][key] == pytest.approx(value, abs=1e-4), key
+        elif key != "vehicles_flow_epe":
+            assert scores["cv_lanes"][key] == value, key
 
 
 def test_cv_grid_moves_occupancy_along_the_history_flow():

@@ -85,6 +85,20 @@ def test_the_spread_distance_is_a_model_option():
         models.create("ofmpnet_swin_t", preset="small", present_skip=True, flow_spread_cells=2)
 
 
+def test_the_lane_prior_starts_as_cv_lanes_and_learns_its_speeds():
+    model = models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
+                          lane_flow_prior=True)
+    inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(0))
+    inputs.constant_velocity[:, :, :, 60:] = 0  # no boxes in the lower half: the lanes' flow fills it
+    _, flow = model.present(inputs)
+    expected = models.create("cv_lanes", preset="small")(inputs)[:, :, 2:]
+    assert torch.allclose(flow, expected) and (flow[..., 100:, :] != 0).any()
+    flow[..., 100:, :].square().sum().backward()
+    assert (model.present.lane_speed.grad != 0).all()
+    with pytest.raises(ConfigError, match="lane_flow_prior fills the cells that extrapolated_skip's flow"):
+        models.create("ofmpnet_swin_t", preset="small", present_skip=True, lane_flow_prior=True)
+
+
 def test_the_extrapolated_variant_passes_every_model_check(check_model):
     torch.manual_seed(0)
     check_model(models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True))

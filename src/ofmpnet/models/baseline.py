@@ -11,6 +11,11 @@ IoU for both AUCs (on those scenes: observed AUC 0.573 against cv's 0.546, flow-
 0.600, observed soft IoU 0.389 against 0.557), so the tables report it beside cv. Its 2 cells a waypoint is
 the best of 0.5, 1 and 2 on those scenes.
 
+`cv_lanes` is `cv` whose flow, where the spread leaves none but a lane centre is near, is that of driving the
+lane's way at 5 m/s (`layers.present.lane_flow`, what `lane_flow_prior` starts from): on those scenes EPE
+9.33 against cv's 11.17, the rest unchanged, so the tables report it beside cv too. 3, 5 and 7 m/s gave
+9.81, 9.33 and 9.30.
+
 `cv_grid` needs only the grids: it moves every currently occupied vehicle cell along its history flow.
 What it does, exactly:
 
@@ -38,7 +43,12 @@ from torch.nn import functional as F
 
 from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig, ModelInputs
 from ofmpnet.models.base import OccupancyFlowModel, build, output_window
-from ofmpnet.models.layers.present import FLOW_SPREAD_CELLS, spread_flow
+from ofmpnet.models.layers.present import (
+    FLOW_SPREAD_CELLS,
+    cells_per_waypoint,
+    lane_flow,
+    spread_flow_and_reach,
+)
 from ofmpnet.models.registry import register_model
 
 
@@ -65,17 +75,22 @@ class ConstantVelocityBoxes(_VehiclesOnly):
     """The box extrapolation of `ModelInputs.constant_velocity`, its flow spread `flow_spread_cells` (Chebyshev)
     around its boxes. With `halo_cells_per_waypoint` > 0, the occupancy at waypoint k (0-based) is the larger
     of the boxes and the boxes blurred by a Gaussian of sigma (k + 1) times that many cells: a halo that grows
-    as the future grows less certain, ranking cells near a box above far ones (AUC) while the boxes stay 1."""
+    as the future grows less certain, ranking cells near a box above far ones (AUC) while the boxes stay 1.
+    With `lane_speed` > 0 (m/s), the cells that the spread leaves out get `lane_flow` at that speed."""
 
     def __init__(self, feature_config: FeatureConfig, eps: float = 1e-4, flow_spread_cells: int = FLOW_SPREAD_CELLS,
-                 halo_cells_per_waypoint: float = 0.0, output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
+                 halo_cells_per_waypoint: float = 0.0, lane_speed: float = 0.0,
+                 output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
         super().__init__(feature_config, eps, output_classes)
         if flow_spread_cells < 0:
             raise ValueError(f"flow_spread_cells must be 0 or more, not {flow_spread_cells}")
         if not halo_cells_per_waypoint >= 0:
             raise ValueError(f"halo_cells_per_waypoint must be 0 or more, not {halo_cells_per_waypoint}")
+        if not lane_speed >= 0:
+            raise ValueError(f"lane_speed must be 0 or more, not {lane_speed}")
         self.flow_spread_cells = flow_spread_cells
         self.halo_cells_per_waypoint = halo_cells_per_waypoint
+        self.lane_speed_cells = cells_per_waypoint(feature_config, lane_speed)
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         occupancy, flow = inputs.constant_velocity_parts()
@@ -85,7 +100,11 @@ class ConstantVelocityBoxes(_VehiclesOnly):
             observed = torch.maximum(occupancy, torch.stack(blurred, dim=1))
         else:
             observed = occupancy
-        return self._output(observed[:, :, None], spread_flow(flow, occupancy, self.flow_spread_cells))
+        flow, reached = spread_flow_and_reach(flow, occupancy, self.flow_spread_cells)
+        if self.lane_speed_cells > 0:
+            speeds = flow.new_full((self.num_waypoints,), self.lane_speed_cells)
+            flow = torch.where(reached[:, :, None], flow, lane_flow(inputs.road_map, speeds))
+        return self._output(observed[:, :, None], flow)
 
 
 def gaussian_blur(grid: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -150,6 +169,14 @@ def cv_halo(preset: str = "paper", **overrides) -> ConstantVelocityBoxes:
     lower observed soft IoU (no parameters)."""
     return build(ConstantVelocityBoxes, {"paper": {"halo_cells_per_waypoint": 2.0},
                                          "small": {"halo_cells_per_waypoint": 2.0}}, preset, overrides)
+
+
+@register_model
+def cv_lanes(preset: str = "paper", **overrides) -> ConstantVelocityBoxes:
+    """`cv` whose flow beyond its spread, near a lane, is that of driving the lane's way at 5 m/s: lower EPE than
+    cv, the rest the same (no parameters)."""
+    return build(ConstantVelocityBoxes, {"paper": {"lane_speed": 5.0}, "small": {"lane_speed": 5.0}}, preset,
+                 overrides)
 
 
 @register_model

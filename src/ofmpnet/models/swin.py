@@ -30,7 +30,8 @@ recurrences of the LSTM variants). Beyond it, optional (the small Swin-T config 
 logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to that conv's input the
 constant-velocity prediction of every waypoint (`ModelInputs.constant_velocity`), and its flow, spread
 around its boxes, to the output flow, so that the network starts as the constant-velocity prediction
-and learns its residual (`layers.present.PresentSkip`).
+and learns its residual (`layers.present.PresentSkip`); `lane_flow_prior=True` gives the cells that the
+spread flow leaves out the flow of driving their lane's way at a learned speed per waypoint.
 
 This file holds the architecture and its registered builders. The generic blocks (Swin stages, attention,
 deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers`; `SwinEncoder` (wired to
@@ -292,7 +293,7 @@ class OFMPNetSwin(OccupancyFlowModel):
         recurrent: bool = False, present_skip: bool = False, extrapolated_skip: bool = False, dropout: float = 0.1,
         trajectory_encoder: str = "attention", recurrent_cross_attention: bool = False,
         flow_spread_cells: int = FLOW_SPREAD_CELLS, history_flow_features: str = "dxdy_speed",
-        output_classes: Sequence[str] = VEHICLES_ONLY,
+        output_classes: Sequence[str] = VEHICLES_ONLY, lane_flow_prior: bool = False,
     ) -> None:
         super().__init__(feature_config, output_classes)
         if len(depths) != 3:
@@ -301,6 +302,9 @@ class OFMPNetSwin(OccupancyFlowModel):
             raise ValueError("extrapolated_skip feeds the present skip: it needs present_skip=True")
         if flow_spread_cells != FLOW_SPREAD_CELLS and not extrapolated_skip:
             raise ValueError("flow_spread_cells spreads the flow that extrapolated_skip adds: it needs "
+                             "extrapolated_skip=True")
+        if lane_flow_prior and not extrapolated_skip:
+            raise ValueError("lane_flow_prior fills the cells that extrapolated_skip's flow leaves out: it needs "
                              "extrapolated_skip=True")
         k = self.num_waypoints
         self.encoder = SwinEncoder(
@@ -325,7 +329,8 @@ class OFMPNetSwin(OccupancyFlowModel):
         self.decoder = PyramidDecoder(dim, (flow_channels, skip_4, skip_8), decoder_channels, k, recurrent,
                                       len(self.output_classes))
         # Without the extrapolation, zero at the start: the network begins as it would without the skip.
-        self.present = PresentSkip(feature_config, extrapolated_skip, flow_spread_cells) if present_skip else None
+        self.present = (PresentSkip(feature_config, extrapolated_skip, flow_spread_cells, lane_flow_prior)
+                        if present_skip else None)
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         *skips, tokens = self.encoder(inputs)
