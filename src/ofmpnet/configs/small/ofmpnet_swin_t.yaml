@@ -9,6 +9,10 @@ model:
     # constant-velocity prediction and learns its residual.
     present_skip: true
     extrapolated_skip: true
+    # Beyond the paper: the cells that the extrapolated flow leaves out, near a lane, start with the flow of
+    # driving the lane's way at 5 m/s (what cv_lanes predicts) and learn a speed per waypoint. Paired over
+    # world seeds 101-103 (600 steps): docs/ablation.md.
+    lane_flow_prior: true
 loss:
   # Beyond the paper: soft-IoU terms, and the flow term doubled against them. The flow-grounded one at
   # 1000: against 300, run beside it on demo world seeds 0 and 1, its soft IoU rose by 0.010 and 0.002
