@@ -61,6 +61,17 @@ def test_every_registered_model_exports_and_agrees_in_onnxruntime(name, onnx, tm
     assert difference <= TOLERANCE
 
 
+def test_the_demo_variant_of_swin_t_exports_and_agrees(onnx, tmp_path):
+    """Swin-T with the demo config's options (both skips and the lane prior: the spreads' loops and in-place
+    buffers) exports and agrees."""
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
+                          lane_flow_prior=True).eval()
+    path = export_onnx(model, tmp_path / "demo.onnx", optimize=False)
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
+    assert onnxruntime_difference(onnx_session(path), model, inputs) <= TOLERANCE
+
+
 def test_a_model_of_three_classes_exports_its_vehicles_output(onnx, tmp_path):
     """The graph of a [B, K, 12, H, W] model gives the vehicles' [B, K, 4, H, W], channels 0..3 of the model's."""
     torch.manual_seed(0)
