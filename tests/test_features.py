@@ -17,7 +17,7 @@ from ofmpnet.data.scene import CURRENT_STEP, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scen
 from ofmpnet.features import AGENT_SCALES, build_inputs, input_task
 from ofmpnet.grids import build_grids
 from ofmpnet.model_inputs import LANE_DIRECTION_CHANNELS, ROAD_MAP_CHANNELS, FeatureConfig, ModelInputs
-from ofmpnet.models.layers.present import spread_flow
+from ofmpnet.models.layers.present import lane_flow
 from ofmpnet.task import TaskConfig
 
 TASK = TaskConfig(grid_height_cells=128, grid_width_cells=128, sdc_y_in_grid=96, sdc_x_in_grid=64)
@@ -182,14 +182,13 @@ def test_real_scene(womd_dir):
 
 
 def test_real_vehicles_drive_their_lanes_way(womd_dir):
-    """In a real scene, the lane direction at (or within 6 cells of) a moving vehicle's centre points the way
+    """In a real scene, the lane direction at (or within LANE_SPREAD_CELLS of) a moving vehicle's centre points the way
     it drives, for most of them (the others are in intersections, where crossing lanes mix): the channels are
     the direction of travel, in the flow's axes."""
     scene = next(iter(read_scenes([womd_dir / "motion_data_one_scenario.tfrecord"])))
     config = FeatureConfig()
     inputs = build_inputs(scene, config)
-    direction = inputs.road_map[0, [ROAD_MAP_CHANNELS.index(name) for name in LANE_DIRECTION_CHANNELS]]
-    heading = spread_flow(direction[None], (direction != 0).any(0)[None], 6)[0]
+    heading = -lane_flow(inputs.road_map, torch.ones(1))[0, 0]  # driving each lane at 1 cell a waypoint
     x, y, vx, vy = (inputs.agents[0, :, -1, :4] * torch.tensor(AGENT_SCALES[:4])).unbind(-1)
     task = config.task
     col = (x * task.pixels_per_meter).round().long() + task.sdc_x_in_grid

@@ -102,7 +102,7 @@ def test_a_model_of_three_classes_reloads_predicts_and_evaluates_its_vehicles(si
         mean = float(np.mean([single[name] for single in singles]))
         # A batch of scenes and one scene alone round the convolutions differently, and an AUC moves with every
         # cell that crosses one of its thresholds (1e-5 of flow-grounded AUC here).
-        assert row[name] == pytest.approx(mean, rel=1e-4, abs=1e-7), name
+        assert row[name] == pytest.approx(mean, rel=1e-4 if name.endswith("_auc") else 1e-5, abs=1e-7), name
 
 
 def test_predict_scenes_takes_this_ranks_share_or_every_scene(monkeypatch, sim_dataset):

@@ -18,7 +18,7 @@ from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import TYPE_VEHICLE
 from ofmpnet.errors import ConfigError
 from ofmpnet.grids import build_grids
-from ofmpnet.model_inputs import VEHICLES_ONLY, FeatureConfig
+from ofmpnet.model_inputs import DRAWN_ROAD_MAP_CHANNELS, ROAD_MAP_CHANNELS, VEHICLES_ONLY, FeatureConfig
 from ofmpnet.samples import (
     WAYPOINT_KEYS,
     Batch,
@@ -67,7 +67,7 @@ def test_collate_shapes(one_file: tuple[str, list[str]]):
     t, k, n = SMALL.num_history_steps, SMALL.task.num_waypoints, SMALL.num_agents
     assert inputs.history_occupancy.shape == (3, 2, t, 96, 96)
     assert inputs.history_flow.shape == (3, 2, 96, 96)
-    assert inputs.road_map.shape == (3, 9, 64, 64)
+    assert inputs.road_map.shape == (3, len(ROAD_MAP_CHANNELS), 64, 64)
     assert inputs.agents.shape == (3, n, t, 5)
     assert inputs.agent_types.shape == (3, n, 3)
     assert inputs.agent_valid.shape == (3, n, t) and inputs.agent_valid.dtype == torch.bool
@@ -98,7 +98,7 @@ def test_real_womd_sample(womd_dir: Path):
     config = FeatureConfig()
     assert inputs.history_occupancy.shape == (1, 2, 11, 512, 512)
     assert inputs.history_flow.shape == (1, 2, 512, 512)
-    assert inputs.road_map.shape == (1, 9, 256, 256)
+    assert inputs.road_map.shape == (1, len(ROAD_MAP_CHANNELS), 256, 256)
     assert inputs.agents.shape == (1, config.num_agents, 11, 5)
     assert targets.observed.shape == (1, 8, 256, 256) and targets.flow.shape == (1, 8, 2, 256, 256)
     assert targets.observed.sum() > 0 and inputs.agent_valid.any()
@@ -154,6 +154,17 @@ def test_sample_cache_reads_back_bit_for_bit_and_rebuilds_bad_entries(
     assert SampleCache(SampleBuilder(FeatureConfig()), str(tmp_path)).path(scene.scenario_id).parent != entry.parent
     other = ALL_CLASSES if classes == VEHICLES_ONLY else VEHICLES_ONLY
     assert SampleCache(SampleBuilder(SMALL, classes=other), str(tmp_path)).path(scene.scenario_id) != entry
+
+
+def test_sample_cache_keeps_a_real_scenes_lane_directions(tmp_path: Path, womd_dir: Path):
+    """A real scene's road map, fractional lane directions and all, reads back bit for bit."""
+    (scene,) = read_scenes(womd_dir / "motion_data_one_example.tfrecord")
+    cache = SampleCache(SampleBuilder(SMALL), str(tmp_path))
+    built = cache(scene)
+    direction = built.inputs.road_map[:, len(DRAWN_ROAD_MAP_CHANNELS):]
+    assert ((direction != 0) & (direction.abs() != 1)).sum() > 10  # fractions, not 0/1
+    read = cache(scene)
+    assert torch.equal(read.inputs.road_map, built.inputs.road_map)
 
 
 def test_a_builder_can_leave_out_the_targets(one_file: tuple[str, list[str]]):

@@ -1,5 +1,5 @@
 """The zoo on the synthetic world: every registered learned model, trained for the same wall-clock budget on
-the same simulated world, scored beside the constant-velocity baselines (`cv`, `cv_halo`) on the same
+the same simulated world, scored beside the parameter-free baselines (`evaluate.REPORTED_BASELINES`) on the same
 validation scenes.
 
     .venv/bin/python tools/zoo_table.py --minutes 10 [--out runs/zoo] [--seed 7]
@@ -12,7 +12,7 @@ validation scenes.
    clock (`trainer.max_time`; the in-training validations count in it), validating every `--val-every` steps
    on the first `--curve-scenes` validation scenes; runs go to OUT/runs/<model>. `--reuse` keeps the runs
    that already have a last checkpoint (an interrupted zoo run with the same flags).
-3. Scores every last checkpoint, cv and cv_halo on all `--val-scenes` validation scenes (`evaluate_models`).
+3. Scores every last checkpoint and the baselines on all `--val-scenes` validation scenes (`evaluate_models`).
 4. Writes OUT/zoo.md (the paper-style table, best per column in bold, then which metrics each model beats cv
    on, then steps, validations and parameters per model), OUT/zoo.json (rows, curves, machine, command) and
    OUT/zoo.png (validation flow-grounded AUC against training minutes, validation excluded, one line a model;

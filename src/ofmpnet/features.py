@@ -213,17 +213,21 @@ def _lane_directions(
     x: torch.Tensor, y: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor,
 ) -> torch.Tensor:
     """[B, 2, H, W]: at every cell that lane-centre points (x, y) of `scene` fall in (where `lane`), the mean of
-    their segments' unit directions (dx, dy, SDC-frame meters) in grid cells (column, row); 0 elsewhere."""
+    their segments' unit directions (dx, dy, SDC-frame meters) in grid cells (column, row); 0 elsewhere. A
+    segment of length 0 (a repeated sample) has no direction and is left out."""
     row, col = _to_cells(frame, x, y, task)
-    inside = lane & (row >= 0) & (row < task.grid_height_cells) & (col >= 0) & (col < task.grid_width_cells)
-    length = torch.hypot(dx, dy)[inside].clamp(min=1e-6)
-    # The grid's rows run against the frame's y (`SdcFrame.to_cells`).
-    values = torch.stack([dx[inside] / length, -dy[inside] / length, torch.ones_like(length)], dim=1)
+    length = torch.hypot(dx, dy)
+    inside = lane & (length > 0) & (row >= 0) & (row < task.grid_height_cells)
+    inside &= (col >= 0) & (col < task.grid_width_cells)
+    length = length[inside]
+    # The grid's rows run against the frame's y (`SdcFrame.to_cells`). Summed in float64, so that the order of
+    # the additions (an accelerator's atomics) does not show in the float32 result.
+    values = torch.stack([dx[inside] / length, -dy[inside] / length, torch.ones_like(length)], dim=1).double()
     b, h, w = shape
     sums = values.new_zeros((b * h * w, 3))
     sums.index_add_(0, (scene[inside] * h + row[inside]) * w + col[inside], values)
     sums = sums.view(b, h, w, 3).permute(0, 3, 1, 2)
-    return sums[:, :len(LANE_DIRECTION_CHANNELS)] / sums[:, -1:].clamp(min=1)
+    return (sums[:, :len(LANE_DIRECTION_CHANNELS)] / sums[:, -1:].clamp(min=1)).float()
 
 
 def _grow_points(raster: torch.Tensor, first_channel: int, radius: int) -> None:

@@ -120,7 +120,8 @@ class ModelInputs(TensorFields):
     - history_occupancy [B, 2, T, Hin, Win]: occupancy of HISTORY_OCCUPANCY_CHANNELS at the T = 11 history
       steps, on the input grid;
     - history_flow [B, 2, Hin, Win]: backward flow (dx, dy, grid cells) of vehicles from 1 s ago to now;
-    - road_map [B, len(ROAD_MAP_CHANNELS), H, W]: the map raster on the output grid;
+    - road_map [B, len(ROAD_MAP_CHANNELS), H, W]: on the output grid, the drawn map (0 or 1) and the lanes'
+      direction of travel (signed, at most 1 long);
     - agents [B, N, T, len(AGENT_FEATURES)]: trajectories, normalised; N = observed + approaching agents;
     - agent_types [B, N, len(AGENT_TYPE_CHANNELS)]: one-hot;
     - agent_valid [B, N, T] bool: which states exist (padding agents are all False);

@@ -259,12 +259,14 @@ class SampleBuilder:
         return dataclasses.replace(batch, consumers=parsed.consumers, records=parsed.records)
 
 
-# Fields `SampleCache` bit-packs (0/1 values); the others, mostly-zero flows, are stored sparse: the flat
-# indices of their non-zero float32 bit patterns (so -0.0 survives) and those values, exact where float16
-# or int8 would not be (flows have fractional cells). zlib then shrinks both; reading a sample back is
-# unzipping small arrays and one scatter, not inflating megabytes of zeros (README, "Feeding the model").
-_CACHE_FORMAT = 5  # 4: the other classes' targets, when asked for; 5: sparse floats
-_PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "agent_valid", "observed", "occluded",
+# Fields `SampleCache` bit-packs (0/1 values); the others, mostly-zero flows and the road map (whose lane
+# directions are fractions), are stored sparse: the flat indices of their non-zero float32 bit patterns (so
+# -0.0 survives) and those values, exact where float16 or int8 would not be (flows have fractional cells).
+# zlib then shrinks both; reading a sample back is unzipping small arrays and one scatter, not inflating
+# megabytes of zeros (README, "Feeding the model").
+# 4: the other classes' targets, when asked for; 5: sparse floats; 6: the road map's lane directions, sparse
+_CACHE_FORMAT = 6
+_PACKED_FIELDS = frozenset({"history_occupancy", "agent_types", "agent_valid", "observed", "occluded",
                             "flow_origin", "other_observed", "other_occluded", "other_flow_origin"})
 
 
@@ -272,8 +274,8 @@ _PACKED_FIELDS = frozenset({"history_occupancy", "road_map", "agent_types", "age
 class SampleCache:
     """A `SampleBuilder` with an on-disk cache of the samples it built, for CPUs that cannot keep up.
 
-    A sample is stored once, in `folder/<config digest>/<scenario id>.npz`, zlib-compressed with occupancy,
-    map and validity bit-packed (see `_PACKED_FIELDS`), and read back bit for bit. Entries are written
+    A sample is stored once, in `folder/<config digest>/<scenario id>.npz`, zlib-compressed with occupancy
+    and validity bit-packed (see `_PACKED_FIELDS`), and read back bit for bit. Entries are written
     atomically; an unreadable entry is rebuilt with a warning. Scenario ids name the entries, so
     one folder must not serve two data sets whose ids collide."""
 

@@ -85,7 +85,7 @@ def test_the_spread_distance_is_a_model_option():
         models.create("ofmpnet_swin_t", preset="small", present_skip=True, flow_spread_cells=2)
 
 
-def test_the_lane_prior_starts_as_cv_lanes_and_learns_its_speeds():
+def test_the_lane_prior_starts_as_cv_lanes_and_its_speeds_get_gradients():
     model = models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
                           lane_flow_prior=True)
     inputs = model.example_inputs(2, generator=torch.Generator().manual_seed(0))

@@ -14,7 +14,7 @@ the best of 0.5, 1 and 2 on those scenes.
 `cv_lanes` is `cv` whose flow, where the spread leaves none but a lane centre is near, is that of driving the
 lane's way at 5 m/s (`layers.present.lane_flow`, what `lane_flow_prior` starts from): on those scenes EPE
 9.33 against cv's 11.17, the rest unchanged, so the tables report it beside cv too. 3, 5 and 7 m/s gave
-9.81, 9.33 and 9.30.
+9.81, 9.33 and 9.30; 5 is kept, where the learned speeds start, as 7's 0.3% is one seed's.
 
 `cv_grid` needs only the grids: it moves every currently occupied vehicle cell along its history flow.
 What it does, exactly:

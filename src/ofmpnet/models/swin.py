@@ -25,7 +25,7 @@ Pipeline, for K waypoints:
 Fixes over the original: keys and values of the deformable attention come from the deformed samples;
 cross-attention LayerNorms use eps 1e-5 (not 1e3); agent validity comes from the valid flags; the
 pedestrian/cyclist history is encoded too; no Python loops over agents or waypoints (except the
-recurrences of the LSTM variants). Beyond it, optional (the small Swin-T config turns both on):
+recurrences of the LSTM variants). Beyond it, optional (the small Swin-T config turns all three on):
 `present_skip=True` feeds the current occupancy, at full resolution, to every waypoint's observed-occupancy
 logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to that conv's input the
 constant-velocity prediction of every waypoint (`ModelInputs.constant_velocity`), and its flow, spread
