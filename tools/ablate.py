@@ -343,8 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     budget_words = f"{args.steps} steps" if args.steps is not None else f"{args.minutes:g} minutes"
     header = (f"# Ablation: {budget_words} a run, seeds {', '.join(map(str, seeds))}\n\n`{command}`; "
               f"{args.train_scenes} training and {args.val_scenes} validation scenes a seed; {machine['cpu']}, "
-              f"{machine['cores_used']} of {machine['cpu_count']} cores, {args.jobs} runs at a time, one "
-              f"torch thread each; torch {machine['torch']}.")
+              f"{machine['cores_used']} of {machine['cpu_count']} cores, {args.jobs} "
+              f"{'runs' if args.jobs > 1 else 'run'} at a time, one torch thread each; torch {machine['torch']}.")
     text = report(arms, scores, header, pairs)
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {"command": command, "machine": machine, "budget": bound, "seeds": seeds, "pairs": pairs,

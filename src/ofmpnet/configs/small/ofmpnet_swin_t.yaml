@@ -11,7 +11,8 @@ model:
     extrapolated_skip: true
     # Beyond the paper: the cells that the extrapolated flow leaves out, near a lane, start with the flow of
     # driving the lane's way at 5 m/s (what cv_lanes predicts) and learn a speed per waypoint. Paired over
-    # world seeds 101-103 (600 steps): docs/ablation.md.
+    # world seeds 101-103 (600 steps, docs/ablation.md): EPE -11.9% on 3 of 3 seeds, flow-grounded soft IoU
+    # and AUC -0.013 and -0.015 on 3 of 3; kept, as the flow spread was, for the EPE.
     lane_flow_prior: true
 loss:
   # Beyond the paper: soft-IoU terms, and the flow term doubled against them. The flow-grounded one at
