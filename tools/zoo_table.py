@@ -132,7 +132,8 @@ def main() -> None:
     lines = [f"# The zoo: {args.minutes:g} minutes of training each on the synthetic world (seed {args.seed})", "",
              f"`{command}`; {args.train_scenes} training scenes; scored on {args.val_scenes} validation scenes; "
              f"{machine['cpu']}, {machine['cores_used']} of {machine['cpu_count']} CPU cores, "
-             f"{machine['torch_threads']} torch threads, torch {machine['torch']}.", "", format_table(rows),
+             f"{machine['torch_threads']} torch thread{'s' if machine['torch_threads'] > 1 else ''}, "
+             f"torch {machine['torch']}.", "", format_table(rows),
              "| model | steps | in-training validations | parameters |", "| --- | ---: | ---: | ---: |"]
     lines += [f"| {name} | {entry['steps']} | {entry['validations']} | {entry['parameters']:,} |"
               for name, entry in training.items()]
