@@ -9,6 +9,7 @@ extrapolation) is not loaded with them.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from typing import Self
 
@@ -161,7 +162,7 @@ class ModelInputs(TensorFields):
         types = torch.nn.functional.one_hot(
             torch.randint(0, len(AGENT_TYPE_CHANNELS), (batch_size, n), generator=generator), len(AGENT_TYPE_CHANNELS)
         ).float()
-        return cls(
+        inputs = cls(
             history_occupancy=(rand(batch_size, len(HISTORY_OCCUPANCY_CHANNELS), t, h_in, w_in) < 0.05).float(),
             history_flow=(
                 torch.randn((batch_size, 2, h_in, w_in), generator=generator) * (rand(batch_size, 1, h_in, w_in) < 0.05)
@@ -172,6 +173,9 @@ class ModelInputs(TensorFields):
             agent_valid=valid.expand(batch_size, n, t).clone(),
             constant_velocity=_random_constant_velocity(batch_size, k, h, w, generator),
         )
+        # Drawn last, so that the fields above stay what they were before the lane directions existed.
+        inputs.road_map[:, -len(LANE_DIRECTION_CHANNELS):] = _random_lane_directions(inputs.road_map, generator)
+        return inputs
 
 
 def _random_constant_velocity(b: int, k: int, h: int, w: int, generator: torch.Generator | None) -> torch.Tensor:
@@ -179,3 +183,11 @@ def _random_constant_velocity(b: int, k: int, h: int, w: int, generator: torch.G
     so that those stay what they were before this field existed."""
     boxes = (torch.rand((b, k, 1, h, w), generator=generator) < 0.05).float()
     return torch.cat([boxes, torch.randn((b, k, 2, h, w), generator=generator) * boxes], dim=2)
+
+
+def _random_lane_directions(road_map: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """[B, 2, H, W]: a random direction of travel, at most 1 long, on each lane-centre cell of `road_map`."""
+    b, _, h, w = road_map.shape
+    lane = road_map[:, ROAD_MAP_CHANNELS.index("lane_center")] > 0
+    angle = torch.rand((b, h, w), generator=generator) * (2 * math.pi)
+    return torch.stack([angle.cos(), angle.sin()], dim=1) * lane[:, None]
