@@ -18,7 +18,7 @@ from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.data.scene import TYPE_VEHICLE
 from ofmpnet.errors import ConfigError
 from ofmpnet.grids import build_grids
-from ofmpnet.model_inputs import DRAWN_ROAD_MAP_CHANNELS, ROAD_MAP_CHANNELS, VEHICLES_ONLY, FeatureConfig
+from ofmpnet.model_inputs import LANE_DIRECTION, ROAD_MAP_CHANNELS, VEHICLES_ONLY, FeatureConfig
 from ofmpnet.samples import (
     WAYPOINT_KEYS,
     Batch,
@@ -161,7 +161,7 @@ def test_sample_cache_keeps_a_real_scenes_lane_directions(tmp_path: Path, womd_d
     (scene,) = read_scenes(womd_dir / "motion_data_one_example.tfrecord")
     cache = SampleCache(SampleBuilder(SMALL), str(tmp_path))
     built = cache(scene)
-    direction = built.inputs.road_map[:, len(DRAWN_ROAD_MAP_CHANNELS):]
+    direction = built.inputs.road_map[:, LANE_DIRECTION]
     assert ((direction != 0) & (direction.abs() != 1)).sum() > 10  # fractions, not 0/1
     read = cache(scene)
     assert torch.equal(read.inputs.road_map, built.inputs.road_map)

@@ -36,6 +36,8 @@ DRAWN_ROAD_MAP_CHANNELS = (
 # cross, 0 where there is no lane.
 LANE_DIRECTION_CHANNELS = ("lane_direction_dx", "lane_direction_dy")
 ROAD_MAP_CHANNELS = DRAWN_ROAD_MAP_CHANNELS + LANE_DIRECTION_CHANNELS
+# Where the lane directions sit in `ModelInputs.road_map`'s channels.
+LANE_DIRECTION = slice(len(DRAWN_ROAD_MAP_CHANNELS), len(ROAD_MAP_CHANNELS))
 # Per-step features of `ModelInputs.agents`, in order, in the SDC frame.
 AGENT_FEATURES = ("x", "y", "velocity_x", "velocity_y", "yaw")
 AGENT_TYPE_CHANNELS = ("vehicle", "pedestrian", "cyclist")
@@ -174,7 +176,7 @@ class ModelInputs(TensorFields):
             constant_velocity=_random_constant_velocity(batch_size, k, h, w, generator),
         )
         # Drawn last, so that the fields above stay what they were before the lane directions existed.
-        inputs.road_map[:, -len(LANE_DIRECTION_CHANNELS):] = _random_lane_directions(inputs.road_map, generator)
+        inputs.road_map[:, LANE_DIRECTION] = _random_lane_directions(inputs.road_map, generator)
         return inputs
 
 

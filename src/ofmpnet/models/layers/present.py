@@ -15,13 +15,7 @@ import torch
 from torch import nn
 
 from ofmpnet.data.scene import STEP_SECONDS
-from ofmpnet.model_inputs import (
-    HISTORY_OCCUPANCY_CHANNELS,
-    LANE_DIRECTION_CHANNELS,
-    ROAD_MAP_CHANNELS,
-    FeatureConfig,
-    ModelInputs,
-)
+from ofmpnet.model_inputs import HISTORY_OCCUPANCY_CHANNELS, LANE_DIRECTION, FeatureConfig, ModelInputs
 from ofmpnet.models.base import crop_to_output
 
 # The skip's logits are in these units, so that Adam's steps of about lr reach a confident logit in
@@ -34,8 +28,6 @@ FLOW_SPREAD_CELLS = 16
 # speeds, m/s (they start at 1, so at 5 m/s).
 LANE_SPREAD_CELLS = 6
 LANE_SPEED_UNIT = 5.0
-_LANE_DIRECTION = slice(ROAD_MAP_CHANNELS.index(LANE_DIRECTION_CHANNELS[0]),
-                        ROAD_MAP_CHANNELS.index(LANE_DIRECTION_CHANNELS[-1]) + 1)
 
 
 def spread_flow(flow: torch.Tensor, occupied: torch.Tensor, cells: int) -> torch.Tensor:
@@ -135,13 +127,13 @@ class PresentSkip(nn.Module):
 def cells_per_waypoint(feature_config: FeatureConfig, metres_per_second: float) -> float:
     """A speed in m/s -> grid cells a waypoint interval (the flow's unit)."""
     task = feature_config.task
-    return metres_per_second * task.pixels_per_meter * task.num_future_steps / task.num_waypoints * STEP_SECONDS
+    return metres_per_second * task.pixels_per_meter * task.waypoint_size * STEP_SECONDS
 
 
 def lane_flow(road_map: torch.Tensor, speed_cells: torch.Tensor) -> torch.Tensor:
     """road_map [B, len(ROAD_MAP_CHANNELS), H, W], speeds [K] (cells a waypoint) -> [B, K, 2, H, W]: the
     backward flow of driving each lane's way at each waypoint's speed, within `LANE_SPREAD_CELLS` of a lane
     centre (its direction spread by `spread_flow`); 0 farther away."""
-    direction = road_map[:, _LANE_DIRECTION]
+    direction = road_map[:, LANE_DIRECTION]
     heading = spread_flow(direction, (direction != 0).any(1), LANE_SPREAD_CELLS)
     return -speed_cells.view(1, -1, 1, 1, 1) * heading[:, None]
