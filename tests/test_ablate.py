@@ -55,7 +55,7 @@ def test_ablation_trains_each_run_once_and_pairs_the_scores(tmp_path: Path):
     report = json.loads((out / "ablation.json").read_text())
     assert report["budget"] == {"max_steps": 2} and report["seeds"] == [1, 2]
     rows = {int(seed): value for seed, value in report["scores"].items()}
-    expected = ["base", "ema", "no_time_weights", "(cv)", "(cv_halo)", "(cv_lanes)"]
+    expected = ["base", "ema", "no_time_weights", "(cv)", "(cv_halo)", "(cv_lanes)", "(cv_follow)"]
     assert all(list(value) == expected for value in rows.values())
     assert all(value[arm]["steps"] == 2 and value[arm]["num_scenes"] == 4 for value in rows.values()
                for arm in ("base", "ema", "no_time_weights"))

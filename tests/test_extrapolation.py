@@ -1,12 +1,15 @@
-"""The constant-velocity baseline: rendered like the truth, perfect on constant-velocity motion."""
+"""The constant-velocity baseline: rendered like the truth, perfect on constant-velocity motion; and its
+lane-following variant, on drawn lanes and on simulated traffic."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import torch
 
-from ofmpnet.data.scene import CURRENT_STEP
-from ofmpnet.extrapolation import constant_velocity_prediction, extrapolate
+from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, TYPE_VEHICLE, Scene
+from ofmpnet.extrapolation import OFFSET_DECAY_S, constant_velocity_prediction, extrapolate, follow_lanes
 from ofmpnet.grids import build_grids
 from ofmpnet.metrics import compute_metrics
 from ofmpnet.task import TaskConfig
@@ -56,3 +59,128 @@ def test_simulated_traffic_is_harder_than_constant_velocity(sim_worlds):
     perfect = compute_metrics(true, {k: true[k] for k in ("observed_occupancy", "occluded_occupancy", "flow")}, CONFIG)
     assert baseline["vehicles_observed_iou"] < perfect["vehicles_observed_iou"] - 0.15
     assert baseline["vehicles_flow_warped_occupancy_auc"] < perfect["vehicles_flow_warped_occupancy_auc"] - 0.15
+
+
+# --- follow_lanes: a vehicle drives its lane ----------------------------------------------------------------
+
+SECONDS = (np.arange(CURRENT_STEP + 1, NUM_STEPS) - CURRENT_STEP) * STEP_SECONDS
+
+
+def arc(centre: tuple[float, float], radius: float, start: float, stop: float) -> np.ndarray:
+    """A lane centre sampled every 0.5 m along a circle's arc from angle `start` to `stop` (radians)."""
+    count = int(abs(stop - start) * radius / 0.5) + 1
+    angle = np.linspace(start, stop, count)
+    return np.stack([centre[0] + radius * np.cos(angle), centre[1] + radius * np.sin(angle)], axis=1)
+
+
+def line(start: tuple[float, float], stop: tuple[float, float]) -> np.ndarray:
+    count = int(np.hypot(stop[0] - start[0], stop[1] - start[1]) / 0.5) + 1
+    return np.linspace(start, stop, count)
+
+
+def lane_scene(template: Scene, lanes: list[np.ndarray], agents: list[tuple[float, float, float, float, int]],
+               lane_type: int = 2) -> Scene:
+    """`template` with these lane centres (roadgraph type `lane_type`, one id each) and, after a standing SDC far
+    away, one agent per (x, y, velocity x, velocity y, type) now, moving at that velocity through the history
+    (its box heading along it)."""
+    t = (np.arange(NUM_STEPS) - CURRENT_STEP) * STEP_SECONDS
+    rows = [(-60.0, -60.0, 0.0, 0.0, TYPE_VEHICLE), *agents]
+    x = np.stack([row[0] + row[2] * t for row in rows]).astype(np.float32)
+    y = np.stack([row[1] + row[3] * t for row in rows]).astype(np.float32)
+    full = np.ones_like(x)
+    valid = np.zeros(x.shape, bool)
+    valid[:, : CURRENT_STEP + 1] = True
+    points = np.concatenate(lanes)
+    return dataclasses.replace(
+        template, x=x, y=y, z=0 * full, length=4.5 * full, width=2.0 * full, height=1.5 * full,
+        bbox_yaw=np.stack([np.full(NUM_STEPS, np.arctan2(row[3], row[2])) for row in rows]).astype(np.float32),
+        velocity_x=np.stack([np.full(NUM_STEPS, row[2]) for row in rows]).astype(np.float32),
+        velocity_y=np.stack([np.full(NUM_STEPS, row[3]) for row in rows]).astype(np.float32),
+        vel_yaw=0 * full, timestamp_micros=np.tile(np.arange(NUM_STEPS) * 100_000, (len(rows), 1)), valid=valid,
+        agent_type=np.array([row[4] for row in rows]), agent_id=np.arange(len(rows)),
+        is_sdc=np.arange(len(rows)) == 0, tracks_to_predict=np.zeros(len(rows), bool),
+        objects_of_interest=np.zeros(len(rows), np.int64), difficulty_level=np.zeros(len(rows), np.int64),
+        roadgraph_xyz=np.concatenate([points, np.zeros((len(points), 1))], axis=1).astype(np.float32),
+        roadgraph_dir=np.zeros((len(points), 3), np.float32),
+        roadgraph_type=np.full(len(points), lane_type, np.int64),
+        roadgraph_id=np.concatenate([np.full(len(lane), 10 + i) for i, lane in enumerate(lanes)]).astype(np.int64),
+        roadgraph_valid=np.ones(len(points), bool),
+    )
+
+
+def future_of(scene: Scene, agent: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The agent's future centre [80, 2] and box heading [80] in `scene`."""
+    after = slice(CURRENT_STEP + 1, NUM_STEPS)
+    return np.stack([scene.x[agent, after], scene.y[agent, after]], axis=1), scene.bbox_yaw[agent, after]
+
+
+def test_a_vehicle_on_a_curved_lane_drives_along_it(sim_worlds):
+    # A left turn: a quarter circle of radius 20 m around (0, 20), from (0, 0) heading +x to (20, 20) heading +y.
+    scene = lane_scene(sim_worlds[0][0], [arc((0.0, 20.0), 20.0, -np.pi / 2, 0.0)], [(0.0, 0.0, 5.0, 0.0, 1)])
+    centre, heading = future_of(follow_lanes(scene))
+    angle = -np.pi / 2 + 5.0 * SECONDS / 20.0  # 5 m/s along the arc; it stays on it while it lasts (pi / 2 * 20 m)
+    on = 5.0 * SECONDS <= np.pi / 2 * 20.0 - 0.5
+    expected = np.stack([20.0 * np.cos(angle), 20.0 + 20.0 * np.sin(angle)], axis=1)
+    np.testing.assert_allclose(centre[on], expected[on], atol=0.05)
+    np.testing.assert_allclose(heading[on], (angle + np.pi / 2)[on], atol=0.05)
+    # Past the lane's end it goes on straight, at the same speed, heading +y (within the last 0.5 m chord's
+    # 0.0125 rad: 0.11 m across the 8.6 m it goes on).
+    past = 5.0 * SECONDS >= np.pi / 2 * 20.0 + 0.5
+    np.testing.assert_allclose(centre[past, 0], 20.0, atol=0.15)
+    np.testing.assert_allclose(np.diff(centre[past, 1]) / STEP_SECONDS, 5.0, atol=1e-3)
+    # The straight extrapolation leaves the lane: at 4 s it is 20 m along x, 10.4 m off the arc.
+    straight, _ = future_of(extrapolate(scene))
+    assert abs(np.hypot(*(straight[39] - (0.0, 20.0))) - 20.0) > 8.0
+
+
+def test_at_a_lane_end_the_vehicle_takes_the_straightest_successor(sim_worlds):
+    into = line((-20.0, 0.0), (0.0, 0.0))
+    right = arc((0.0, -15.0), 15.0, np.pi / 2, 0.0)  # from (0, 0) heading +x, turning right to (15, -15)
+    ahead = line((0.0, 0.0), (40.0, 0.0))
+    vehicle = [(-10.0, 0.0, 8.0, 0.0, 1)]
+    for lanes in ([into, right, ahead], [into, ahead, right]):  # in either order of the ids
+        centre, _ = future_of(follow_lanes(lane_scene(sim_worlds[0][0], lanes, vehicle)))
+        np.testing.assert_allclose(centre[:, 1], 0.0, atol=1e-4)
+        np.testing.assert_allclose(centre[:, 0], -10.0 + 8.0 * SECONDS, atol=1e-3)
+    centre, heading = future_of(follow_lanes(lane_scene(sim_worlds[0][0], [into, right], vehicle)))
+    on_turn = (8.0 * SECONDS > 10.5) & (8.0 * SECONDS < 10.0 + np.pi / 2 * 15.0 - 0.5)
+    radius = np.hypot(centre[on_turn, 0], centre[on_turn, 1] + 15.0)
+    np.testing.assert_allclose(radius, 15.0, atol=0.05)  # the only way on is the right turn
+    assert heading[-1] < -np.pi / 2 + 0.05
+
+
+def test_an_offset_from_the_lane_centre_fades_out(sim_worlds):
+    scene = lane_scene(sim_worlds[0][0], [line((-10.0, 0.0), (80.0, 0.0))], [(0.0, 1.0, 6.0, 0.0, 1)])
+    centre, heading = future_of(follow_lanes(scene))
+    np.testing.assert_allclose(centre[:, 1], np.clip(1.0 - SECONDS / OFFSET_DECAY_S, 0, None), atol=1e-5)
+    np.testing.assert_allclose(centre[:, 0], 6.0 * SECONDS, atol=1e-4)
+    np.testing.assert_allclose(heading, 0.0, atol=1e-6)
+
+
+def test_what_does_not_follow_a_lane_is_extrapolated_straight(sim_worlds):
+    lane = line((-30.0, 0.0), (60.0, 0.0))
+    agents = [
+        (0.0, 2.5, 6.0, 0.0, 1),  # beyond MATCH_DISTANCE_M from the centre
+        (0.0, 0.0, 0.0, 6.0, 1),  # across the lane
+        (10.0, 0.0, -6.0, 0.0, 1),  # against it
+        (20.0, 0.0, 0.3, 0.0, 1),  # creeping
+        (30.0, 0.0, 1.4, 0.0, 2),  # a pedestrian
+    ]
+    scene = lane_scene(sim_worlds[0][0], [lane], agents)
+    followed, straight = follow_lanes(scene), extrapolate(scene)
+    for name in ("x", "y", "bbox_yaw", "valid"):
+        np.testing.assert_array_equal(getattr(followed, name), getattr(straight, name), err_msg=name)
+    # No lane at all (a road line in its place): the same.
+    np.testing.assert_array_equal(follow_lanes(lane_scene(sim_worlds[0][0], [lane], agents[:1], lane_type=6)).x,
+                                  extrapolate(lane_scene(sim_worlds[0][0], [lane], agents[:1], lane_type=6)).x)
+
+
+def test_following_the_lanes_beats_the_straight_extrapolation_on_simulated_traffic(sim_worlds):
+    scenes = [scene for scene, _ in sim_worlds]
+    true = truth(scenes)
+    straight = compute_metrics(true, constant_velocity_prediction(scenes, CONFIG), CONFIG)
+    followed = compute_metrics(true, constant_velocity_prediction(scenes, CONFIG, lanes=True), CONFIG)
+    # On these 14 scenes (at 1.6 px/m): +0.014, +0.009 and +0.0095, EPE 4.7% lower; deterministic worlds.
+    for key in ("vehicles_observed_iou", "vehicles_flow_warped_occupancy_auc", "vehicles_flow_warped_occupancy_iou"):
+        assert followed[key] > straight[key] + 0.005, (key, followed[key], straight[key])
+    assert followed["vehicles_flow_epe"] < 0.97 * straight["vehicles_flow_epe"]

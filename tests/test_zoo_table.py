@@ -22,7 +22,7 @@ def test_zoo_table_trains_scores_and_plots_a_model_beside_cv(tmp_path: Path):
                             text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     report = json.loads((out / "zoo.json").read_text())
-    assert [row["name"] for row in report["rows"]] == ["ofmpnet_unext", "cv", "cv_halo", "cv_lanes"]
+    assert [row["name"] for row in report["rows"]] == ["ofmpnet_unext", "cv", "cv_halo", "cv_lanes", "cv_follow"]
     assert all(row["num_scenes"] == 4 for row in report["rows"])
     assert report["machine"]["cores_used"] == len(os.sched_getaffinity(0))  # those it may run on, not the machine's
     training = report["training"]["ofmpnet_unext"]

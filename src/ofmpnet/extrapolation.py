@@ -5,17 +5,23 @@ and heading, and renders that future into the waypoint grids exactly as the grou
 (`ofmpnet.grids.build_grids`): its occupancy is the predicted observed occupancy (probability 0 or 1),
 its backward flow the predicted flow. Agents not seen at all in the history cannot be extrapolated, so
 the occluded prediction is zero. The result plugs into `ofmpnet.metrics.compute_metrics` as `pred`.
+
+`follow_lanes` is the same extrapolation on the map: a moving vehicle on a lane centre drives along that lane at
+its current speed, into the straightest lane that goes on from it, rather than straight ahead. Beyond the
+paper and the authors' code (neither extrapolates): our reconstruction, measured in docs/demo.md ("Baselines").
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import numpy as np
 import torch
 
-from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, Scene
+from ofmpnet.data import womd
+from ofmpnet.data.scene import CURRENT_STEP, NUM_STEPS, STEP_SECONDS, TYPE_VEHICLE, Scene
 from ofmpnet.grids import build_grids, waypoint_key
 from ofmpnet.task import TaskConfig
 
@@ -43,16 +49,180 @@ def extrapolate(scene: Scene) -> Scene:
 
 
 def constant_velocity_prediction(
-    scenes: Scene | Sequence[Scene], config: TaskConfig | None = None, device: torch.device | str | None = None
+    scenes: Scene | Sequence[Scene], config: TaskConfig | None = None, device: torch.device | str | None = None,
+    lanes: bool = False,
 ) -> dict[str, torch.Tensor]:
-    """Predicted vehicle grids of the constant-velocity extrapolation: observed_occupancy and
-    occluded_occupancy [B, K, H, W, 1] and flow [B, K, H, W, 2], float32."""
+    """Predicted vehicle grids of the constant-velocity extrapolation (`follow_lanes` with `lanes`, else
+    `extrapolate`): observed_occupancy and occluded_occupancy [B, K, H, W, 1] and flow [B, K, H, W, 2], float32."""
     config = config or TaskConfig()
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
-    grids = build_grids([extrapolate(scene) for scene in scenes], config, keys=_KEYS, device=device)
+    future = follow_lanes if lanes else extrapolate
+    grids = build_grids([future(scene) for scene in scenes], config, keys=_KEYS, device=device)
     observed = grids[waypoint_key("observed_occupancy")].to(torch.float32)
     return {
         "observed_occupancy": observed,
         "occluded_occupancy": torch.zeros_like(observed),
         "flow": grids[waypoint_key("flow")].clone(),
     }
+
+
+# --- Lane following --------------------------------------------------------------------------------------------
+
+LANE_TYPES = tuple(womd.POLYLINE_TYPE_OFFSETS["lane"] + sub for sub in (1, 2, 3))  # freeway, surface, bike lane
+MATCH_DISTANCE_M = 2.0  # the farthest a vehicle's centre may lie from the lane centre it follows
+MATCH_ANGLE_RAD = math.pi / 4  # the most its heading of travel may differ from the lane's
+ANGLE_COST_M = 2.0  # in choosing among near lanes, one radian of heading difference weighs as these metres
+SUCCESSOR_GAP_M = 1.0  # a lane goes on into every lane whose first sample lies this near its last
+SUCCESSOR_HEADING_M = 5.0  # a successor's heading is taken over its first metres
+MIN_FOLLOW_SPEED_M_S = 0.5  # slower vehicles (standing, creeping) are extrapolated straight
+OFFSET_DECAY_S = 3.0  # a vehicle's offset from the lane centre, and from its heading, fade linearly over this time
+
+
+@dataclasses.dataclass
+class _Lanes:
+    """A scene's lane centres as polylines (float64 metres, consecutive points distinct), the lanes each goes on
+    into, and all their segments at once for matching: first point, extent, polyline, and arclength at the first
+    point."""
+
+    points: list[np.ndarray]
+    successors: list[list[int]]
+    start: np.ndarray
+    vector: np.ndarray
+    lane: np.ndarray
+    arc: np.ndarray
+
+    @classmethod
+    def of(cls, scene: Scene) -> _Lanes | None:
+        """The lane centres of `scene` (samples of `LANE_TYPES`, split where the id changes), or None if it has
+        none."""
+        keep = scene.roadgraph_valid & np.isin(scene.roadgraph_type, LANE_TYPES)
+        xy = scene.roadgraph_xyz[keep, :2].astype(np.float64)
+        ident = scene.roadgraph_id[keep]
+        points = []
+        for line in np.split(xy, np.flatnonzero(ident[1:] != ident[:-1]) + 1):
+            line = line[np.concatenate([[True], np.any(line[1:] != line[:-1], axis=1)])] if len(line) else line
+            if len(line) >= 2:
+                points.append(line)
+        if not points:
+            return None
+        gaps = np.stack([line[-1] for line in points])[:, None] - np.stack([line[0] for line in points])[None]
+        follows = np.hypot(gaps[..., 0], gaps[..., 1]) <= SUCCESSOR_GAP_M
+        np.fill_diagonal(follows, False)
+        vectors = [np.diff(line, axis=0) for line in points]
+        return cls(
+            points=points,
+            successors=[np.flatnonzero(row).tolist() for row in follows],
+            start=np.concatenate([line[:-1] for line in points]),
+            vector=np.concatenate(vectors),
+            lane=np.concatenate([np.full(len(v), i) for i, v in enumerate(vectors)]),
+            arc=np.concatenate([np.concatenate([[0.0], np.cumsum(np.hypot(v[:-1, 0], v[:-1, 1]))]) for v in vectors]),
+        )
+
+    def match(self, position: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, ...]:
+        """For vehicles at `position` [A, 2] travelling at `heading` [A] (radians): the segment each follows (-1:
+        none within MATCH_DISTANCE_M and MATCH_ANGLE_RAD), how far along it its projection lies (0..1), its
+        signed offset to the left of the lane centre (m) and its heading less the lane's (radians)."""
+        relative = position[:, None] - self.start[None]  # [A, S, 2]
+        length2 = np.einsum("sc,sc->s", self.vector, self.vector)
+        along = np.clip(np.einsum("asc,sc->as", relative, self.vector) / length2, 0.0, 1.0)
+        off = relative - along[..., None] * self.vector
+        distance = np.hypot(off[..., 0], off[..., 1])
+        turn = _wrap(heading[:, None] - np.arctan2(self.vector[:, 1], self.vector[:, 0])[None])
+        cost = np.where((distance <= MATCH_DISTANCE_M) & (np.abs(turn) <= MATCH_ANGLE_RAD),
+                        distance + ANGLE_COST_M * np.abs(turn), np.inf)
+        segment = cost.argmin(axis=1)
+        rows = np.arange(len(position))
+        segment = np.where(np.isfinite(cost[rows, segment]), segment, -1)
+        vector = self.vector[segment]
+        offset = (vector[:, 0] * off[rows, segment, 1] - vector[:, 1] * off[rows, segment, 0]) / np.sqrt(
+            length2[segment])
+        return segment, along[rows, segment], offset, turn[rows, segment]
+
+    def routes(self, segment: int, along: float, distance: float, limit: int = 1) -> list[np.ndarray]:
+        """Up to `limit` polylines [n >= 2, 2] a vehicle may drive from its projection on `segment` (`along` of it),
+        each for at least `distance` metres where the lanes go on that far: along its lane, then at each lane's end
+        into one of its successors, never into a lane twice. The straightest first: at every lane end the
+        successors are tried in the order of how little their heading turns from that end's."""
+        lane = int(self.lane[segment])
+        line = self.points[lane]
+        first = segment - int(np.searchsorted(self.lane, lane)) + 1  # the polyline's point after the projection
+        start = [(self.start[segment] + along * self.vector[segment])[None], line[first:]]
+        found: list[np.ndarray] = []
+
+        def extend(parts: list[np.ndarray], lane: int, ahead: float, seen: frozenset[int]) -> None:
+            options = [j for j in self.successors[lane] if j not in seen] if ahead < distance else []
+            if not options:
+                path = np.concatenate(parts)
+                if len(path) < 2:  # matched at a lane's very end, with no way on: along its last segment
+                    path = np.concatenate([path, path[-1:] + self.vector[segment]])
+                found.append(path)
+                return
+            line = self.points[lane]
+            end = _heading(line[-1] - line[-2])
+            for j in sorted(options, key=lambda j: abs(_wrap(self._entry_heading(j) - end))):
+                if len(found) == limit:
+                    return
+                extend([*parts, self.points[j][1:]], j, ahead + _length(self.points[j]), seen | {j})
+
+        extend(start, lane, _length(np.concatenate(start)), frozenset({lane}))
+        return found
+
+    def _entry_heading(self, lane: int) -> float:
+        line = self.points[lane]
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+        far = min(int(np.searchsorted(arc, SUCCESSOR_HEADING_M)), len(line) - 1)
+        return _heading(line[far] - line[0])
+
+
+def follow_lanes(scene: Scene, hypothesis: int = 0, hypotheses: int = 1) -> Scene:
+    """`extrapolate`, but each vehicle valid now, moving at MIN_FOLLOW_SPEED_M_S or more and within
+    MATCH_DISTANCE_M and MATCH_ANGLE_RAD of a lane centre, drives `_Lanes.route` at its current speed, its box
+    turned with the lane; its offset from the centre and from the lane's heading fade out over OFFSET_DECAY_S.
+    Beyond where the lanes go, it goes on straight along the last segment. All other agents are `extrapolate`'s."""
+    result = extrapolate(scene)
+    lanes = _Lanes.of(scene)
+    now = CURRENT_STEP
+    speed = np.hypot(scene.velocity_x[:, now], scene.velocity_y[:, now]).astype(np.float64)
+    movers = np.flatnonzero(scene.valid[:, now] & (scene.agent_type == TYPE_VEHICLE) & (speed >= MIN_FOLLOW_SPEED_M_S))
+    if lanes is None or not len(movers):
+        return result
+    position = np.stack([scene.x[movers, now], scene.y[movers, now]], axis=1).astype(np.float64)
+    heading = np.arctan2(scene.velocity_y[movers, now], scene.velocity_x[movers, now]).astype(np.float64)
+    segment, along, offset, turn = lanes.match(position, heading)
+    yaw_offset = _wrap(scene.bbox_yaw[movers, now].astype(np.float64) - heading) + turn
+    seconds = (np.arange(now + 1, NUM_STEPS) - now) * STEP_SECONDS
+    fade = np.clip(1.0 - seconds / OFFSET_DECAY_S, 0.0, None)
+    x, y, yaw = result.x.copy(), result.y.copy(), result.bbox_yaw.copy()
+    for i in np.flatnonzero(segment >= 0):
+        agent = movers[i]
+        distances = speed[agent] * seconds
+        ways = lanes.routes(segment[i], along[i], distances[-1], hypotheses)
+        centre, tangent = _along(ways[hypothesis % len(ways)], distances)
+        shift = offset[i] * fade
+        x[agent, now + 1:] = centre[:, 0] - np.sin(tangent) * shift
+        y[agent, now + 1:] = centre[:, 1] + np.cos(tangent) * shift
+        yaw[agent, now + 1:] = tangent + yaw_offset[i] * fade
+    return dataclasses.replace(result, x=x, y=y, bbox_yaw=yaw)
+
+
+def _along(path: np.ndarray, distances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points [T, 2] at `distances` [T] (increasing, metres) along `path`, straight on past its end, and the
+    heading of the segment each lies on [T]."""
+    steps = np.diff(path, axis=0)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(steps[:, 0], steps[:, 1]))])
+    segment = np.clip(np.searchsorted(arc, distances, side="right") - 1, 0, len(steps) - 1)
+    into = (distances - arc[segment]) / np.maximum(arc[segment + 1] - arc[segment], 1e-12)
+    return path[segment] + into[:, None] * steps[segment], np.arctan2(steps[segment, 1], steps[segment, 0])
+
+
+def _length(line: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(line, axis=0).T).sum())
+
+
+def _heading(vector: np.ndarray) -> float:
+    return math.atan2(vector[1], vector[0])
+
+
+def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
+    """Angles into [-pi, pi)."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi

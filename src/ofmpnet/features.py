@@ -103,13 +103,14 @@ def build_inputs(
         agents=agents,
         agent_types=agent_types,
         agent_valid=agent_valid,
-        constant_velocity=_constant_velocity(scene_list, config.task, device),
+        constant_velocity=_constant_velocity(scene_list, config, device),
     )
 
 
-def _constant_velocity(scenes: list[Scene], task: TaskConfig, device: torch.device | str | None) -> torch.Tensor:
-    """[B, K, 3, H, W]: the constant-velocity prediction's occupancy and flow, waypoint-major."""
-    prediction = constant_velocity_prediction(scenes, task, device)
+def _constant_velocity(scenes: list[Scene], config: FeatureConfig, device: torch.device | str | None) -> torch.Tensor:
+    """[B, K, 3, H, W]: the constant-velocity prediction's occupancy and flow (following the lanes with
+    `config.follow_lanes`), waypoint-major."""
+    prediction = constant_velocity_prediction(scenes, config.task, device, lanes=config.follow_lanes)
     # One pass: cat writes the channel-major output from the channel-last grids (no cat, then permute copy).
     return torch.cat([prediction["observed_occupancy"].movedim(-1, 2), prediction["flow"].movedim(-1, 2)], dim=2)
 

@@ -78,14 +78,17 @@ def vehicle_output(output: torch.Tensor) -> torch.Tensor:
 
 @dataclasses.dataclass(frozen=True)
 class FeatureConfig:
-    """Sizes of the model inputs. The output grid is the task's; the history input grid, centred on the
-    same SDC frame at the same resolution, may be wider so that agents about to enter are seen."""
+    """Sizes of the model inputs, and what `ModelInputs.constant_velocity` holds. The output grid is the task's;
+    the history input grid, centred on the same SDC frame at the same resolution, may be wider so that agents
+    about to enter are seen. With `follow_lanes`, the constant-velocity prediction is
+    `extrapolation.follow_lanes`' (moving vehicles drive their lane), else the straight one."""
 
     task: TaskConfig = dataclasses.field(default_factory=TaskConfig)
     input_height_cells: int = 512
     input_width_cells: int = 512
     num_observed_agents: int = 48
     num_approaching_agents: int = 16
+    follow_lanes: bool = False
 
     @property
     def num_agents(self) -> int:

@@ -16,7 +16,7 @@ def test_demo_at_toy_size(tmp_path: Path, capsys, monkeypatch):
                  "--workers", "0", "--pictures", "2"]) == 0
     printed = capsys.readouterr().out
     rows = json.loads((out / "metrics.json").read_text())
-    assert [row["name"] for row in rows] == ["ofmpnet_swin_t (demo)", "cv", "cv_halo", "cv_lanes"]
+    assert [row["name"] for row in rows] == ["ofmpnet_swin_t (demo)", "cv", "cv_halo", "cv_lanes", "cv_follow"]
     assert all(row["num_scenes"] == 4 and set(METRIC_NAMES) <= set(row) for row in rows)
     assert "| cv |" in printed and "constant-velocity" in (out / "metrics.md").read_text() + printed
     assert (out / "run" / "checkpoints" / "last.ckpt").is_file()

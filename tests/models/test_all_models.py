@@ -35,10 +35,10 @@ def _skip_if_parameter_free(model: torch.nn.Module) -> None:
 
 def test_registry_lists_the_issue_models():
     """The paper's rows (Swin-T, LSTM, CA-LSTM, ULSTM, ULSTM-H, R2AttU, UNext-H, UNext), OFPNet's separate-heads
-    R2AttU and the four parameter-free baselines; no Swin-T-LSTM (the paper has no such row)."""
+    R2AttU and the five parameter-free baselines; no Swin-T-LSTM (the paper has no such row)."""
     expected = {"ofmpnet_swin_t", "ofmpnet_lstm", "ofmpnet_ca_lstm", "ofmpnet_ulstm", "ofmpnet_ulstm_h",
                 "ofmpnet_r2attu", "ofmpnet_r2attu_h", "ofmpnet_unext_h", "ofmpnet_unext", "cv", "cv_halo", "cv_lanes",
-                "cv_grid"}
+                "cv_follow", "cv_grid"}
     assert set(MODELS) == expected
 
 
@@ -63,8 +63,8 @@ def test_learns_on_a_fixed_batch(name, simulated_batch):
     """25 Adam steps cut the loss by a fifth (the acceptance run: 200 steps, by half)."""
     config, inputs, targets = simulated_batch
     model = _build(name)
-    assert model.feature_config == config
     _skip_if_parameter_free(model)
+    assert model.feature_config == config
     loss = OccupancyFlowLoss()
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
     history = []

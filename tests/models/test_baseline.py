@@ -1,5 +1,5 @@
-"""The parameter-free baselines: `cv` (the box extrapolation, flow spread), `cv_halo`, `cv_lanes` and
-`cv_grid`."""
+"""The parameter-free baselines: `cv` (the box extrapolation, flow spread), `cv_halo`, `cv_lanes`, `cv_follow`
+and `cv_grid`."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from ofmpnet.models.layers.present import LANE_SPREAD_CELLS, spread_flow
 from ofmpnet.samples import build_sample
 from ofmpnet.sim.writer import write_dataset
 
-BASELINES = ("cv", "cv_halo", "cv_lanes", "cv_grid")
+BASELINES = ("cv", "cv_halo", "cv_lanes", "cv_follow", "cv_grid")
 
 
 @pytest.fixture(scope="module")
@@ -102,11 +102,22 @@ def test_cv_beats_cv_grid_and_cv_lanes_beats_cv_on_simulated_scenes(tmp_path):
     higher observed soft IoU (200 scenes: docs/demo.md, "Baselines"); driving the lanes beyond its spread
     lowers its EPE further and changes nothing else (but for the flow-grounded metrics, by under 1e-4)."""
     write_dataset(tmp_path, seed=5, num_scenes=12, shards=1, splits=["validation"])
+    scenes = list(read_scenes(expand_paths(split_glob(tmp_path, "validation"))))
     config = models.create("cv", preset="small").feature_config
-    sample = build_sample(list(read_scenes(expand_paths(split_glob(tmp_path, "validation")))), config)
+    sample = build_sample(scenes, config)
     truth = sample.targets.truth_grids()
     scores = {name: compute_metrics(truth, to_predictions(models.create(name, preset="small")(sample.inputs)),
                                     config.task) for name in ("cv", "cv_grid", "cv_lanes")}
+    # cv_follow's inputs hold the lane-following extrapolation (its own feature config); on the same truth it
+    # beats cv_lanes on EPE and cv on observed soft IoU and both flow-grounded metrics.
+    follow = models.create("cv_follow", preset="small")
+    assert follow.feature_config.follow_lanes and not config.follow_lanes
+    followed = build_sample(scenes, follow.feature_config)
+    torch.testing.assert_close(followed.targets.truth_grids(), truth)
+    scores["cv_follow"] = compute_metrics(truth, to_predictions(follow(followed.inputs)), config.task)
+    assert scores["cv_follow"]["vehicles_flow_epe"] < 0.95 * scores["cv_lanes"]["vehicles_flow_epe"], scores
+    for key in ("vehicles_observed_iou", "vehicles_flow_warped_occupancy_iou", "vehicles_flow_warped_occupancy_auc"):
+        assert scores["cv_follow"][key] > scores["cv"][key] + 0.01, key
     assert scores["cv"]["vehicles_flow_epe"] < 0.9 * scores["cv_grid"]["vehicles_flow_epe"], scores
     assert scores["cv"]["vehicles_observed_iou"] > scores["cv_grid"]["vehicles_observed_iou"], scores
     assert scores["cv_lanes"]["vehicles_flow_epe"] < 0.95 * scores["cv"]["vehicles_flow_epe"], scores

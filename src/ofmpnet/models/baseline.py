@@ -16,6 +16,11 @@ lane's way at 5 m/s (`layers.present.lane_flow`, what `lane_flow_prior` starts f
 9.33 against cv's 11.17, the rest unchanged, so the tables report it beside cv too. 3, 5 and 7 m/s gave
 9.81, 9.33 and 9.30; 5 is kept, where the learned speeds start, as 7's 0.3% is one seed's.
 
+`cv_follow` is `cv_lanes` on `extrapolation.follow_lanes`: moving vehicles drive their lane, into the straightest
+lane that goes on, at their current speed (`FeatureConfig.follow_lanes`, what `follow_lanes` models start from).
+On those scenes it beats cv on observed AUC and soft IoU, EPE and both flow-grounded metrics (docs/demo.md,
+"Baselines"), so the tables report it beside cv; it is not the tables' baseline, as it needs the map.
+
 `cv_grid` needs only the grids: it moves every currently occupied vehicle cell along its history flow.
 What it does, exactly:
 
@@ -36,6 +41,7 @@ into [eps, 1 - eps] first.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import torch
@@ -76,11 +82,14 @@ class ConstantVelocityBoxes(_VehiclesOnly):
     around its boxes. With `halo_cells_per_waypoint` > 0, the occupancy at waypoint k (0-based) is the larger
     of the boxes and the boxes blurred by a Gaussian of sigma (k + 1) times that many cells: a halo that grows
     as the future grows less certain, ranking cells near a box above far ones (AUC) while the boxes stay 1.
-    With `lane_speed` > 0 (m/s), the cells that the spread leaves out get `lane_flow` at that speed."""
+    With `lane_speed` > 0 (m/s), the cells that the spread leaves out get `lane_flow` at that speed. With
+    `follow_lanes`, the extrapolation is the lane-following one (`FeatureConfig.follow_lanes`)."""
 
     def __init__(self, feature_config: FeatureConfig, eps: float = 1e-4, flow_spread_cells: int = FLOW_SPREAD_CELLS,
-                 halo_cells_per_waypoint: float = 0.0, lane_speed: float = 0.0,
+                 halo_cells_per_waypoint: float = 0.0, lane_speed: float = 0.0, follow_lanes: bool = False,
                  output_classes: Sequence[str] = VEHICLES_ONLY) -> None:
+        if follow_lanes:
+            feature_config = dataclasses.replace(feature_config, follow_lanes=True)
         super().__init__(feature_config, eps, output_classes)
         if flow_spread_cells < 0:
             raise ValueError(f"flow_spread_cells must be 0 or more, not {flow_spread_cells}")
@@ -177,6 +186,13 @@ def cv_lanes(preset: str = "paper", **overrides) -> ConstantVelocityBoxes:
     cv, the rest the same (no parameters)."""
     return build(ConstantVelocityBoxes, {"paper": {"lane_speed": 5.0}, "small": {"lane_speed": 5.0}}, preset,
                  overrides)
+
+
+@register_model
+def cv_follow(preset: str = "paper", **overrides) -> ConstantVelocityBoxes:
+    """`cv_lanes` on the lane-following extrapolation: moving vehicles drive their lane (no parameters)."""
+    lanes = {"lane_speed": 5.0, "follow_lanes": True}
+    return build(ConstantVelocityBoxes, {"paper": lanes, "small": lanes}, preset, overrides)
 
 
 @register_model

@@ -31,7 +31,8 @@ logits through a zero-initialised 3x3 conv; `extrapolated_skip=True` adds to tha
 constant-velocity prediction of every waypoint (`ModelInputs.constant_velocity`), and its flow, spread
 around its boxes, to the output flow, so that the network starts as the constant-velocity prediction
 and learns its residual (`layers.present.PresentSkip`); `lane_flow_prior=True` gives the cells that the
-spread flow leaves out the flow of driving their lane's way at a learned speed per waypoint.
+spread flow leaves out the flow of driving their lane's way at a learned speed per waypoint;
+`follow_lanes=True` makes that constant-velocity prediction the lane-following one (`FeatureConfig.follow_lanes`).
 
 This file holds the architecture and its registered builders. The generic blocks (Swin stages, attention,
 deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers`; `SwinEncoder` (wired to
@@ -41,6 +42,7 @@ deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import torch
@@ -293,8 +295,13 @@ class OFMPNetSwin(OccupancyFlowModel):
         recurrent: bool = False, present_skip: bool = False, extrapolated_skip: bool = False, dropout: float = 0.1,
         trajectory_encoder: str = "attention", recurrent_cross_attention: bool = False,
         flow_spread_cells: int = FLOW_SPREAD_CELLS, history_flow_features: str = "dxdy_speed",
-        output_classes: Sequence[str] = VEHICLES_ONLY, lane_flow_prior: bool = False,
+        output_classes: Sequence[str] = VEHICLES_ONLY, lane_flow_prior: bool = False, follow_lanes: bool = False,
     ) -> None:
+        if follow_lanes and not extrapolated_skip:
+            raise ValueError("follow_lanes chooses the extrapolation that extrapolated_skip starts from: it needs "
+                             "extrapolated_skip=True")
+        if follow_lanes:
+            feature_config = dataclasses.replace(feature_config, follow_lanes=True)
         super().__init__(feature_config, output_classes)
         if len(depths) != 3:
             raise ValueError("the decoder takes skips at strides 4 and 8 and tokens at 16: three stages")

@@ -14,6 +14,8 @@ model:
     # world seeds 101-103 (600 steps, docs/ablation.md): EPE -11.9% on 3 of 3 seeds, flow-grounded soft IoU
     # and AUC -0.013 and -0.015 on 3 of 3; kept, as the flow spread was, for the EPE.
     lane_flow_prior: true
+    # Beyond the paper: that constant-velocity prediction follows the lanes (what cv_follow predicts).
+    follow_lanes: true
 loss:
   # Beyond the paper: soft-IoU terms, and the flow term doubled against them. The flow-grounded one at
   # 1000: against 300, run beside it on demo world seeds 0 and 1, its soft IoU rose by 0.010 and 0.002
