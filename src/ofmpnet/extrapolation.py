@@ -138,34 +138,30 @@ class _Lanes:
             length2[segment])
         return segment, along[rows, segment], offset, turn[rows, segment]
 
-    def routes(self, segment: int, along: float, distance: float, limit: int = 1) -> list[np.ndarray]:
-        """Up to `limit` polylines [n >= 2, 2] a vehicle may drive from its projection on `segment` (`along` of it),
-        each for at least `distance` metres where the lanes go on that far: along its lane, then at each lane's end
-        into one of its successors, never into a lane twice. The straightest first: at every lane end the
-        successors are tried in the order of how little their heading turns from that end's."""
+    def route(self, segment: int, along: float, distance: float) -> np.ndarray:
+        """The polyline [n >= 2, 2] a vehicle drives from its projection on `segment` (`along` of it) for at least
+        `distance` metres where the lanes go on that far: along its lane, then at each lane's end into the
+        successor whose heading turns least from that end's, never into a lane twice."""
         lane = int(self.lane[segment])
         line = self.points[lane]
         first = segment - int(np.searchsorted(self.lane, lane)) + 1  # the polyline's point after the projection
-        start = [(self.start[segment] + along * self.vector[segment])[None], line[first:]]
-        found: list[np.ndarray] = []
-
-        def extend(parts: list[np.ndarray], lane: int, ahead: float, seen: frozenset[int]) -> None:
-            options = [j for j in self.successors[lane] if j not in seen] if ahead < distance else []
+        parts = [(self.start[segment] + along * self.vector[segment])[None], line[first:]]
+        ahead = _length(np.concatenate(parts))
+        seen = {lane}
+        while ahead < distance:
+            options = [j for j in self.successors[lane] if j not in seen]
             if not options:
-                path = np.concatenate(parts)
-                if len(path) < 2:  # matched at a lane's very end, with no way on: along its last segment
-                    path = np.concatenate([path, path[-1:] + self.vector[segment]])
-                found.append(path)
-                return
-            line = self.points[lane]
+                break
             end = _heading(line[-1] - line[-2])
-            for j in sorted(options, key=lambda j: abs(_wrap(self._entry_heading(j) - end))):
-                if len(found) == limit:
-                    return
-                extend([*parts, self.points[j][1:]], j, ahead + _length(self.points[j]), seen | {j})
-
-        extend(start, lane, _length(np.concatenate(start)), frozenset({lane}))
-        return found
+            lane = min(options, key=lambda j: abs(_wrap(self._entry_heading(j) - end)))
+            line = self.points[lane]
+            parts.append(line[1:])
+            ahead += _length(line)
+            seen.add(lane)
+        path = np.concatenate(parts)
+        if len(path) < 2:  # matched at a lane's very end, with no way on: along its last segment
+            path = np.concatenate([path, path[-1:] + self.vector[segment]])
+        return path
 
     def _entry_heading(self, lane: int) -> float:
         line = self.points[lane]
@@ -174,7 +170,7 @@ class _Lanes:
         return _heading(line[far] - line[0])
 
 
-def follow_lanes(scene: Scene, hypothesis: int = 0, hypotheses: int = 1) -> Scene:
+def follow_lanes(scene: Scene) -> Scene:
     """`extrapolate`, but each vehicle valid now, moving at MIN_FOLLOW_SPEED_M_S or more and within
     MATCH_DISTANCE_M and MATCH_ANGLE_RAD of a lane centre, drives `_Lanes.route` at its current speed, its box
     turned with the lane; its offset from the centre and from the lane's heading fade out over OFFSET_DECAY_S.
@@ -196,8 +192,7 @@ def follow_lanes(scene: Scene, hypothesis: int = 0, hypotheses: int = 1) -> Scen
     for i in np.flatnonzero(segment >= 0):
         agent = movers[i]
         distances = speed[agent] * seconds
-        ways = lanes.routes(segment[i], along[i], distances[-1], hypotheses)
-        centre, tangent = _along(ways[hypothesis % len(ways)], distances)
+        centre, tangent = _along(lanes.route(segment[i], along[i], distances[-1]), distances)
         shift = offset[i] * fade
         x[agent, now + 1:] = centre[:, 0] - np.sin(tangent) * shift
         y[agent, now + 1:] = centre[:, 1] + np.cos(tangent) * shift
