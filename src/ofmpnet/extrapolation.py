@@ -7,8 +7,10 @@ its backward flow the predicted flow. Agents not seen at all in the history cann
 the occluded prediction is zero. The result plugs into `ofmpnet.metrics.compute_metrics` as `pred`.
 
 `follow_lanes` is the same extrapolation on the map: a moving vehicle on a lane centre drives along that lane at
-its current speed, into the straightest lane that goes on from it, rather than straight ahead. Beyond the
-paper and the authors' code (neither extrapolates): our reconstruction, measured in docs/demo.md ("Baselines").
+its current speed, into the straightest lane that goes on from it, rather than straight ahead.
+`speed_spread_occupancy` is the mean occupancy of either extrapolation at the current speeds scaled by a few
+factors: where each vehicle may be if it speeds up or slows down. Both are beyond the paper and the authors'
+code (neither extrapolates): our reconstruction, measured in docs/demo.md ("Baselines").
 """
 
 from __future__ import annotations
@@ -64,6 +66,37 @@ def constant_velocity_prediction(
         "occluded_occupancy": torch.zeros_like(observed),
         "flow": grids[waypoint_key("flow")].clone(),
     }
+
+
+def speed_spread_occupancy(
+    scenes: Scene | Sequence[Scene], factors: Sequence[float], config: TaskConfig | None = None,
+    device: torch.device | str | None = None, lanes: bool = False,
+) -> torch.Tensor:
+    """[B, K, H, W, 1] float32: the mean over `factors` of the vehicle occupancy that `constant_velocity_prediction`
+    renders when every agent's current velocity is scaled by the factor."""
+    config = config or TaskConfig()
+    scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
+    if not factors or not all(math.isfinite(factor) and factor >= 0 for factor in factors):
+        raise ValueError(f"speed factors must be one or more finite numbers of 0 or more, not {list(factors)}")
+    future = follow_lanes if lanes else extrapolate
+    key = waypoint_key("observed_occupancy")
+    total = None
+    for factor in factors:
+        moved = [future(_with_speed(scene, factor)) for scene in scenes]
+        grids = build_grids(moved, config, keys=(key,), device=device)
+        occupancy = grids[key].to(torch.float32)
+        total = occupancy if total is None else total + occupancy
+    return total / len(factors)
+
+
+def _with_speed(scene: Scene, factor: float) -> Scene:
+    """The scene with its agents' current velocity scaled by `factor` (what both extrapolations move them at)."""
+    velocity = {}
+    for name in ("velocity_x", "velocity_y"):
+        values = getattr(scene, name).copy()
+        values[:, CURRENT_STEP] = values[:, CURRENT_STEP] * factor
+        velocity[name] = values
+    return dataclasses.replace(scene, **velocity)
 
 
 # --- Lane following --------------------------------------------------------------------------------------------

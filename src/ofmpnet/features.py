@@ -27,7 +27,7 @@ import torch
 from ofmpnet.data import womd
 from ofmpnet.data.scene import CURRENT_STEP, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Scene
 from ofmpnet.data.womd import CROSSWALK_TYPE, STOP_SIGN_TYPE
-from ofmpnet.extrapolation import constant_velocity_prediction
+from ofmpnet.extrapolation import constant_velocity_prediction, speed_spread_occupancy
 from ofmpnet.grids import SceneBatch, SdcFrame, build_grids, stack_padded
 from ofmpnet.model_inputs import (
     AGENT_FEATURES,
@@ -108,11 +108,14 @@ def build_inputs(
 
 
 def _constant_velocity(scenes: list[Scene], config: FeatureConfig, device: torch.device | str | None) -> torch.Tensor:
-    """[B, K, 3, H, W]: the constant-velocity prediction's occupancy and flow (following the lanes with
-    `config.follow_lanes`), waypoint-major."""
+    """[B, K, 4, H, W]: the constant-velocity prediction's occupancy and flow (following the lanes with
+    `config.follow_lanes`), and its occupancy spread over `config.speed_factors`, waypoint-major."""
     prediction = constant_velocity_prediction(scenes, config.task, device, lanes=config.follow_lanes)
+    occupancy = prediction["observed_occupancy"]
+    spread = occupancy if tuple(config.speed_factors) == (1.0,) else speed_spread_occupancy(
+        scenes, config.speed_factors, config.task, device, lanes=config.follow_lanes)
     # One pass: cat writes the channel-major output from the channel-last grids (no cat, then permute copy).
-    return torch.cat([prediction["observed_occupancy"].movedim(-1, 2), prediction["flow"].movedim(-1, 2)], dim=2)
+    return torch.cat([occupancy.movedim(-1, 2), prediction["flow"].movedim(-1, 2), spread.movedim(-1, 2)], dim=2)
 
 
 def _history_grids(

@@ -42,7 +42,7 @@ LANE_DIRECTION = slice(len(DRAWN_ROAD_MAP_CHANNELS), len(ROAD_MAP_CHANNELS))
 AGENT_FEATURES = ("x", "y", "velocity_x", "velocity_y", "yaw")
 AGENT_TYPE_CHANNELS = ("vehicle", "pedestrian", "cyclist")
 # Channels of `ModelInputs.constant_velocity`, per waypoint.
-CONSTANT_VELOCITY_CHANNELS = ("occupancy", "flow_dx", "flow_dy")
+CONSTANT_VELOCITY_CHANNELS = ("occupancy", "flow_dx", "flow_dy", "occupancy_speed_spread")
 # Channels of `ModelInputs.history_occupancy`.
 HISTORY_OCCUPANCY_CHANNELS = ("vehicles", "pedestrians_and_cyclists")
 # Output of every model: [B, K, C x OUTPUT_CHANNELS, H, W] for its C `output_classes`, class-major: class c's
@@ -81,7 +81,9 @@ class FeatureConfig:
     """Sizes of the model inputs, and what `ModelInputs.constant_velocity` holds. The output grid is the task's;
     the history input grid, centred on the same SDC frame at the same resolution, may be wider so that agents
     about to enter are seen. With `follow_lanes`, the constant-velocity prediction is
-    `extrapolation.follow_lanes`' (moving vehicles drive their lane), else the straight one."""
+    `extrapolation.follow_lanes`' (moving vehicles drive their lane), else the straight one; its
+    `occupancy_speed_spread` channel is the mean of its occupancy at the current speeds times each of
+    `speed_factors` (`extrapolation.speed_spread_occupancy`; with the default (1.0,), its occupancy)."""
 
     task: TaskConfig = dataclasses.field(default_factory=TaskConfig)
     input_height_cells: int = 512
@@ -89,6 +91,7 @@ class FeatureConfig:
     num_observed_agents: int = 48
     num_approaching_agents: int = 16
     follow_lanes: bool = False
+    speed_factors: tuple[float, ...] = (1.0,)
 
     @property
     def num_agents(self) -> int:
@@ -132,7 +135,8 @@ class ModelInputs(TensorFields):
     - agent_types [B, N, len(AGENT_TYPE_CHANNELS)]: one-hot;
     - agent_valid [B, N, T] bool: which states exist (padding agents are all False);
     - constant_velocity [B, K, len(CONSTANT_VELOCITY_CHANNELS), H, W]: the constant-velocity prediction on
-      the output grid at the K waypoints: its vehicle occupancy (0 or 1) and backward flow (grid cells).
+      the output grid at the K waypoints: its vehicle occupancy (0 or 1), backward flow (grid cells), and
+      occupancy spread over speeds (0..1; `FeatureConfig.speed_factors`).
     """
 
     history_occupancy: torch.Tensor
@@ -148,10 +152,12 @@ class ModelInputs(TensorFields):
         return int(self.history_occupancy.shape[0])
 
     def constant_velocity_parts(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """`constant_velocity` split by `CONSTANT_VELOCITY_CHANNELS`: occupancy [B, K, H, W] and flow
-        [B, K, 2, H, W] (views)."""
-        occupancy, flow = self.constant_velocity.split((1, 2), dim=2)
-        return occupancy[:, :, 0], flow
+        """`constant_velocity`'s occupancy [B, K, H, W] and flow [B, K, 2, H, W] (views)."""
+        return self.constant_velocity[:, :, 0], self.constant_velocity[:, :, 1:3]
+
+    def speed_spread(self) -> torch.Tensor:
+        """`constant_velocity`'s occupancy spread over speeds [B, K, H, W] (a view)."""
+        return self.constant_velocity[:, :, CONSTANT_VELOCITY_CHANNELS.index("occupancy_speed_spread")]
 
     @classmethod
     def random(cls, config: FeatureConfig, batch_size: int, generator: torch.Generator | None = None) -> ModelInputs:
@@ -184,10 +190,10 @@ class ModelInputs(TensorFields):
 
 
 def _random_constant_velocity(b: int, k: int, h: int, w: int, generator: torch.Generator | None) -> torch.Tensor:
-    """[B, K, 3, H, W]: sparse boxes with random flow on them (none elsewhere). Drawn after the other fields,
-    so that those stay what they were before this field existed."""
+    """[B, K, 4, H, W]: sparse boxes with random flow on them (none elsewhere), their speed spread the boxes.
+    Drawn after the other fields, so that those stay what they were before this field existed."""
     boxes = (torch.rand((b, k, 1, h, w), generator=generator) < 0.05).float()
-    return torch.cat([boxes, torch.randn((b, k, 2, h, w), generator=generator) * boxes], dim=2)
+    return torch.cat([boxes, torch.randn((b, k, 2, h, w), generator=generator) * boxes, boxes], dim=2)
 
 
 def _random_lane_directions(road_map: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:

@@ -69,7 +69,7 @@ def test_cv_lanes_fills_what_the_spread_leaves_out_with_driving_the_lane():
     5 m/s (16 cells a 1 s waypoint at 3.2 px/m); elsewhere 0."""
     inputs = models.create("cv", preset="small").example_inputs(1).map(torch.zeros_like)
     inputs.constant_velocity[:, :, 0, 4:8, 4:10] = 1
-    inputs.constant_velocity[:, :, 1:, 4:8, 4:10] = torch.tensor([-3.0, 1.0]).view(2, 1, 1)
+    inputs.constant_velocity[:, :, 1:3, 4:8, 4:10] = torch.tensor([-3.0, 1.0]).view(2, 1, 1)
     dy = ROAD_MAP_CHANNELS.index(LANE_DIRECTION_CHANNELS[1])
     inputs.road_map[:, dy, 40:120, 64] = -1.0  # driving up: rows falling
     cv = models.create("cv", preset="small")(inputs)[0, :, 2:]

@@ -1,7 +1,10 @@
-"""The present skip: the constant-velocity prediction in the model inputs is the baseline's, cell for cell;
-its flow spreads to the free cells near its boxes and no farther; the skip starts as that prediction."""
+"""The present skip: the constant-velocity prediction in the model inputs is the baseline's, cell for cell, and
+its spread over speeds their mean; its flow spreads to the free cells near its boxes and no farther; the skip
+starts as that prediction."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import pytest
 import torch
@@ -9,7 +12,7 @@ import torch
 from ofmpnet import models
 from ofmpnet.data.random_scenes import random_scene
 from ofmpnet.errors import ConfigError
-from ofmpnet.extrapolation import constant_velocity_prediction
+from ofmpnet.extrapolation import constant_velocity_prediction, speed_spread_occupancy
 from ofmpnet.features import build_inputs
 from ofmpnet.models.base import small_feature_config
 from ofmpnet.models.layers.present import FLOW_SPREAD_CELLS, spread_flow
@@ -48,13 +51,52 @@ def test_the_inputs_carry_the_constant_velocity_prediction_of_the_output_grid():
     scene = random_scene(3, num_agents=24)
     inputs = build_inputs(scene, config)
     baseline = constant_velocity_prediction(scene, config.task)
-    assert inputs.constant_velocity.shape == (1, 8, 3, 128, 128) and inputs.constant_velocity.is_contiguous()
+    assert inputs.constant_velocity.shape == (1, 8, 4, 128, 128) and inputs.constant_velocity.is_contiguous()
     assert torch.equal(inputs.constant_velocity[:, :, 0], baseline["observed_occupancy"][..., 0])
-    assert torch.equal(inputs.constant_velocity[:, :, 1:], baseline["flow"].permute(0, 1, 4, 2, 3))
+    assert torch.equal(inputs.constant_velocity[:, :, 1:3], baseline["flow"].permute(0, 1, 4, 2, 3))
     assert inputs.constant_velocity[:, :, 0].sum() > 0
     occupancy, flow = inputs.constant_velocity_parts()
     assert torch.equal(occupancy, inputs.constant_velocity[:, :, 0])
-    assert torch.equal(flow, inputs.constant_velocity[:, :, 1:])
+    assert torch.equal(flow, inputs.constant_velocity[:, :, 1:3])
+    assert torch.equal(inputs.speed_spread(), occupancy)  # speed_factors (1.0,): the occupancy itself
+
+
+def test_the_speed_spread_is_the_mean_occupancy_over_the_speed_factors():
+    scenes = [random_scene(seed, num_agents=24) for seed in (3, 4)]
+    config = dataclasses.replace(small_feature_config(), speed_factors=(0.5, 1.0, 1.5))
+    spread = build_inputs(scenes, config).speed_spread()
+    one = {factor: speed_spread_occupancy(scenes, (factor,), config.task)[..., 0] for factor in (0.5, 1.0, 1.5)}
+    torch.testing.assert_close(spread, (one[0.5] + one[1.0] + one[1.5]) / 3)
+    assert torch.equal(one[1.0], constant_velocity_prediction(scenes, config.task)["observed_occupancy"][..., 0])
+    assert not torch.equal(one[0.5], one[1.0]) and not torch.equal(one[1.5], one[1.0])
+    assert spread.unique().tolist() == pytest.approx([0.0, 1 / 3, 2 / 3, 1.0])
+    # At factor 0 every vehicle stands where it is now: every waypoint shows the same boxes.
+    standing = speed_spread_occupancy(scenes, (0.0,), config.task)
+    assert torch.equal(standing, standing[:, :1].expand_as(standing)) and standing.sum() > 0
+    lanes = dataclasses.replace(config, follow_lanes=True)
+    assert torch.equal(build_inputs(scenes, lanes).constant_velocity[:, :, 0],
+                       constant_velocity_prediction(scenes, config.task, lanes=True)["observed_occupancy"][..., 0])
+    for factors in ((), (-0.5,), (float("nan"),)):
+        with pytest.raises(ValueError, match="speed factors must be one or more finite numbers of 0 or more"):
+            speed_spread_occupancy(scenes, factors, config.task)
+
+
+def test_the_speed_spread_enters_the_skip_at_zero_and_learns():
+    plain = models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True)
+    spread = models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
+                           speed_factors=[0.7, 1.0, 1.3])
+    assert spread.feature_config.speed_factors == (0.7, 1.0, 1.3) and plain.feature_config.speed_factors == (1.0,)
+    inputs = spread.example_inputs(2, generator=torch.Generator().manual_seed(0))
+    inputs.constant_velocity[:, :, 3] = torch.rand(inputs.constant_velocity[:, :, 3].shape)
+    logits, _ = spread.present(inputs)
+    torch.testing.assert_close(logits, plain.present(inputs)[0])  # the same start
+    logits.square().sum().backward()
+    assert (spread.present.logits.weight.grad[:, -8:] != 0).any()  # the spread's weights learn
+    with pytest.raises(ConfigError, match="follow_lanes and speed_factors shape the extrapolation"):
+        models.create("ofmpnet_swin_t", preset="small", present_skip=True, speed_factors=[0.5, 1.0])
+    with pytest.raises(ConfigError, match="speed_factors must be one or more finite numbers of 0 or more"):
+        models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
+                      speed_factors=[-1.0])
 
 
 def test_the_skip_starts_as_the_constant_velocity_prediction():
@@ -63,8 +105,8 @@ def test_the_skip_starts_as_the_constant_velocity_prediction():
     logits, flow = model.present(inputs)
     occupancy = inputs.constant_velocity[:, :, 0]
     assert torch.allclose(logits, 12 * occupancy - 8, atol=1e-5)
-    assert torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:], occupancy, FLOW_SPREAD_CELLS))
-    assert flow.abs().sum() > inputs.constant_velocity[:, :, 1:].abs().sum()  # spread beyond the boxes
+    assert torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:3], occupancy, FLOW_SPREAD_CELLS))
+    assert flow.abs().sum() > inputs.constant_velocity[:, :, 1:3].abs().sum()  # spread beyond the boxes
     with pytest.raises(ConfigError, match="extrapolated_skip feeds the present skip: it needs present_skip=True"):
         models.create("ofmpnet_swin_t", preset="small", extrapolated_skip=True)
 
@@ -76,8 +118,8 @@ def test_the_spread_distance_is_a_model_option():
     inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
     _, flow = model.present(inputs)
     occupancy = inputs.constant_velocity[:, :, 0]
-    assert torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:], occupancy, 2))
-    assert not torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:], occupancy, FLOW_SPREAD_CELLS))
+    assert torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:3], occupancy, 2))
+    assert not torch.equal(flow, spread_flow(inputs.constant_velocity[:, :, 1:3], occupancy, FLOW_SPREAD_CELLS))
     with pytest.raises(ConfigError, match="flow_spread_cells must be 0 or more, not -1"):
         models.create("ofmpnet_swin_t", preset="small", present_skip=True, extrapolated_skip=True,
                       flow_spread_cells=-1)

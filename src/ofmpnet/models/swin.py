@@ -32,7 +32,9 @@ constant-velocity prediction of every waypoint (`ModelInputs.constant_velocity`)
 around its boxes, to the output flow, so that the network starts as the constant-velocity prediction
 and learns its residual (`layers.present.PresentSkip`); `lane_flow_prior=True` gives the cells that the
 spread flow leaves out the flow of driving their lane's way at a learned speed per waypoint;
-`follow_lanes=True` makes that constant-velocity prediction the lane-following one (`FeatureConfig.follow_lanes`).
+`follow_lanes=True` makes that constant-velocity prediction the lane-following one (`FeatureConfig.follow_lanes`),
+and `speed_factors` gives the present skip its occupancy spread over those multiples of the current speeds too
+(`FeatureConfig.speed_factors`).
 
 This file holds the architecture and its registered builders. The generic blocks (Swin stages, attention,
 deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers`; `SwinEncoder` (wired to
@@ -43,6 +45,7 @@ deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import torch
@@ -296,12 +299,19 @@ class OFMPNetSwin(OccupancyFlowModel):
         trajectory_encoder: str = "attention", recurrent_cross_attention: bool = False,
         flow_spread_cells: int = FLOW_SPREAD_CELLS, history_flow_features: str = "dxdy_speed",
         output_classes: Sequence[str] = VEHICLES_ONLY, lane_flow_prior: bool = False, follow_lanes: bool = False,
+        speed_factors: Sequence[float] = (1.0,),
     ) -> None:
-        if follow_lanes and not extrapolated_skip:
-            raise ValueError("follow_lanes chooses the extrapolation that extrapolated_skip starts from: it needs "
-                             "extrapolated_skip=True")
+        speed_factors = tuple(float(factor) for factor in speed_factors)
+        if (follow_lanes or speed_factors != (1.0,)) and not extrapolated_skip:
+            raise ValueError("follow_lanes and speed_factors shape the extrapolation that extrapolated_skip starts "
+                             "from: they need extrapolated_skip=True")
+        if not speed_factors or not all(math.isfinite(factor) and factor >= 0 for factor in speed_factors):
+            raise ValueError(f"speed_factors must be one or more finite numbers of 0 or more, not "
+                             f"{list(speed_factors)}")
         if follow_lanes:
             feature_config = dataclasses.replace(feature_config, follow_lanes=True)
+        if speed_factors != (1.0,):
+            feature_config = dataclasses.replace(feature_config, speed_factors=speed_factors)
         super().__init__(feature_config, output_classes)
         if len(depths) != 3:
             raise ValueError("the decoder takes skips at strides 4 and 8 and tokens at 16: three stages")

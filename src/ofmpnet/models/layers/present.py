@@ -74,7 +74,9 @@ class PresentSkip(nn.Module):
     (`ModelInputs.constant_velocity`) and starts as it (logit +4 where a box is, -8 elsewhere), and that
     prediction's flow, spread `flow_spread_cells` around its boxes (`spread_flow`), is added to the flow
     with a per-waypoint gain starting at 1: the model begins as the constant-velocity prediction, with
-    a denser flow, and its decoder learns what constant velocity gets wrong.
+    a denser flow, and its decoder learns what constant velocity gets wrong. Where the feature config spreads
+    that prediction over speeds (`FeatureConfig.speed_factors` other than (1.0,)), the conv sees the spread
+    occupancy of every waypoint too, with weights starting at zero.
 
     With `lane_prior` (and `extrapolated`), every cell that the spread flow leaves out but a lane centre
     reaches (`LANE_SPREAD_CELLS`) gets the backward flow of a vehicle driving that lane's way
@@ -98,7 +100,9 @@ class PresentSkip(nn.Module):
         k = self.num_waypoints
         present_channels = len(HISTORY_OCCUPANCY_CHANNELS)
         self.extrapolated = extrapolated
-        self.logits = nn.Conv2d(present_channels + (k if extrapolated else 0), k, 3, padding=1)
+        self.speed_spread = extrapolated and tuple(feature_config.speed_factors) != (1.0,)
+        extra = (k if extrapolated else 0) + (k if self.speed_spread else 0)
+        self.logits = nn.Conv2d(present_channels + extra, k, 3, padding=1)
         nn.init.zeros_(self.logits.weight)
         nn.init.zeros_(self.logits.bias)
         self.flow_gain = None
@@ -115,7 +119,7 @@ class PresentSkip(nn.Module):
         flow = None
         if self.extrapolated:
             occupancy, flow = inputs.constant_velocity_parts()
-            present = torch.cat([present, occupancy], dim=1)
+            present = torch.cat([present, occupancy, *([inputs.speed_spread()] if self.speed_spread else [])], dim=1)
             flow, reached = spread_flow_and_reach(flow, occupancy, self.flow_spread_cells)
             flow = flow * self.flow_gain.view(1, -1, 1, 1, 1)
             if self.lane_speed is not None:
