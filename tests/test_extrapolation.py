@@ -78,11 +78,10 @@ def line(start: tuple[float, float], stop: tuple[float, float]) -> np.ndarray:
     return np.linspace(start, stop, count)
 
 
-def lane_scene(template: Scene, lanes: list[np.ndarray], agents: list[tuple[float, float, float, float, int]],
-               lane_type: int = 2) -> Scene:
+def lane_scene(template: Scene, lanes: list[np.ndarray], agents: list[tuple], lane_type: int = 2) -> Scene:
     """`template` with these lane centres (roadgraph type `lane_type`, one id each) and, after a standing SDC far
-    away, one agent per (x, y, velocity x, velocity y, type) now, moving at that velocity through the history
-    (its box heading along it)."""
+    away, one agent per (x, y, velocity x, velocity y, type[, box yaw less heading]) now, moving at that velocity
+    through the history, its box heading along it unless the last is given."""
     t = (np.arange(NUM_STEPS) - CURRENT_STEP) * STEP_SECONDS
     rows = [(-60.0, -60.0, 0.0, 0.0, TYPE_VEHICLE), *agents]
     x = np.stack([row[0] + row[2] * t for row in rows]).astype(np.float32)
@@ -93,7 +92,8 @@ def lane_scene(template: Scene, lanes: list[np.ndarray], agents: list[tuple[floa
     points = np.concatenate(lanes)
     return dataclasses.replace(
         template, x=x, y=y, z=0 * full, length=4.5 * full, width=2.0 * full, height=1.5 * full,
-        bbox_yaw=np.stack([np.full(NUM_STEPS, np.arctan2(row[3], row[2])) for row in rows]).astype(np.float32),
+        bbox_yaw=np.stack([np.full(NUM_STEPS, np.arctan2(row[3], row[2]) + (row[5] if len(row) > 5 else 0.0))
+                           for row in rows]).astype(np.float32),
         velocity_x=np.stack([np.full(NUM_STEPS, row[2]) for row in rows]).astype(np.float32),
         velocity_y=np.stack([np.full(NUM_STEPS, row[3]) for row in rows]).astype(np.float32),
         vel_yaw=0 * full, timestamp_micros=np.tile(np.arange(NUM_STEPS) * 100_000, (len(rows), 1)), valid=valid,
@@ -157,6 +157,32 @@ def test_an_offset_from_the_lane_centre_fades_out(sim_worlds):
     np.testing.assert_allclose(heading, 0.0, atol=1e-6)
 
 
+def test_on_a_diagonal_lane_the_offsets_of_place_and_box_fade_out(sim_worlds):
+    angle = np.pi / 6
+    direction, left = np.array([np.cos(angle), np.sin(angle)]), np.array([-np.sin(angle), np.cos(angle)])
+    lane = line(tuple(-10 * direction), tuple(70 * direction))
+    start = 0.8 * left  # 0.8 m left of the centre, its box turned 0.2 rad further left than it drives
+    vehicle = [(start[0], start[1], *(6.0 * direction), 1, 0.2)]
+    centre, heading = future_of(follow_lanes(lane_scene(sim_worlds[0][0], [lane], vehicle)))
+    fade = np.clip(1.0 - SECONDS / OFFSET_DECAY_S, 0, None)
+    expected = 6.0 * SECONDS[:, None] * direction + 0.8 * fade[:, None] * left
+    np.testing.assert_allclose(centre, expected, atol=1e-4)
+    np.testing.assert_allclose(heading, angle + 0.2 * fade, atol=1e-5)
+    # Reversing down a lane: the box's half turn is no turn, so the box keeps the lane's heading, less pi.
+    backwards = [(0.0, 0.0, *(6.0 * direction), 1, np.pi)]
+    _, heading = future_of(follow_lanes(lane_scene(sim_worlds[0][0], [lane], backwards)))
+    np.testing.assert_allclose(np.cos(2 * heading), np.cos(2 * angle), atol=1e-5)
+
+
+def test_before_a_lane_and_past_its_end_the_vehicle_goes_on_unmoved_by_the_match(sim_worlds):
+    lane = line((0.0, 0.0), (30.0, 0.0))
+    for x in (-1.5, 31.0):  # 1.5 m before the lane starts, 1 m past its end (no lane goes on)
+        centre, heading = future_of(follow_lanes(lane_scene(sim_worlds[0][0], [lane], [(x, 0.0, 5.0, 0.0, 1)])))
+        np.testing.assert_allclose(centre[:, 0], x + 5.0 * SECONDS, atol=1e-4)
+        np.testing.assert_allclose(centre[:, 1], 0.0, atol=1e-6)
+        np.testing.assert_allclose(heading, 0.0, atol=1e-6)
+
+
 def test_what_does_not_follow_a_lane_is_extrapolated_straight(sim_worlds):
     lane = line((-30.0, 0.0), (60.0, 0.0))
     agents = [
@@ -170,9 +196,13 @@ def test_what_does_not_follow_a_lane_is_extrapolated_straight(sim_worlds):
     followed, straight = follow_lanes(scene), extrapolate(scene)
     for name in ("x", "y", "bbox_yaw", "valid"):
         np.testing.assert_array_equal(getattr(followed, name), getattr(straight, name), err_msg=name)
-    # No lane at all (a road line in its place): the same.
-    np.testing.assert_array_equal(follow_lanes(lane_scene(sim_worlds[0][0], [lane], agents[:1], lane_type=6)).x,
-                                  extrapolate(lane_scene(sim_worlds[0][0], [lane], agents[:1], lane_type=6)).x)
+    # No lane to follow (a road line, or a bike lane, in its place): the same for a vehicle on it.
+    on_it = [(0.0, 0.0, 6.0, 1.0, 1)]
+    for kind in (6, 3):
+        scene = lane_scene(sim_worlds[0][0], [lane], on_it, lane_type=kind)
+        np.testing.assert_array_equal(follow_lanes(scene).y, extrapolate(scene).y)
+    assert not np.array_equal(follow_lanes(lane_scene(sim_worlds[0][0], [lane], on_it)).y,
+                              extrapolate(lane_scene(sim_worlds[0][0], [lane], on_it)).y)
 
 
 def test_following_the_lanes_beats_the_straight_extrapolation_on_simulated_traffic(sim_worlds):

@@ -65,8 +65,8 @@ from ofmpnet.task import TaskConfig
 logger = logging.getLogger(__name__)
 
 BASELINE = "cv"  # the registered model that the table compares every other row with
-# cv, cv_halo, which beats it on both AUCs, and cv_lanes, which beats it on EPE (docs/demo.md, "Baselines");
-# cv_grid beats it on none.
+# cv, cv_halo, which beats it on both AUCs, cv_lanes, which beats it on EPE, and cv_follow, which beats it on all
+# but the occluded metrics (docs/demo.md, "Baselines"); cv_grid beats it on none.
 REPORTED_BASELINES = (BASELINE, "cv_halo", "cv_lanes", "cv_follow")
 RESULTS_JSON, RESULTS_MARKDOWN = "metrics.json", "metrics.md"
 

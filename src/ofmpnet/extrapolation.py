@@ -30,9 +30,9 @@ from ofmpnet.task import TaskConfig
 _KEYS = (waypoint_key("observed_occupancy"), waypoint_key("flow"))
 
 
-def extrapolate(scene: Scene) -> Scene:
-    """The scene with its future replaced: agents valid now keep their current velocity, heading and size;
-    all other agents have no future state. The history is unchanged."""
+def extrapolate(scene: Scene, speed_factor: float = 1.0) -> Scene:
+    """The scene with its future replaced: agents valid now keep their current velocity (times `speed_factor`),
+    heading and size; all other agents have no future state. The history is unchanged."""
     now = scene.valid[:, CURRENT_STEP]
     future = slice(CURRENT_STEP + 1, NUM_STEPS)
     seconds = (np.arange(CURRENT_STEP + 1, NUM_STEPS) - CURRENT_STEP) * STEP_SECONDS
@@ -42,7 +42,7 @@ def extrapolate(scene: Scene) -> Scene:
         current = values[:, CURRENT_STEP : CURRENT_STEP + 1].astype(np.float64)
         if name in ("x", "y"):
             velocity = getattr(scene, f"velocity_{name}")[:, CURRENT_STEP : CURRENT_STEP + 1].astype(np.float64)
-            current = current + velocity * seconds
+            current = current + velocity * (speed_factor * seconds)
         values[:, future] = np.where(now[:, None], current, -1)
         fields[name] = values
     valid = scene.valid.copy()
@@ -73,7 +73,8 @@ def speed_spread_occupancy(
     device: torch.device | str | None = None, lanes: bool = False,
 ) -> torch.Tensor:
     """[B, K, H, W, 1] float32: the mean over `factors` of the vehicle occupancy that `constant_velocity_prediction`
-    renders when every agent's current velocity is scaled by the factor."""
+    renders when every agent moves at its current velocity times the factor (which vehicles follow a lane is
+    decided at their unscaled speed)."""
     config = config or TaskConfig()
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
     if not factors or not all(math.isfinite(factor) and factor >= 0 for factor in factors):
@@ -82,26 +83,16 @@ def speed_spread_occupancy(
     key = waypoint_key("observed_occupancy")
     total = None
     for factor in factors:
-        moved = [future(_with_speed(scene, factor)) for scene in scenes]
+        moved = [future(scene, factor) for scene in scenes]
         grids = build_grids(moved, config, keys=(key,), device=device)
         occupancy = grids[key].to(torch.float32)
         total = occupancy if total is None else total + occupancy
     return total / len(factors)
 
 
-def _with_speed(scene: Scene, factor: float) -> Scene:
-    """The scene with its agents' current velocity scaled by `factor` (what both extrapolations move them at)."""
-    velocity = {}
-    for name in ("velocity_x", "velocity_y"):
-        values = getattr(scene, name).copy()
-        values[:, CURRENT_STEP] = values[:, CURRENT_STEP] * factor
-        velocity[name] = values
-    return dataclasses.replace(scene, **velocity)
-
-
 # --- Lane following --------------------------------------------------------------------------------------------
 
-LANE_TYPES = tuple(womd.POLYLINE_TYPE_OFFSETS["lane"] + sub for sub in (1, 2, 3))  # freeway, surface, bike lane
+LANE_TYPES = tuple(womd.POLYLINE_TYPE_OFFSETS["lane"] + sub for sub in (1, 2))  # freeway, surface street (no bike lane)
 MATCH_DISTANCE_M = 2.0  # the farthest a vehicle's centre may lie from the lane centre it follows
 MATCH_ANGLE_RAD = math.pi / 4  # the most its heading of travel may differ from the lane's
 ANGLE_COST_M = 2.0  # in choosing among near lanes, one radian of heading difference weighs as these metres
@@ -114,15 +105,13 @@ OFFSET_DECAY_S = 3.0  # a vehicle's offset from the lane centre, and from its he
 @dataclasses.dataclass
 class _Lanes:
     """A scene's lane centres as polylines (float64 metres, consecutive points distinct), the lanes each goes on
-    into, and all their segments at once for matching: first point, extent, polyline, and arclength at the first
-    point."""
+    into, and all their segments at once for matching: first point, extent and polyline (ascending)."""
 
     points: list[np.ndarray]
     successors: list[list[int]]
     start: np.ndarray
     vector: np.ndarray
     lane: np.ndarray
-    arc: np.ndarray
 
     @classmethod
     def of(cls, scene: Scene) -> _Lanes | None:
@@ -148,17 +137,17 @@ class _Lanes:
             start=np.concatenate([line[:-1] for line in points]),
             vector=np.concatenate(vectors),
             lane=np.concatenate([np.full(len(v), i) for i, v in enumerate(vectors)]),
-            arc=np.concatenate([np.concatenate([[0.0], np.cumsum(np.hypot(v[:-1, 0], v[:-1, 1]))]) for v in vectors]),
         )
 
     def match(self, position: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, ...]:
         """For vehicles at `position` [A, 2] travelling at `heading` [A] (radians): the segment each follows (-1:
-        none within MATCH_DISTANCE_M and MATCH_ANGLE_RAD), how far along it its projection lies (0..1), its
-        signed offset to the left of the lane centre (m) and its heading less the lane's (radians)."""
+        none within MATCH_DISTANCE_M and MATCH_ANGLE_RAD), how far along its line the vehicle lies (in
+        segment lengths: below 0 before its start, above 1 past its end), its signed offset to the left of the
+        lane centre (m) and its heading less the lane's (radians). Distances are to the segments, ends included."""
         relative = position[:, None] - self.start[None]  # [A, S, 2]
         length2 = np.einsum("sc,sc->s", self.vector, self.vector)
-        along = np.clip(np.einsum("asc,sc->as", relative, self.vector) / length2, 0.0, 1.0)
-        off = relative - along[..., None] * self.vector
+        projection = np.einsum("asc,sc->as", relative, self.vector) / length2
+        off = relative - np.clip(projection, 0.0, 1.0)[..., None] * self.vector
         distance = np.hypot(off[..., 0], off[..., 1])
         turn = _wrap(heading[:, None] - np.arctan2(self.vector[:, 1], self.vector[:, 0])[None])
         cost = np.where((distance <= MATCH_DISTANCE_M) & (np.abs(turn) <= MATCH_ANGLE_RAD),
@@ -169,16 +158,21 @@ class _Lanes:
         vector = self.vector[segment]
         offset = (vector[:, 0] * off[rows, segment, 1] - vector[:, 1] * off[rows, segment, 0]) / np.sqrt(
             length2[segment])
-        return segment, along[rows, segment], offset, turn[rows, segment]
+        return segment, projection[rows, segment], offset, turn[rows, segment]
 
     def route(self, segment: int, along: float, distance: float) -> np.ndarray:
-        """The polyline [n >= 2, 2] a vehicle drives from its projection on `segment` (`along` of it) for at least
-        `distance` metres where the lanes go on that far: along its lane, then at each lane's end into the
-        successor whose heading turns least from that end's, never into a lane twice."""
+        """The polyline [n >= 2, 2] a vehicle drives from its projection on the line of `segment` (`along` of it,
+        `match`'s) for at least `distance` metres where the lanes go on that far: along its lane, then at each
+        lane's end into the successor whose heading turns least from that end's, never into a lane twice. Past
+        its lane's end (`along` >= 1 on the last segment), it goes on along that segment."""
         lane = int(self.lane[segment])
         line = self.points[lane]
-        first = segment - int(np.searchsorted(self.lane, lane)) + 1  # the polyline's point after the projection
-        parts = [(self.start[segment] + along * self.vector[segment])[None], line[first:]]
+        first = segment - int(np.searchsorted(self.lane, lane)) + 1  # the polyline's point after the segment's start
+        past_end = along >= 1 and first == len(line) - 1
+        start = self.start[segment] + along * self.vector[segment]
+        if past_end:
+            return np.stack([start, start + self.vector[segment]])
+        parts = [start[None], line[first:] if along < 1 else line[first + 1:]]
         ahead = _length(np.concatenate(parts))
         seen = {lane}
         while ahead < distance:
@@ -192,9 +186,7 @@ class _Lanes:
             ahead += _length(line)
             seen.add(lane)
         path = np.concatenate(parts)
-        if len(path) < 2:  # matched at a lane's very end, with no way on: along its last segment
-            path = np.concatenate([path, path[-1:] + self.vector[segment]])
-        return path
+        return path[np.concatenate([[True], np.any(path[1:] != path[:-1], axis=1)])]  # no step of length 0
 
     def _entry_heading(self, lane: int) -> float:
         line = self.points[lane]
@@ -203,12 +195,13 @@ class _Lanes:
         return _heading(line[far] - line[0])
 
 
-def follow_lanes(scene: Scene) -> Scene:
+def follow_lanes(scene: Scene, speed_factor: float = 1.0) -> Scene:
     """`extrapolate`, but each vehicle valid now, moving at MIN_FOLLOW_SPEED_M_S or more and within
-    MATCH_DISTANCE_M and MATCH_ANGLE_RAD of a lane centre, drives `_Lanes.route` at its current speed, its box
-    turned with the lane; its offset from the centre and from the lane's heading fade out over OFFSET_DECAY_S.
-    Beyond where the lanes go, it goes on straight along the last segment. All other agents are `extrapolate`'s."""
-    result = extrapolate(scene)
+    MATCH_DISTANCE_M and MATCH_ANGLE_RAD of a lane centre, drives `_Lanes.route` at its current speed (times
+    `speed_factor`), its box turned with the lane; its offset from the centre and its box's from the lane's
+    heading (modulo half a turn: a box turned by pi is the same box) fade out over OFFSET_DECAY_S. Beyond where
+    the lanes go, it goes on straight along the last segment. All other agents are `extrapolate`'s."""
+    result = extrapolate(scene, speed_factor)
     lanes = _Lanes.of(scene)
     now = CURRENT_STEP
     speed = np.hypot(scene.velocity_x[:, now], scene.velocity_y[:, now]).astype(np.float64)
@@ -218,13 +211,13 @@ def follow_lanes(scene: Scene) -> Scene:
     position = np.stack([scene.x[movers, now], scene.y[movers, now]], axis=1).astype(np.float64)
     heading = np.arctan2(scene.velocity_y[movers, now], scene.velocity_x[movers, now]).astype(np.float64)
     segment, along, offset, turn = lanes.match(position, heading)
-    yaw_offset = _wrap(scene.bbox_yaw[movers, now].astype(np.float64) - heading) + turn
+    yaw_offset = _wrap_half(scene.bbox_yaw[movers, now].astype(np.float64) - heading + turn)
     seconds = (np.arange(now + 1, NUM_STEPS) - now) * STEP_SECONDS
     fade = np.clip(1.0 - seconds / OFFSET_DECAY_S, 0.0, None)
     x, y, yaw = result.x.copy(), result.y.copy(), result.bbox_yaw.copy()
     for i in np.flatnonzero(segment >= 0):
         agent = movers[i]
-        distances = speed[agent] * seconds
+        distances = speed[agent] * speed_factor * seconds
         centre, tangent = _along(lanes.route(segment[i], along[i], distances[-1]), distances)
         shift = offset[i] * fade
         x[agent, now + 1:] = centre[:, 0] - np.sin(tangent) * shift
@@ -254,3 +247,8 @@ def _heading(vector: np.ndarray) -> float:
 def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
     """Angles into [-pi, pi)."""
     return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def _wrap_half(angle: np.ndarray) -> np.ndarray:
+    """Angles into [-pi / 2, pi / 2): the turn that brings a box (symmetric under a half turn) to a heading."""
+    return (angle + np.pi / 2) % np.pi - np.pi / 2

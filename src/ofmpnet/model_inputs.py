@@ -93,6 +93,13 @@ class FeatureConfig:
     follow_lanes: bool = False
     speed_factors: tuple[float, ...] = (1.0,)
 
+    def __post_init__(self) -> None:
+        # One spelling of each setting (a list, or 1 for 1.0, would make another sample-cache folder).
+        factors = tuple(float(factor) for factor in self.speed_factors)
+        if not factors or not all(math.isfinite(factor) and factor >= 0 for factor in factors):
+            raise ValueError(f"speed_factors must be one or more finite numbers of 0 or more, not {list(factors)}")
+        object.__setattr__(self, "speed_factors", factors)
+
     @property
     def num_agents(self) -> int:
         return self.num_observed_agents + self.num_approaching_agents

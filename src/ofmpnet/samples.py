@@ -265,7 +265,7 @@ class SampleBuilder:
 # zlib then shrinks both; reading a sample back is unzipping small arrays and one scatter, not inflating
 # megabytes of zeros (README, "Feeding the model").
 # 4: the other classes' targets, when asked for; 5: sparse floats; 6: the road map's lane directions, sparse
-_CACHE_FORMAT = 6
+_CACHE_FORMAT = 7
 _PACKED_FIELDS = frozenset({"history_occupancy", "agent_types", "agent_valid", "observed", "occluded",
                             "flow_origin", "other_observed", "other_occluded", "other_flow_origin"})
 

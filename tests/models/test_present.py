@@ -61,8 +61,8 @@ def test_the_inputs_carry_the_constant_velocity_prediction_of_the_output_grid():
     assert torch.equal(inputs.speed_spread(), occupancy)  # speed_factors (1.0,): the occupancy itself
 
 
-def test_the_speed_spread_is_the_mean_occupancy_over_the_speed_factors():
-    scenes = [random_scene(seed, num_agents=24) for seed in (3, 4)]
+def test_the_speed_spread_is_the_mean_occupancy_over_the_speed_factors(sim_worlds):
+    scenes = [scene for scene, _ in sim_worlds[:3]]
     config = dataclasses.replace(small_feature_config(), speed_factors=(0.5, 1.0, 1.5))
     spread = build_inputs(scenes, config).speed_spread()
     one = {factor: speed_spread_occupancy(scenes, (factor,), config.task)[..., 0] for factor in (0.5, 1.0, 1.5)}
@@ -73,9 +73,14 @@ def test_the_speed_spread_is_the_mean_occupancy_over_the_speed_factors():
     # At factor 0 every vehicle stands where it is now: every waypoint shows the same boxes.
     standing = speed_spread_occupancy(scenes, (0.0,), config.task)
     assert torch.equal(standing, standing[:, :1].expand_as(standing)) and standing.sum() > 0
-    lanes = dataclasses.replace(config, follow_lanes=True)
-    assert torch.equal(build_inputs(scenes, lanes).constant_velocity[:, :, 0],
-                       constant_velocity_prediction(scenes, config.task, lanes=True)["observed_occupancy"][..., 0])
+    # Following the lanes, on simulated traffic: the inputs hold follow_lanes' occupancy, and its spread.
+    lanes = build_inputs(scenes, dataclasses.replace(config, follow_lanes=True))
+    followed = constant_velocity_prediction(scenes, config.task, lanes=True)["observed_occupancy"][..., 0]
+    assert torch.equal(lanes.constant_velocity[:, :, 0], followed)
+    assert not torch.equal(followed, one[1.0])
+    torch.testing.assert_close(lanes.speed_spread(), speed_spread_occupancy(scenes, (0.5, 1.0, 1.5), config.task,
+                                                                             lanes=True)[..., 0])
+    assert not torch.equal(lanes.speed_spread(), spread)
     for factors in ((), (-0.5,), (float("nan"),)):
         with pytest.raises(ValueError, match="speed factors must be one or more finite numbers of 0 or more"):
             speed_spread_occupancy(scenes, factors, config.task)

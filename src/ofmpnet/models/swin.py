@@ -45,7 +45,6 @@ deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 
 import torch
@@ -301,17 +300,13 @@ class OFMPNetSwin(OccupancyFlowModel):
         output_classes: Sequence[str] = VEHICLES_ONLY, lane_flow_prior: bool = False, follow_lanes: bool = False,
         speed_factors: Sequence[float] = (1.0,),
     ) -> None:
-        speed_factors = tuple(float(factor) for factor in speed_factors)
-        if (follow_lanes or speed_factors != (1.0,)) and not extrapolated_skip:
-            raise ValueError("follow_lanes and speed_factors shape the extrapolation that extrapolated_skip starts "
-                             "from: they need extrapolated_skip=True")
-        if not speed_factors or not all(math.isfinite(factor) and factor >= 0 for factor in speed_factors):
-            raise ValueError(f"speed_factors must be one or more finite numbers of 0 or more, not "
-                             f"{list(speed_factors)}")
         if follow_lanes:
             feature_config = dataclasses.replace(feature_config, follow_lanes=True)
-        if speed_factors != (1.0,):
-            feature_config = dataclasses.replace(feature_config, speed_factors=speed_factors)
+        if tuple(speed_factors) != (1.0,):
+            feature_config = dataclasses.replace(feature_config, speed_factors=speed_factors)  # checked there
+        if (follow_lanes or feature_config.speed_factors != (1.0,)) and not extrapolated_skip:
+            raise ValueError("follow_lanes and speed_factors shape the extrapolation that extrapolated_skip starts "
+                             "from: they need extrapolated_skip=True")
         super().__init__(feature_config, output_classes)
         if len(depths) != 3:
             raise ValueError("the decoder takes skips at strides 4 and 8 and tokens at 16: three stages")

@@ -100,8 +100,8 @@ class PresentSkip(nn.Module):
         k = self.num_waypoints
         present_channels = len(HISTORY_OCCUPANCY_CHANNELS)
         self.extrapolated = extrapolated
-        self.speed_spread = extrapolated and tuple(feature_config.speed_factors) != (1.0,)
-        extra = (k if extrapolated else 0) + (k if self.speed_spread else 0)
+        self.use_speed_spread = extrapolated and feature_config.speed_factors != (1.0,)
+        extra = (k if extrapolated else 0) + (k if self.use_speed_spread else 0)
         self.logits = nn.Conv2d(present_channels + extra, k, 3, padding=1)
         nn.init.zeros_(self.logits.weight)
         nn.init.zeros_(self.logits.bias)
@@ -119,7 +119,8 @@ class PresentSkip(nn.Module):
         flow = None
         if self.extrapolated:
             occupancy, flow = inputs.constant_velocity_parts()
-            present = torch.cat([present, occupancy, *([inputs.speed_spread()] if self.speed_spread else [])], dim=1)
+            spread = [inputs.speed_spread()] if self.use_speed_spread else []
+            present = torch.cat([present, occupancy, *spread], dim=1)
             flow, reached = spread_flow_and_reach(flow, occupancy, self.flow_spread_cells)
             flow = flow * self.flow_gain.view(1, -1, 1, 1, 1)
             if self.lane_speed is not None:
