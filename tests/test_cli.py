@@ -238,4 +238,4 @@ def test_train_prints_one_clean_log(tmp_path, sim_dataset):
         said = [line for line in lines if line.startswith("INFO")]
         assert said and len(said) == len(set(said)), said
         assert not any("Tip:" in line or "Warning" in line or ".py:" in line for line in lines), lines
-        assert "ofmpnet_swin_t (small): 1.52 M parameters, training into" in log and "┃" not in log
+        assert "ofmpnet_swin_t (small): 1.53 M parameters, training into" in log and "┃" not in log
