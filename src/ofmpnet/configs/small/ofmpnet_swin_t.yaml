@@ -14,13 +14,13 @@ model:
     # world seeds 101-103 (600 steps, docs/ablation.md): EPE -11.9% on 3 of 3 seeds, flow-grounded soft IoU
     # and AUC -0.013 and -0.015 on 3 of 3; kept, as the flow spread was, for the EPE.
     lane_flow_prior: true
-    # Beyond the paper: that constant-velocity prediction follows the lanes (what cv_follow predicts). Its start
-    # is better on every metric but the occluded ones (cv_follow against cv_lanes, docs/demo.md); the model with
-    # it is not yet paired against the model without it.
+    # Beyond the paper: that constant-velocity prediction follows the lanes (what cv_follow predicts). Paired over
+    # world seeds 101-103 (600 steps, docs/ablation.md): EPE -1.44 (16%), observed soft IoU +0.045, flow-grounded
+    # soft IoU +0.037 and AUC +0.042 on 3 of 3 seeds; occluded AUC -0.002.
     follow_lanes: true
     # Beyond the paper: the present skip also sees that prediction's occupancy at 0.7 and 1.3 times the current
-    # speeds, averaged with it: where each vehicle may be if it slows down or speeds up. One demo on seed 11
-    # beside one without it: observed soft IoU +0.010, flow-grounded soft IoU +0.006, AUC +0.002; a lean.
+    # speeds, averaged with it: where each vehicle may be if it slows down or speeds up. The same ablation:
+    # observed AUC +0.005, soft IoU +0.003, flow-grounded AUC +0.002 on 3 of 3 seeds; EPE +0.030 (0.4%) on 3 of 3.
     speed_factors: [0.7, 1.0, 1.3]
 loss:
   # Beyond the paper: soft-IoU terms, and the flow term doubled against them. The flow-grounded one at
