@@ -70,11 +70,12 @@ def constant_velocity_prediction(
 
 def speed_spread_occupancy(
     scenes: Scene | Sequence[Scene], factors: Sequence[float], config: TaskConfig | None = None,
-    device: torch.device | str | None = None, lanes: bool = False,
+    device: torch.device | str | None = None, lanes: bool = False, unscaled: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """[B, K, H, W, 1] float32: the mean over `factors` of the vehicle occupancy that `constant_velocity_prediction`
     renders when every agent moves at its current velocity times the factor (which vehicles follow a lane is
-    decided at their unscaled speed)."""
+    decided at their unscaled speed). `unscaled`, that prediction's occupancy where the caller has it already,
+    stands for factor 1 rather than being rendered again."""
     config = config or TaskConfig()
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
     if not factors or not all(math.isfinite(factor) and factor >= 0 for factor in factors):
@@ -83,9 +84,11 @@ def speed_spread_occupancy(
     key = waypoint_key("observed_occupancy")
     total = None
     for factor in factors:
-        moved = [future(scene, factor) for scene in scenes]
-        grids = build_grids(moved, config, keys=(key,), device=device)
-        occupancy = grids[key].to(torch.float32)
+        if factor == 1.0 and unscaled is not None:
+            occupancy = unscaled
+        else:
+            moved = [future(scene, factor) for scene in scenes]
+            occupancy = build_grids(moved, config, keys=(key,), device=device)[key].to(torch.float32)
         total = occupancy if total is None else total + occupancy
     return total / len(factors)
 

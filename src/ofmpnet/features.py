@@ -113,7 +113,7 @@ def _constant_velocity(scenes: list[Scene], config: FeatureConfig, device: torch
     prediction = constant_velocity_prediction(scenes, config.task, device, lanes=config.follow_lanes)
     occupancy = prediction["observed_occupancy"]
     spread = occupancy if config.speed_factors == (1.0,) else speed_spread_occupancy(
-        scenes, config.speed_factors, config.task, device, lanes=config.follow_lanes)
+        scenes, config.speed_factors, config.task, device, lanes=config.follow_lanes, unscaled=occupancy)
     # One pass: cat writes the channel-major output from the channel-last grids (no cat, then permute copy).
     return torch.cat([occupancy.movedim(-1, 2), prediction["flow"].movedim(-1, 2), spread.movedim(-1, 2)], dim=2)
 
