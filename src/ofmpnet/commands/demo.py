@@ -1,6 +1,10 @@
 """`ofmpnet demo` (`make demo`): the whole pipeline on this machine, in about a quarter of an hour on 2 CPU
-cores: simulate a small WOMD-like data set, train the small Swin-T for a bounded time, score it beside the
-constant-velocity baseline on the validation split, render a few scenes, and print the comparison.
+cores: simulate a small WOMD-like data set, train the small Swin-T for a bounded number of steps, score it
+beside the constant-velocity baseline on the validation split, render a few scenes, and print the comparison.
+
+The budget is steps (`--train-steps`, 900: six epochs of the 600 scenes at batch 4), so that two demos of one
+seed on one machine train the same steps and agree exactly; `--train-time` (10 minutes) only caps a slower
+machine, which then stops early, at a step that its speed decides.
 
 Outputs under `--out` (default `runs/demo`): `data/` (the simulated set, WOMD's layout), `run/` (checkpoints,
 TensorBoard and CSV logs), `metrics.json` and `metrics.md` (`ofmpnet evaluate`'s format), `viz/index.html`.
@@ -32,7 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated training scenes (default: 600)")
     parser.add_argument("--val-scenes", type=positive_int, default=200,
                         help="simulated validation scenes (default: 200)")
-    parser.add_argument("--train-time", default="9m", help="training time bound (default: 9m)")
+    parser.add_argument("--train-steps", type=positive_int, default=900,
+                        help="training steps (default: 900, six epochs of the default 600 scenes at batch 4)")
+    parser.add_argument("--train-time", default="10m",
+                        help="training time cap, for a machine too slow for the steps (default: 10m)")
     parser.add_argument("--workers", type=count, default=1, help="data-loader workers and simulator processes")
     parser.add_argument("--seed", type=count, default=0, help="world and training seed (default: 0)")
     parser.add_argument("--pictures", type=positive_int, default=6, help="validation scenes to render (default: 6)")
@@ -57,8 +64,9 @@ def run(args: argparse.Namespace) -> int:
         write_dataset(data, seed=args.seed, num_scenes=scenes, shards=min(shards, scenes), splits=[split],
                       workers=max(args.workers, 1), overwrite=True)
 
-    step(2, f"training {config.model.name} ({config.model.preset}) for at most {args.train_time} (progress bar below)")
-    run_dir = train(config, max_time=args.train_time, overwrite=True)
+    step(2, f"training {config.model.name} ({config.model.preset}) for {args.train_steps} steps, at most "
+            f"{args.train_time} (progress bar below)")
+    run_dir = train(config, max_steps=args.train_steps, max_time=args.train_time, overwrite=True)
     checkpoint = last_checkpoint(run_dir)
 
     validation = config.data.val_paths()
