@@ -3,11 +3,12 @@ on several world seeds, then
 
     .venv/bin/python tools/demo_margins.py runs/demo_s21 runs/demo_s22 runs/demo_s23
 
-prints a markdown table: per run (its world seed from run/config.yaml, and the training steps its 9 minutes
-reached, from run/checkpoints/last.ckpt: a slower or busier machine trains fewer) the model's, cv's and the other
-reported baselines' seven metrics and the margins over cv that `MARGINS` asks for (issue 29), each marked met or
-not; then the margins' mean and range over the runs; then, for every world seed run more than once, the largest
-difference between its runs on each metric, which `RERUN_TOLERANCE` bounds. `--json` prints the same as JSON.
+prints a markdown table: per run (its world seed from run/config.yaml, and the training steps it reached, from
+run/checkpoints/last.ckpt: the demo's 900, or fewer where a slower or busier machine hit its time cap first) the
+model's, cv's and the other reported baselines' seven metrics and the margins over cv that `MARGINS` asks for
+(issue 29), each marked met or not; then the margins' mean and range over the runs; then, for every world seed run
+more than once, the largest difference between its runs on each metric, which `RERUN_TOLERANCE` bounds. `--json`
+prints the same as JSON.
 The exit status is 1 when a margin is missed in some run or reruns differ by more than the tolerance.
 """
 

@@ -450,3 +450,24 @@ def test_temporal_mix_is_its_3d_conv_and_learns_as_it():
     (conv3d.square().sum()).backward()
     torch.testing.assert_close(fast, conv3d, rtol=0, atol=1e-5)
     torch.testing.assert_close(fast_grad, mix.conv.weight.grad, rtol=1e-5, atol=1e-5)
+
+
+def test_occluded_temperature_divides_the_occluded_logits_when_predicting_only():
+    torch.manual_seed(0)
+    model = models.create("ofmpnet_swin_t", preset="small", present_skip=True, occluded_temperature=2.0,
+                          output_classes=["vehicles", "pedestrians"])
+    inputs = model.example_inputs(1, generator=torch.Generator().manual_seed(1))
+    model.train()
+    trained = model(inputs)
+    model.eval()
+    predicted = model(inputs)
+    model.occluded_temperature = 1.0
+    plain = model(inputs)
+    torch.testing.assert_close(plain, trained)  # the small preset has no dropout: train and eval agree at 1
+    torch.testing.assert_close(predicted[:, :, 1], plain[:, :, 1] / 2)  # the vehicles' occluded logits
+    keep = [c for c in range(plain.shape[2]) if c != 1]
+    assert torch.equal(predicted[:, :, keep], plain[:, :, keep])  # observed, flow, other classes as they were
+    assert plain[:, :, 1].abs().max() > 0.1  # the division shows
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ConfigError, match="occluded_temperature must be a finite number above 0"):
+            models.create("ofmpnet_swin_t", preset="small", occluded_temperature=bad)

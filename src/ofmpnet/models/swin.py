@@ -34,7 +34,9 @@ and learns its residual (`layers.present.PresentSkip`); `lane_flow_prior=True` g
 spread flow leaves out the flow of driving their lane's way at a learned speed per waypoint;
 `follow_lanes=True` makes that constant-velocity prediction the lane-following one (`FeatureConfig.follow_lanes`),
 and `speed_factors` gives the present skip its occupancy spread over those multiples of the current speeds too
-(`FeatureConfig.speed_factors`).
+(`FeatureConfig.speed_factors`). `occluded_temperature` divides the vehicles' occluded-occupancy logits by
+itself when the model predicts (eval mode) and not while it trains: a calibration with no parameters (the small
+Swin-T config's 2 was chosen on world seeds 101-103, docs/ablation.md).
 
 This file holds the architecture and its registered builders. The generic blocks (Swin stages, attention,
 deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers`; `SwinEncoder` (wired to
@@ -45,6 +47,7 @@ deformable attention, trajectory encoder, ConvLSTM, present skip) are in `layers
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import torch
@@ -298,8 +301,10 @@ class OFMPNetSwin(OccupancyFlowModel):
         trajectory_encoder: str = "attention", recurrent_cross_attention: bool = False,
         flow_spread_cells: int = FLOW_SPREAD_CELLS, history_flow_features: str = "dxdy_speed",
         output_classes: Sequence[str] = VEHICLES_ONLY, lane_flow_prior: bool = False, follow_lanes: bool = False,
-        speed_factors: Sequence[float] = (1.0,),
+        speed_factors: Sequence[float] = (1.0,), occluded_temperature: float = 1.0,
     ) -> None:
+        if not (math.isfinite(occluded_temperature) and occluded_temperature > 0):
+            raise ValueError(f"occluded_temperature must be a finite number above 0, not {occluded_temperature}")
         if follow_lanes:
             feature_config = dataclasses.replace(feature_config, follow_lanes=True)
         if tuple(speed_factors) != (1.0,):
@@ -343,6 +348,7 @@ class OFMPNetSwin(OccupancyFlowModel):
         # Without the extrapolation, zero at the start: the network begins as it would without the skip.
         self.present = (PresentSkip(feature_config, extrapolated_skip, flow_spread_cells, lane_flow_prior)
                         if present_skip else None)
+        self.occluded_temperature = float(occluded_temperature)
 
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         *skips, tokens = self.encoder(inputs)
@@ -354,8 +360,12 @@ class OFMPNetSwin(OccupancyFlowModel):
         agents, agent_mask = self.trajectory(inputs.agents, inputs.agent_types, inputs.agent_valid)
         queries = self.cross_attention(queries, agents, agent_mask)
         output = self.decoder(queries.transpose(2, 3).unflatten(3, (h, w)), skips)
-        if self.present is None:
-            return output
+        if self.present is not None:
+            output = self._with_present(output, inputs)
+        return output if self.training else divide_occluded_logits(output, self.occluded_temperature)
+
+    def _with_present(self, output: torch.Tensor, inputs: ModelInputs) -> torch.Tensor:
+        """The decoder's output with the present skip's logits and flow added to the vehicles' channels."""
         logits, flow = self.present(inputs)
         vehicles = vehicle_output(output)
         flow = vehicles[:, :, 2:] if flow is None else vehicles[:, :, 2:] + flow
@@ -363,6 +373,14 @@ class OFMPNetSwin(OccupancyFlowModel):
         if len(self.output_classes) == 1:
             return skipped
         return torch.cat([skipped, output[:, :, vehicles.shape[2]:]], dim=2)  # the other classes' as decoded
+
+
+def divide_occluded_logits(output: torch.Tensor, temperature: float) -> torch.Tensor:
+    """A model output [B, K, 4 N, H, W] with the vehicles' occluded-occupancy logits (channel 1) divided by
+    `temperature`: `OFMPNetSwin(occluded_temperature=...)` when it predicts, and tools/occluded_temperature.py."""
+    if temperature == 1.0:
+        return output
+    return torch.cat([output[:, :, :1], output[:, :, 1:2] / temperature, output[:, :, 2:]], dim=2)
 
 
 _PRESETS = {
