@@ -3,8 +3,9 @@ cores: simulate a small WOMD-like data set, train the small Swin-T for a bounded
 beside the constant-velocity baseline on the validation split, render a few scenes, and print the comparison.
 
 The budget is steps (`--train-steps`, 900: six epochs of the 600 scenes at batch 4), so that two demos of one
-seed on one machine train the same steps and agree exactly; `--train-time` (10 minutes) only caps a slower
-machine, which then stops early, at a step that its speed decides.
+seed on one machine train the same steps and agree exactly; `--train-time` (11 minutes) only caps a slower or
+busier machine, which then stops early, at a step that its speed decides (on a 2-core AMD EPYC the 900 steps
+took 8.7-9.4 minutes alone, and a test run beside one pushed it to the 10 minutes the cap was then).
 
 Outputs under `--out` (default `runs/demo`): `data/` (the simulated set, WOMD's layout), `run/` (checkpoints,
 TensorBoard and CSV logs), `metrics.json` and `metrics.md` (`ofmpnet evaluate`'s format), `viz/index.html`.
@@ -38,8 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated validation scenes (default: 200)")
     parser.add_argument("--train-steps", type=positive_int, default=900,
                         help="training steps (default: 900, six epochs of the default 600 scenes at batch 4)")
-    parser.add_argument("--train-time", default="10m",
-                        help="training time cap, for a machine too slow for the steps (default: 10m)")
+    parser.add_argument("--train-time", default="11m",
+                        help="training time cap, for a machine too slow for the steps (default: 11m)")
     parser.add_argument("--workers", type=count, default=1, help="data-loader workers and simulator processes")
     parser.add_argument("--seed", type=count, default=0, help="world and training seed (default: 0)")
     parser.add_argument("--pictures", type=positive_int, default=6, help="validation scenes to render (default: 6)")
