@@ -17,11 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import statistics
 import sys
 from pathlib import Path
-from typing import Any
 
+import ablate  # tools/ablate.py, this script's neighbour: its paired differences and their cells
 from tqdm import tqdm
 
 from ofmpnet import timing
@@ -53,16 +52,6 @@ def score(checkpoint: str, data: str, temperatures: list[float]) -> dict[float, 
     return {temperature: accumulator.compute() for temperature, accumulator in accumulators.items()}
 
 
-def paired(rows: dict[str, dict[float, dict[str, float]]], temperature: float, key: str,
-           higher_is_better: bool) -> dict[str, Any]:
-    """The temperature's difference against 1 on one metric over the runs: mean, spread, runs better."""
-    differences = [scores[temperature][key] - scores[1.0][key] for scores in rows.values()]
-    better = sum((value > 0) if higher_is_better else (value < 0) for value in differences)
-    return {"mean": statistics.fmean(differences),
-            "std": statistics.stdev(differences) if len(differences) > 1 else 0.0,
-            "per_run": differences, "better": better, "runs": len(differences)}
-
-
 def report(rows: dict[str, dict[float, dict[str, float]]], temperatures: list[float]) -> str:
     """The markdown: every run's row per temperature, then the paired differences against 1."""
     header = "| " + " | ".join(metric.label for metric in METRICS) + " |"
@@ -74,15 +63,11 @@ def report(rows: dict[str, dict[float, dict[str, float]]], temperatures: list[fl
     lines += ["", "Paired against temperature 1 (the same weights): mean ± sample standard deviation over the runs, "
                   "and (k/n) in k of the n runs the temperature is better:", "",
               "| temperature " + header, "| --- |" + " --- |" * len(METRICS)]
+    by_name = {run: {str(temperature): row for temperature, row in scores.items()} for run, scores in rows.items()}
     for temperature in temperatures:
-        if temperature == 1.0:
-            continue
-        cells = []
-        for metric in METRICS:
-            difference = paired(rows, temperature, metric.key, metric.higher_is_better)
-            cells.append(f"{difference['mean']:+.4f} ± {difference['std']:.4f} "
-                         f"({difference['better']}/{difference['runs']})")
-        lines.append(f"| {temperature:g} | " + " | ".join(cells) + " |")
+        if temperature != 1.0:
+            lines.append(f"| {temperature:g} | " + " | ".join(
+                ablate.cell(ablate.paired(by_name, str(temperature), "1.0", metric)) for metric in METRICS) + " |")
     return "\n".join(lines) + "\n"
 
 
